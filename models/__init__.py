@@ -1,0 +1,1 @@
+"""Bundled models, marker maps and example trials (package data)."""

@@ -1,0 +1,198 @@
+"""C3D marker files (ezc3d): read into a ``Trial`` [m], write from positions [m]."""
+
+from __future__ import annotations
+
+import os
+import re
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import ezc3d
+import numpy as np
+
+from ..exceptions import Recon3dError
+from ..trial import Trial
+from .atomic import atomic_path
+from .common import base_name, clean_labels, require_file, unit_scale
+
+#: POINT parameters listing points that are model outputs (angles, forces, …), not markers.
+NON_MARKER_GROUPS = (
+    "ANGLES",
+    "FORCES",
+    "MOMENTS",
+    "POWERS",
+    "SCALARS",
+    "REACTIONS",
+    "MODELED_MARKERS",
+)
+_UNLABELLED = re.compile(r"\*\d+")
+_BLOCK = 512
+_PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
+
+
+@dataclass(frozen=True)
+class _Header:
+    """What the raw C3D header says about the size of the file."""
+
+    n_points: int
+    n_frames: int
+    expected_bytes: int
+
+
+def _read_header(path: Path) -> _Header:
+    """Validate the header and parameter-section bytes before ezc3d sees the file."""
+    size = path.stat().st_size
+    if size == 0:
+        raise Recon3dError(f"{path}: empty file")
+    with path.open("rb") as f:
+        head = f.read(_BLOCK)
+        if len(head) < _BLOCK or head[1] != 0x50 or head[0] < 2:
+            raise Recon3dError(f"{path}: not a C3D file (bad header)")
+        f.seek((head[0] - 1) * _BLOCK)
+        param = f.read(4)
+    if len(param) < 4 or param[3] not in _PROCESSORS:
+        raise Recon3dError(f"{path}: not a C3D file (bad parameter section)")
+    order = _PROCESSORS[param[3]]
+    words = struct.unpack(f"{order}12H", head[:24])
+    n_points, n_analog, first, last, data_start = words[1], words[2], words[3], words[4], words[8]
+    sign_byte = {"<": 15, ">": 12}[order] if param[3] != 85 else 13
+    value_bytes = 4 if head[sign_byte] & 0x80 else 2  # negative scale = float storage
+    n_frames = last - first + 1
+    if data_start <= head[0]:
+        raise Recon3dError(f"{path}: not a C3D file (bad data start block {data_start})")
+    frame_bytes = (4 * n_points + n_analog) * value_bytes
+    expected = (data_start - 1) * _BLOCK + max(n_frames, 0) * frame_bytes
+    if size < expected:
+        raise Recon3dError(f"{path}: truncated C3D file ({size} bytes, expected {expected})")
+    return _Header(n_points, n_frames, expected)
+
+
+def _strings(point: dict, name: str) -> list[str]:
+    """A POINT string parameter and its continuations ``name2``, ``name3``, … concatenated."""
+    values: list[str] = []
+    for key in [name] + [f"{name}{k}" for k in range(2, 100)]:
+        if key not in point:
+            break
+        values.extend(str(v) for v in point[key]["value"])
+    return values
+
+
+def _load(path: Path) -> dict:
+    """Parse with ezc3d, turning its exceptions into ``Recon3dError``."""
+    try:
+        return ezc3d.c3d(str(path))
+    except (RuntimeError, OSError, ValueError, IndexError) as err:
+        raise Recon3dError(f"{path}: cannot read C3D file ({err})") from err
+
+
+def read_c3d(path: str | os.PathLike) -> Trial:
+    """Read the markers of a C3D file; positions in metres in the lab frame, NaN = missing.
+
+    Time [s] starts at ``first_frame / rate`` so the lab software's frame numbers are kept.
+    Model outputs stored as points (``POINT:ANGLES``, ``FORCES``, …) and unlabelled ``*NN``
+    trajectories are skipped; vendor prefixes (``Subject:RASI``) are stripped.
+    """
+    path = require_file(path)
+    header = _read_header(path)
+    if header.n_frames <= 0:
+        raise Recon3dError(f"{path}: no frames")
+    c3d = _load(path)
+    point = c3d["parameters"]["POINT"]
+    points = c3d["data"]["points"]
+    n_frames, n_points = points.shape[2], points.shape[1]
+    if n_frames == 0:
+        raise Recon3dError(f"{path}: no frames")
+    units = _strings(point, "UNITS")
+    if not units:
+        raise Recon3dError(f"{path}: no POINT:UNITS parameter")
+    scale = unit_scale(units[0], path)
+    rate = float(point["RATE"]["value"][0]) if "RATE" in point else 0.0
+    rate = rate if rate > 0 else float(c3d["header"]["points"]["frame_rate"])
+    if not rate > 0:
+        raise Recon3dError(f"{path}: no point rate")
+    raw = _strings(point, "LABELS")[:n_points]
+    raw += [f"*{i + 1}" for i in range(len(raw), n_points)]
+    non_markers = {base_name(n) for group in NON_MARKER_GROUPS for n in _strings(point, group)}
+    names = [base_name(label) for label in raw]
+    unlabelled = [not name or bool(_UNLABELLED.fullmatch(name)) for name in names]
+    keep = [i for i, n in enumerate(names) if n not in non_markers and not unlabelled[i]]
+    labels, prefixes, duplicates = clean_labels([raw[i] for i in keep])
+
+    xyz = points[:3, keep, :].transpose(2, 1, 0) * scale
+    residuals = c3d["data"]["meta_points"]["residuals"][0, keep, :].T
+    missing = np.isnan(xyz).any(axis=2) | (xyz == 0).all(axis=2) | (residuals < 0)
+    xyz[missing] = np.nan
+    first_frame = int(c3d["header"]["points"]["first_frame"])
+    meta = {
+        "format": "c3d",
+        "unit": units[0].strip(),
+        "rate": rate,
+        "first_frame": first_frame,
+        "raw_labels": tuple(raw[i] for i in keep),
+        "prefixes": prefixes,
+        "duplicates": duplicates,
+        "skipped": tuple(raw[i] for i in range(n_points) if names[i] in non_markers),
+        "unlabelled": sum(unlabelled),
+    }
+    time = (first_frame + np.arange(n_frames)) / rate
+    return Trial(tuple(labels), time, xyz, source=str(path), meta=meta)
+
+
+def _rate_and_first_frame(
+    time_or_rate: float | np.ndarray, n: int, path: Path
+) -> tuple[float, int]:
+    """Point rate [Hz] and first frame number from a rate or from uniform sample times [s]."""
+    if np.ndim(time_or_rate) == 0:
+        rate, first = float(time_or_rate), 0
+    else:
+        time = np.asarray(time_or_rate, dtype=float)
+        if time.shape != (n,) or n < 2:
+            raise Recon3dError(f"{path}: need one time per frame (at least 2) or a rate")
+        step = np.diff(time)
+        if not np.allclose(step, step.mean(), rtol=1e-3, atol=0):
+            raise Recon3dError(f"{path}: C3D needs uniformly sampled times")
+        rate = 1.0 / step.mean()
+        first = int(round(time[0] * rate))
+    if not rate > 0:
+        raise Recon3dError(f"{path}: rate must be positive, got {rate}")
+    return rate, first
+
+
+def write_c3d(
+    path: str | os.PathLike,
+    labels: Sequence[str],
+    time_or_rate: float | np.ndarray,
+    positions_m: np.ndarray,
+    unit: str = "mm",
+) -> None:
+    """Write marker positions [m], shape (n, m, 3), NaN = missing, as a C3D file in ``unit``.
+
+    ``time_or_rate`` is a rate [Hz] or uniform sample times [s] (then the first frame number is
+    ``time[0] * rate``). Missing points get residual -1 and zero coordinates, which every C3D
+    reader treats as missing.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".c3d":
+        raise Recon3dError(f"{path}: a C3D output file needs the extension .c3d")
+    positions = np.asarray(positions_m, dtype=float)
+    if positions.ndim != 3 or positions.shape[1:] != (len(labels), 3) or len(positions) == 0:
+        raise Recon3dError(
+            f"{path}: positions shape {positions.shape} does not match {len(labels)} labels"
+        )
+    scale = unit_scale(unit, path, allowed=("mm", "m"))
+    rate, first = _rate_and_first_frame(time_or_rate, len(positions), path)
+    missing = np.isnan(positions).any(axis=2).T  # (m, n)
+    points = np.ones((4, len(labels), len(positions)))
+    points[:3] = np.nan_to_num(positions.transpose(2, 1, 0) / scale, nan=0.0)
+    points[:3, missing] = 0.0
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [rate]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = [unit.strip().lower()]
+    c3d["header"]["points"]["first_frame"] = first
+    c3d["data"]["points"] = points
+    c3d["data"]["meta_points"] = {"residuals": np.where(missing, -1.0, 0.0)[np.newaxis]}
+    with atomic_path(path) as tmp:
+        c3d.write(str(tmp))

@@ -1,0 +1,121 @@
+"""Marker positions, their Jacobian and the loop-closure residual Φ(q), Φ_q in one Pinocchio pass.
+
+All points (markers and constraint anchors) are expressed in their parent *joint* frame once, so a
+single ``computeJointJacobians`` call gives everything: world positions ``r = R_j s + p_j`` and the
+world-frame point Jacobian ``J = S_j ⊙ (J_lin − [r]_× J_ang)`` with respect to the tangent
+increment δ of ``pin.integrate(q, δ)`` (``S_j`` masks the columns that do not move joint j).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .markers import MarkerMap
+from .model import Skeleton
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Kinematics at one configuration.
+
+    Attributes:
+        markers: model marker positions [m], world frame, shape (m, 3).
+        marker_jacobian: d markers / dδ, shape (m, 3, nv) [m per tangent unit].
+        phi: loop-closure residual Φ(q) [m], shape (3c,).
+        phi_jacobian: Φ_q, shape (3c, nv).
+    """
+
+    markers: np.ndarray
+    marker_jacobian: np.ndarray
+    phi: np.ndarray
+    phi_jacobian: np.ndarray
+
+
+class Kinematics:
+    """Point kinematics of a skeleton with a marker map (markers and loop-closure anchors)."""
+
+    def __init__(self, skeleton: Skeleton, marker_map: MarkerMap) -> None:
+        marker_map.validate(skeleton.model)
+        self.skeleton = skeleton
+        self.model = skeleton.model
+        self.data = self.model.createData()
+        self.marker_map = marker_map
+        frames = [m.frame for m in marker_map.markers]
+        points = [m.position for m in marker_map.markers]
+        for c in marker_map.constraints:
+            frames += [c.frame_a, c.frame_b]
+            points += [c.point_a, c.point_b]
+        joints, local = [], []
+        for frame, point in zip(frames, points, strict=True):
+            f = self.model.frames[self.model.getFrameId(frame)]
+            joints.append(int(f.parentJoint))
+            local.append(f.placement.act(np.asarray(point, dtype=float)))
+        self.n_markers = len(marker_map.markers)
+        self.n_constraints = len(marker_map.constraints)
+        self._joints = sorted(set(joints))
+        self._slot = np.array([self._joints.index(j) for j in joints], dtype=int)
+        self._local = np.array(local).reshape(-1, 3)
+        self._support = np.zeros((len(joints), self.model.nv))
+        for k, j in enumerate(joints):
+            while j > 0:
+                jm = self.model.joints[j]
+                self._support[k, jm.idx_v : jm.idx_v + jm.nv] = 1.0
+                j = self.model.parents[j]
+        self._support3 = self._support[:, None, :]
+        self._oMi = self.data.oMi  # a live view of data.oMi, valid after each kinematics update
+        # −[r]_× as a linear map of r: (r @ _NEG_SKEW).reshape(3, 3) == −skew(r).
+        self._neg_skew = -np.stack([pin.skew(e).ravel() for e in np.eye(3)])
+        self.marker_joints = np.array(joints[: self.n_markers], dtype=int)
+        self.marker_local = self._local[: self.n_markers]
+
+    @property
+    def nq(self) -> int:
+        """Size of the configuration vector."""
+        return self.model.nq
+
+    @property
+    def nv(self) -> int:
+        """Size of the tangent vector."""
+        return self.model.nv
+
+    def _points(self) -> np.ndarray:
+        T = np.array([self._oMi[j].homogeneous for j in self._joints])[self._slot]
+        return (T[:, :3, :3] @ self._local[:, :, None])[:, :, 0] + T[:, :3, 3]
+
+    def points(self, q: np.ndarray) -> np.ndarray:
+        """World positions [m] of markers then constraint anchors at ``q``, shape (m + 2c, 3)."""
+        pin.forwardKinematics(self.model, self.data, q)
+        return self._points()
+
+    def marker_positions(self, q: np.ndarray) -> np.ndarray:
+        """Model marker positions [m], world frame, shape (m, 3)."""
+        return self.points(q)[: self.n_markers]
+
+    def marker_trajectory(self, Q: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] along a trajectory ``Q`` (n, nq); NaN rows give NaN, (n, m, 3)."""
+        out = np.full((len(Q), self.n_markers, 3), np.nan)
+        for k, q in enumerate(Q):
+            if np.all(np.isfinite(q)):
+                out[k] = self.marker_positions(q)
+        return out
+
+    def constraint_residual(self, q: np.ndarray) -> np.ndarray:
+        """Φ(q) = p_a − p_b [m] for every loop closure, shape (3c,)."""
+        anchors = self.points(q)[self.n_markers :]
+        return (anchors[0::2] - anchors[1::2]).ravel()
+
+    def evaluate(self, q: np.ndarray) -> Evaluation:
+        """Positions, Jacobians and Φ, Φ_q at ``q`` (one ``computeJointJacobians`` call)."""
+        pin.computeJointJacobians(self.model, self.data, q)
+        r = self._points()
+        J = self.data.J
+        jac = (r @ self._neg_skew).reshape(-1, 3, 3) @ J[3:]
+        jac += J[:3]
+        jac *= self._support3
+        m = self.n_markers
+        phi = (r[m::2] - r[m + 1 :: 2]).ravel()
+        phi_jac = (jac[m::2] - jac[m + 1 :: 2]).reshape(-1, self.nv)
+        return Evaluation(r[:m], jac[:m], phi, phi_jac)

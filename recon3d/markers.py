@@ -1,0 +1,155 @@
+"""Marker maps: which model frame each marker is fixed to, where [m], with what weight; loop closures."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import yaml
+
+from .exceptions import Recon3dError, suggest
+
+CONSTRAINT_TYPES = ("point",)
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """One marker: ``position`` [m] expressed in the Pinocchio frame ``frame``; ``weight`` ≥ 0."""
+
+    name: str
+    frame: str
+    position: np.ndarray
+    weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class PointConstraint:
+    """Loop closure Φ = p_a − p_b = 0 (world frame) between point ``point_a`` [m] of ``frame_a``
+    and point ``point_b`` [m] of ``frame_b`` (a revolute-like joint of a closed chain)."""
+
+    frame_a: str
+    point_a: np.ndarray
+    frame_b: str
+    point_b: np.ndarray
+
+
+@dataclass(frozen=True)
+class MarkerMap:
+    """The markers and loop constraints of one model, as read from a YAML map."""
+
+    markers: tuple[MarkerSpec, ...]
+    constraints: tuple[PointConstraint, ...] = ()
+    source: str = ""
+
+    @property
+    def names(self) -> list[str]:
+        """Marker names in map order."""
+        return [m.name for m in self.markers]
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Marker weights, shape (m,)."""
+        return np.array([m.weight for m in self.markers], dtype=float)
+
+    def validate(self, model: pin.Model) -> None:
+        """Check every frame exists in ``model``; the error names the marker and close frame names."""
+        frames = [f.name for f in model.frames]
+        known = set(frames)
+        for m in self.markers:
+            if m.frame not in known:
+                raise Recon3dError(
+                    f"{self.source}: marker {m.name}: unknown frame {m.frame!r}"
+                    f"{suggest(m.frame, frames) or ' (frames: ' + ', '.join(frames[1:8]) + ', …)'}"
+                )
+        for k, c in enumerate(self.constraints):
+            for frame in (c.frame_a, c.frame_b):
+                if frame not in known:
+                    raise Recon3dError(
+                        f"{self.source}: constraint {k + 1}: unknown frame {frame!r}"
+                        f"{suggest(frame, frames)}"
+                    )
+
+
+def _vector3(value: object, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.empty(0)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise Recon3dError(f"{where} must be three numbers [x, y, z] in metres, got {value!r}")
+    return arr
+
+
+def _marker(source: str, name: object, entry: object) -> MarkerSpec:
+    where = f"{source}: marker {name}"
+    if not isinstance(entry, dict):
+        raise Recon3dError(f"{where}: expected a mapping with frame and position, got {entry!r}")
+    unknown = set(entry) - {"frame", "position", "weight"}
+    if unknown:
+        key = sorted(unknown)[0]
+        raise Recon3dError(f"{where}: unknown key {key!r}{suggest(key, ['frame', 'position', 'weight'])}")
+    for key in ("frame", "position"):
+        if key not in entry:
+            raise Recon3dError(f"{where}: missing {key!r}")
+    weight = entry.get("weight", 1.0)
+    if isinstance(weight, bool) or not isinstance(weight, int | float) or not np.isfinite(weight):
+        raise Recon3dError(f"{where}: weight must be a number, got {weight!r}")
+    if weight < 0:
+        raise Recon3dError(f"{where}: negative weight {weight}")
+    return MarkerSpec(str(name), str(entry["frame"]), _vector3(entry["position"], f"{where}: position"),
+                      float(weight))
+
+
+def _constraint(source: str, k: int, entry: object) -> PointConstraint:
+    where = f"{source}: constraint {k + 1}"
+    if not isinstance(entry, dict):
+        raise Recon3dError(f"{where}: expected a mapping, got {entry!r}")
+    kind = entry.get("type")
+    if kind not in CONSTRAINT_TYPES:
+        raise Recon3dError(f"{where}: unknown constraint type {kind!r} (supported: point)")
+    keys = ("frame_a", "point_a", "frame_b", "point_b")
+    for key in keys:
+        if key not in entry:
+            raise Recon3dError(f"{where}: missing {key!r}")
+    unknown = set(entry) - {"type", *keys}
+    if unknown:
+        raise Recon3dError(f"{where}: unknown key {sorted(unknown)[0]!r}")
+    return PointConstraint(str(entry["frame_a"]), _vector3(entry["point_a"], f"{where}: point_a"),
+                           str(entry["frame_b"]), _vector3(entry["point_b"], f"{where}: point_b"))
+
+
+def load_marker_map(path: str | Path) -> MarkerMap:
+    """Read a YAML marker map (see DESIGN.md); every syntax problem is a one-line Recon3dError."""
+    path = Path(path)
+    if not path.is_file():
+        raise Recon3dError(f"marker map {path} not found")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f" at line {mark.line + 1}" if mark is not None else ""
+        raise Recon3dError(f"{path}: malformed YAML{line}: {getattr(exc, 'problem', exc)}") from None
+    except UnicodeDecodeError:
+        raise Recon3dError(f"{path}: not a text file") from None
+    if not isinstance(doc, dict) or "markers" not in doc:
+        raise Recon3dError(f"{path}: expected a top-level 'markers:' mapping")
+    unknown = set(doc) - {"markers", "constraints"}
+    if unknown:
+        key = sorted(map(str, unknown))[0]
+        raise Recon3dError(f"{path}: unknown top-level key {key!r}{suggest(key, ['markers', 'constraints'])}")
+    entries = doc["markers"]
+    if not isinstance(entries, dict) or not entries:
+        raise Recon3dError(f"{path}: 'markers' must be a non-empty mapping of name → {{frame, position}}")
+    markers = tuple(_marker(str(path), name, entry) for name, entry in entries.items())
+    raw = doc.get("constraints") or []
+    if not isinstance(raw, list):
+        raise Recon3dError(f"{path}: 'constraints' must be a list")
+    constraints = tuple(_constraint(str(path), k, c) for k, c in enumerate(raw))
+    return MarkerMap(markers, constraints, str(path))
+
+
+def default_map_path(urdf: Path) -> Path:
+    """The map beside the URDF with the same stem (``leg.urdf`` → ``leg.yaml``)."""
+    return urdf.with_suffix(".yaml")

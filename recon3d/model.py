@@ -1,0 +1,167 @@
+"""Skeletons: a Pinocchio model loaded from a URDF, with the root choice and the q/v column names."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .exceptions import Recon3dError
+
+ROOT_JOINT = "root_joint"
+BUNDLED_URDFS = {"human": "human_description/robots/human.urdf"}
+
+_Q_COMPONENTS = {
+    "JointModelFreeFlyer": ("x", "y", "z", "qx", "qy", "qz", "qw"),
+    "JointModelSpherical": ("qx", "qy", "qz", "qw"),
+    "JointModelPlanar": ("x", "y", "cos", "sin"),
+    "JointModelTranslation": ("x", "y", "z"),
+}
+_V_COMPONENTS = {
+    "JointModelFreeFlyer": ("x", "y", "z", "rx", "ry", "rz"),
+    "JointModelSpherical": ("rx", "ry", "rz"),
+    "JointModelPlanar": ("x", "y", "angle"),
+    "JointModelTranslation": ("x", "y", "z"),
+}
+
+
+def models_dir() -> Path:
+    """The folder of the bundled models (``recon3d.models`` when installed, ``models/`` in a checkout)."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "models", here.parent / "models"):
+        if (candidate / "leg.urdf").is_file():
+            return candidate
+    raise Recon3dError("the bundled models folder was not found (is recon3d installed?)")
+
+
+def share_dir() -> Path:
+    """The ``share`` folder that holds example-robot-data (the root of its ``package://`` URIs)."""
+    suffix = BUNDLED_URDFS["human"]
+    try:
+        files = importlib.metadata.files("example-robot-data") or []
+    except importlib.metadata.PackageNotFoundError as exc:
+        raise Recon3dError("example-robot-data is not installed (pip install example-robot-data)") from exc
+    for f in files:
+        if str(f).endswith(suffix):
+            return Path(str(f.locate())).resolve().parents[4]
+    raise Recon3dError("example-robot-data is installed but human.urdf was not found in it")
+
+
+def resolve_urdf(name: str | Path) -> Path:
+    """Path of a URDF given as a file path or as a bundled name (``human``, ``leg``, ``crank_slider``)."""
+    text = str(name)
+    if text in BUNDLED_URDFS:
+        return share_dir() / "example-robot-data/robots" / BUNDLED_URDFS[text]
+    path = Path(text)
+    if not path.exists() and not path.suffix and (models_dir() / f"{text}.urdf").is_file():
+        return models_dir() / f"{text}.urdf"
+    if not path.is_file():
+        raise Recon3dError(f"URDF file {path} not found")
+    return path
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[list[str]]:
+    """Capture what C++ code writes to file descriptor 2 (urdfdom prints its parse errors there)."""
+    lines: list[str] = []
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        saved = os.dup(2)
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            lines.extend(tmp.read().decode(errors="replace").splitlines())
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """A rigid-segment model.
+
+    Attributes:
+        model: the Pinocchio model (lengths in metres, angles in radians).
+        urdf: the URDF it was loaded from.
+        root: ``"free"`` (a free flyer named ``root_joint`` above the URDF root link) or ``"fixed"``.
+    """
+
+    model: pin.Model
+    urdf: Path
+    root: str
+
+    @property
+    def q_names(self) -> list[str]:
+        """Column names of the configuration vector q, in model order (the result CSV's columns)."""
+        return _component_names(self.model, _Q_COMPONENTS, "nq")
+
+    @property
+    def v_names(self) -> list[str]:
+        """Column names of the tangent vector v (the standard-deviation CSV's columns)."""
+        return _component_names(self.model, _V_COMPONENTS, "nv")
+
+    @property
+    def rotation_q_mask(self) -> np.ndarray:
+        """True for the q entries that are angles of 1-dof revolute joints [rad] (degrees in .mot)."""
+        mask = np.zeros(self.model.nq, dtype=bool)
+        for joint in list(self.model.joints)[1:]:
+            if joint.nq == 1 and "JointModelR" in joint.shortname() and "P" not in joint.shortname():
+                mask[joint.idx_q] = True
+        return mask
+
+
+def _component_names(model: pin.Model, table: dict[str, tuple[str, ...]], size: str) -> list[str]:
+    names: list[str] = []
+    for joint, name in zip(list(model.joints)[1:], list(model.names)[1:], strict=True):
+        n = getattr(joint, size)
+        kind = joint.shortname()
+        if n == 1:
+            names.append(name)
+        elif kind in table:
+            names.extend(f"{name}:{c}" for c in table[kind])
+        elif kind.startswith("JointModelRUB") and n == 2:
+            names.extend((f"{name}:cos", f"{name}:sin"))
+        else:
+            names.extend(f"{name}:{i}" for i in range(n))
+    return names
+
+
+def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
+    """Load a URDF (a path or a bundled name) into Pinocchio.
+
+    Args:
+        urdf: URDF path, or ``human`` for example-robot-data's full-body model.
+        root: ``"free"`` adds a free-flyer ``root_joint``; ``"fixed"`` welds the root link to the world.
+
+    Raises:
+        Recon3dError: the file is missing or is not a valid URDF, or ``root`` is unknown.
+    """
+    if root not in ("free", "fixed"):
+        raise Recon3dError(f"unknown root {root!r} (use free or fixed)")
+    path = resolve_urdf(urdf)
+    try:
+        ET.parse(path)
+    except ET.ParseError as exc:
+        raise Recon3dError(f"{path}: not valid XML ({exc})") from None
+    with _captured_stderr() as messages:
+        try:
+            if root == "free":
+                model = pin.buildModelFromUrdf(str(path), pin.JointModelFreeFlyer(), ROOT_JOINT)
+            else:
+                model = pin.buildModelFromUrdf(str(path))
+        except (ValueError, RuntimeError) as exc:
+            model, failure = None, str(exc)
+    if model is None:
+        detail = next((m.strip() for m in messages if "Error" in m and "line" not in m), failure)
+        raise Recon3dError(f"{path}: not a valid URDF model ({detail.splitlines()[0]})")
+    if model.nv == 0:
+        raise Recon3dError(f"{path}: the model has no degree of freedom (use --root free?)")
+    return Skeleton(model=model, urdf=path, root=root)

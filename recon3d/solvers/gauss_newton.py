@@ -1,0 +1,295 @@
+"""Per-frame constrained Gauss–Newton (the paper's eq. 9) with ProxSuite QP subproblems.
+
+Each iteration solves, at the current q,
+
+    min_δ ½‖W^½ (J δ − e)‖² + ½ μ‖δ‖²   s.t.  Φ_q δ = −Φ(q),   lo(q) ≤ δ ≤ hi(q)
+
+with e = z − x(q) the marker residuals [m], then moves q ← integrate(q, δ). One ProxSuite dense QP
+object lives for the whole trial: its matrices are updated in place and its previous result warm
+starts the next solve.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from proxsuite import proxqp
+
+from ..kinematics import Kinematics
+from ..limits import UNBOUNDED, JointLimits
+
+CONVERGED = "converged"
+
+
+@dataclass(frozen=True)
+class GNSettings:
+    """Gauss–Newton options (lengths [m], angles [rad]).
+
+    Iterations stop when the step moves the weighted model markers by less than
+    ``relative_tolerance`` times the residual standard deviation (so the remaining error is a tiny
+    fraction of the statistical one), or by less than ``step_tolerance`` [m] in all, and Φ is below
+    ``constraint_tolerance`` [m].
+    """
+
+    max_iterations: int = 30
+    relative_tolerance: float = 1e-2
+    step_tolerance: float = 1e-7
+    constraint_tolerance: float = 1e-10
+    damping: float = 1e-9
+    max_step: float = 0.5
+    hard_limits: bool = True
+    jump_factor: float = 10.0
+    jump_floor: float = 0.25
+    qp_eps: float = 1e-10
+
+
+@dataclass
+class FrameSolution:
+    """Result of one frame: ``q`` (nq,), iterations used, ``status`` (``converged`` or why not)."""
+
+    q: np.ndarray
+    iterations: int
+    status: str
+    residuals: np.ndarray
+    cost: float
+
+
+@dataclass
+class TrajectoryFit:
+    """A whole trial's Gauss–Newton reconstruction.
+
+    Attributes:
+        q: configurations (n, nq); NaN rows for failed frames.
+        status: per-frame status (``converged`` or the reason of failure).
+        iterations: Gauss–Newton iterations per frame, (n,).
+        residuals: marker residual norms [m], (n, m); NaN where missing or failed.
+        at_limit: per frame, the joints at a limit.
+        jumps: sudden changes detected and re-solved (frame, coordinate, size, resolved).
+        solve_seconds: wall time of the solve alone [s].
+    """
+
+    q: np.ndarray
+    status: list[str]
+    iterations: np.ndarray
+    residuals: np.ndarray
+    at_limit: list[list[str]]
+    jumps: list[dict] = field(default_factory=list)
+    solve_seconds: float = 0.0
+
+    @property
+    def failed(self) -> np.ndarray:
+        """Indices of the frames that could not be solved."""
+        return np.array([k for k, s in enumerate(self.status) if s != CONVERGED], dtype=int)
+
+
+class FrameSolver:
+    """Constrained Gauss–Newton for one frame at a time, with a persistent warm-started QP."""
+
+    def __init__(self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None) -> None:
+        self.kin = kin
+        self.settings = settings or GNSettings()
+        self.model = kin.model
+        self.nv = kin.nv
+        self.limits = JointLimits.from_model(self.model)
+        self.sqrt_w = np.sqrt(np.asarray(weights, dtype=float))
+        self.n_eq = 3 * kin.n_constraints
+        self.qp = proxqp.dense.QP(self.nv, self.n_eq, 0, True)
+        self.qp.settings.eps_abs = self.settings.qp_eps
+        self.qp.settings.eps_rel = 0.0
+        self.qp.settings.verbose = False
+        self.qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        self._initialised = False
+        self._eye = np.eye(self.nv)
+        self._observable: dict[bytes, bool] = {}
+
+    def _qp_step(self, H: np.ndarray, g: np.ndarray, A: np.ndarray | None, b: np.ndarray | None,
+                 lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+        if not self._initialised:
+            self.qp.init(H, g, A, b, None, None, None, l_box=lo, u_box=hi)
+            self._initialised = True
+        else:
+            self.qp.update(H=H, g=g, A=A, b=b, l_box=lo, u_box=hi, update_preconditioner=False)
+        self.qp.solve()
+        if self.qp.results.info.status != proxqp.PROXQP_SOLVED:
+            return None
+        return self.qp.results.x
+
+    def _box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.settings.hard_limits:
+            return self.limits.box(q, self.nv, self.settings.max_step)
+        return np.full(self.nv, -self.settings.max_step), np.full(self.nv, self.settings.max_step)
+
+    def observable(self, q: np.ndarray, visible: np.ndarray) -> bool:
+        """Whether the visible markers determine every degree of freedom (cached per visibility set)."""
+        key = visible.tobytes()
+        if key not in self._observable:
+            ev = self.kin.evaluate(q)
+            Jw = (ev.marker_jacobian * (self.sqrt_w * visible)[:, None, None]).reshape(-1, self.nv)
+            if self.n_eq:
+                _, s, vt = np.linalg.svd(ev.phi_jacobian)
+                rank = int(np.sum(s > 1e-9 * max(s.max(initial=0.0), 1.0)))
+                Jw = Jw @ vt[rank:].T
+            s = np.linalg.svd(Jw, compute_uv=False)
+            self._observable[key] = bool(s.size and s.min() > 1e-6 * max(s.max(), 1e-12))
+        return self._observable[key]
+
+    def solve(self, q0: np.ndarray, z: np.ndarray, visible: np.ndarray) -> FrameSolution:
+        """Fit one frame.
+
+        Args:
+            q0: start configuration (nq,).
+            z: measured marker positions [m], world frame, (m, 3); rows of invisible markers ignored.
+            visible: (m,) bool, the markers that count.
+        """
+        s = self.settings
+        w = self.sqrt_w * visible
+        w3 = w[:, None, None]
+        zf = np.where(visible[:, None], z, 0.0)
+        q = self.limits.clip(q0) if s.hard_limits else q0.copy()
+        A = b = None
+        dof = max(3 * int(visible.sum()) - self.nv + self.n_eq, 1)
+        previous_move = np.inf
+        for it in range(1, s.max_iterations + 1):
+            ev = self.kin.evaluate(q)
+            e = (zf - ev.markers) * w[:, None]
+            Jw = (ev.marker_jacobian * w3).reshape(-1, self.nv)
+            H = Jw.T @ Jw
+            H += (s.damping * H.trace() / self.nv + 1e-12) * self._eye
+            g = -(Jw.T @ e.ravel())
+            if self.n_eq:
+                A, b = ev.phi_jacobian, -ev.phi
+            lo, hi = self._box(q)
+            dq = self._qp_step(H, g, A, b, lo, hi)
+            if dq is None:
+                status = "constraints cannot be satisfied" if self.n_eq else "QP failed"
+                return FrameSolution(q, it, status, np.full(len(z), np.nan), np.inf)
+            q = pin.integrate(self.model, q, dq)
+            if s.hard_limits:
+                q = self.limits.clip(q)
+            cost = float(e.ravel() @ e.ravel())
+            move = float(dq @ (H @ dq))
+            # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
+            rate = min(math.sqrt(move / previous_move), 0.9)
+            remaining = move * (rate / (1.0 - rate)) ** 2 if it > 1 else move
+            previous_move = move
+            small_phi = not self.n_eq or np.max(np.abs(ev.phi)) < s.constraint_tolerance
+            if small_phi and remaining < max(s.relative_tolerance**2 * cost / dof, s.step_tolerance**2):
+                residuals = np.linalg.norm(zf - ev.markers, axis=1)
+                residuals[~visible] = np.nan
+                return FrameSolution(q, it, CONVERGED, residuals, cost)
+            if not math.isfinite(move):
+                break
+        reason = "constraints cannot be satisfied" if self.n_eq and not small_phi else "did not converge"
+        return FrameSolution(q, s.max_iterations, reason, np.full(len(z), np.nan), np.inf)
+
+
+def _rigid_fit(local: np.ndarray, measured: np.ndarray) -> pin.SE3:
+    """Least-squares rigid transform M with measured ≈ M · local (Kabsch), both (k, 3) [m]."""
+    cl, cm = local.mean(axis=0), measured.mean(axis=0)
+    U, _, Vt = np.linalg.svd((measured - cm).T @ (local - cl))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return pin.SE3(R, cm - R @ cl)
+
+
+def initial_configuration(kin: Kinematics, z: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """A start pose for a frame with no usable neighbour: joints mid-range (or 0), and for a free-flyer
+    root the rigid fit of the root segment's visible markers."""
+    model = kin.model
+    limits = JointLimits.from_model(model)
+    q = pin.neutral(model)
+    q = limits.clip(q)
+    if kin.skeleton.root == "free":
+        on_root = np.flatnonzero((kin.marker_joints == 1) & visible)
+        if len(on_root) >= 3:
+            M = _rigid_fit(kin.marker_local[on_root], z[on_root])
+            q[:7] = pin.SE3ToXYZQUAT(M)
+        elif visible.any():
+            q[:3] = np.nanmean(z[visible], axis=0)
+    return q
+
+
+def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
+                   settings: GNSettings | None = None,
+                   progress: Callable[[int], None] | None = None) -> TrajectoryFit:
+    """Reconstruct every frame of a trial.
+
+    Args:
+        kin: kinematics of the model and marker map.
+        positions: measured markers [m], world frame, (n, m, 3) in map order; NaN = missing.
+        weights: marker weights (m,).
+        settings: solver options.
+        progress: called with the number of frames done, now and then.
+
+    A frame with too few visible markers, or that does not converge, is a NaN row with its reason in
+    ``status``; the next frame starts afresh. Frames are warm-started from a constant-velocity
+    prediction of the two previous solutions.
+    """
+    settings = settings or GNSettings()
+    solver = FrameSolver(kin, weights, settings)
+    model = kin.model
+    n, m = positions.shape[:2]
+    visible = np.all(np.isfinite(positions), axis=2) & (np.asarray(weights) > 0)[None, :]
+    enough = 3 * visible.sum(axis=1) >= kin.nv - 3 * kin.n_constraints
+    Q = np.full((n, kin.nq), np.nan)
+    status: list[str] = []
+    iterations = np.zeros(n, dtype=int)
+    residuals = np.full((n, m), np.nan)
+    jumps: list[dict] = []
+    scale = np.zeros(kin.nv)  # running mean of |frame-to-frame change| per tangent coordinate
+    settled = 0
+    prev = prev2 = None
+    t0 = time.perf_counter()
+    for k in range(n):
+        z, vis = positions[k], visible[k]
+        if not enough[k] or (prev is None and not solver.observable(initial := initial_configuration(
+                kin, z, vis), vis)):
+            sol = FrameSolution(Q[k], 0, "too few visible markers", residuals[k], np.inf)
+        elif prev is None:
+            sol = solver.solve(initial, z, vis)
+        else:
+            start = prev if prev2 is None else pin.integrate(model, prev, pin.difference(model, prev2, prev))
+            sol = solver.solve(start, z, vis)
+            if sol.status == CONVERGED and not solver.observable(sol.q, vis):
+                sol.status = "too few visible markers"
+        if sol.status == CONVERGED and prev is not None:
+            step = np.abs(pin.difference(model, prev, sol.q))
+            bad = step > np.maximum(settings.jump_factor * scale, settings.jump_floor)
+            if settled >= 5 and bad.any():
+                sol, step = _resolve_jump(solver, sol, prev, z, vis, step, bad, k, jumps)
+            scale += 0.1 * (step - scale) if settled >= 5 else (step - scale) / (settled + 1)
+            settled += 1
+        status.append(sol.status)
+        iterations[k] = sol.iterations
+        if sol.status == CONVERGED:
+            Q[k] = sol.q
+            residuals[k] = sol.residuals
+            prev2, prev = prev, sol.q
+        else:
+            prev = prev2 = None
+            settled = 0
+            scale[:] = 0.0
+        if progress is not None and (k % 256 == 255 or k == n - 1):
+            progress(k + 1)
+    seconds = time.perf_counter() - t0
+    return TrajectoryFit(Q, status, iterations, residuals, solver.limits.at_limit_trajectory(Q), jumps,
+                         seconds)
+
+
+def _resolve_jump(solver: FrameSolver, sol: FrameSolution, prev: np.ndarray, z: np.ndarray,
+                  vis: np.ndarray, step: np.ndarray, bad: np.ndarray, k: int,
+                  jumps: list[dict]) -> tuple[FrameSolution, np.ndarray]:
+    """Re-solve a frame whose solution jumped away from the previous one; keep the better fit."""
+    retry = solver.solve(prev, z, vis)
+    resolved = retry.status == CONVERGED and retry.cost < sol.cost - 1e-12
+    if resolved:
+        sol = retry
+        step = np.abs(pin.difference(solver.model, prev, sol.q))
+    worst = int(np.argmax(np.where(bad, step, 0.0)))
+    jumps.append({"frame": k, "coordinate": worst, "size": float(step[worst]), "resolved": resolved})
+    return sol, step

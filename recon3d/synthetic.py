@@ -1,0 +1,106 @@
+"""Synthetic trials with known truth: a model and a joint motion → markers + noise + gaps.
+
+Used by the tests, the benchmarks, the demos and ``recon3d simulate``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .kinematics import Kinematics
+from .limits import JointLimits
+from .model import Skeleton
+from .trial import Trial
+
+
+@dataclass(frozen=True)
+class SyntheticTrial:
+    """A simulated trial and the configurations that made it (``truth`` (n, nq))."""
+
+    trial: Trial
+    truth: np.ndarray
+    noise_m: float
+
+
+def walking_motion(skeleton: Skeleton, seconds: float, rate: float, *, speed: float = 1.2,
+                   turn_radius: float = 2.0, cadence_hz: float = 0.9, seed: int = 0) -> np.ndarray:
+    """A walking-like trajectory (n, nq): the root walks a circle (so its yaw passes through ±π many
+    times), bobs and sways; every limited 1-dof joint oscillates at the gait frequency around the
+    middle of its range, with seeded phases, within its limits. Returns configurations on the
+    model's manifold."""
+    model = skeleton.model
+    n = max(int(round(seconds * rate)), 1)
+    t = np.arange(n) / rate
+    w = 2 * np.pi * cadence_hz
+    rng = np.random.default_rng(seed)
+    Q = np.tile(pin.neutral(model), (n, 1))
+    limits = JointLimits.from_model(model)
+    for i, lo, hi in zip(limits.q_index, limits.lower, limits.upper, strict=True):
+        centre = np.clip(0.0, lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo))
+        amplitude = min(0.45, 0.25 * (hi - lo))
+        phase, harmonic = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.3)
+        Q[:, i] = centre + amplitude * (np.sin(w * t + phase) + harmonic * np.sin(2 * w * t + 2 * phase)) \
+            / (1 + harmonic)
+    if skeleton.root == "free":
+        heading = speed * t / turn_radius
+        yaw = heading + np.pi / 2
+        Q[:, 0] = turn_radius * np.cos(heading)
+        Q[:, 1] = turn_radius * np.sin(heading)
+        Q[:, 2] = 0.95 + 0.02 * np.sin(2 * w * t)
+        roll = 0.05 * np.sin(w * t)
+        pitch = 0.04 * np.sin(2 * w * t + 0.5)
+        for k in range(n):
+            R = pin.rpy.rpyToMatrix(roll[k], pitch[k], yaw[k])
+            Q[k, 3:7] = pin.Quaternion(R).coeffs()
+    return Q
+
+
+def simulate(kin: Kinematics, truth: np.ndarray, rate: float, *, noise_m: float = 0.0,
+             gaps: bool = False, dropout: float = 0.0, placement_error_m: float = 0.0,
+             seed: int = 0) -> SyntheticTrial:
+    """Markers of ``kin`` along ``truth`` plus isotropic Gaussian noise ``noise_m`` [m].
+
+    Args:
+        kin: kinematics with the marker map to simulate.
+        truth: configurations (n, nq).
+        rate: sampling rate [Hz].
+        noise_m: standard deviation of the noise on every coordinate [m].
+        gaps: remove marker 1 for 0.6 s in the middle of the trial (an occlusion).
+        dropout: probability that a marker is missing in a frame (random drop-outs).
+        placement_error_m: each marker is displaced once, in its segment, by a random vector of this
+            norm [m] (skin-placement error): the model's map no longer matches the data exactly.
+        seed: random seed.
+    """
+    rng = np.random.default_rng(seed)
+    n = len(truth)
+    local = kin.marker_local.copy()
+    if placement_error_m > 0:
+        d = rng.standard_normal(local.shape)
+        d *= placement_error_m / np.linalg.norm(d, axis=1, keepdims=True)
+        kin = _displaced(kin, d)
+    pos = kin.marker_trajectory(truth)
+    pos += noise_m * rng.standard_normal(pos.shape)
+    if gaps and n > 2:
+        length = min(int(round(0.6 * rate)), n // 2)
+        start = n // 2 - length // 2
+        pos[start : start + length, min(1, kin.n_markers - 1)] = np.nan
+    if dropout > 0:
+        drop = rng.random(pos.shape[:2]) < dropout
+        pos[drop] = np.nan
+    trial = Trial(tuple(kin.marker_map.names), np.arange(n) / rate, pos, source="synthetic")
+    return SyntheticTrial(trial, truth, noise_m)
+
+
+def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
+    """A copy of ``kin`` whose markers sit ``offsets`` [m] (parent-joint frame) away from the map."""
+    from .markers import MarkerMap, MarkerSpec
+
+    specs = []
+    for spec, d in zip(kin.marker_map.markers, offsets_joint_frame, strict=True):
+        frame = kin.model.frames[kin.model.getFrameId(spec.frame)]
+        specs.append(MarkerSpec(spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d,
+                                spec.weight))
+    return Kinematics(kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced"))

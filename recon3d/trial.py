@@ -1,0 +1,61 @@
+"""The marker trial container shared by readers, writers, solvers and visualisation."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .exceptions import Recon3dError
+
+
+@dataclass(frozen=True)
+class Trial:
+    """Measured marker trajectories.
+
+    Attributes:
+        labels: marker names, one per column of ``positions``.
+        time: sample times [s], shape (n,).
+        positions: marker positions [m] in the laboratory frame, shape (n, m, 3); NaN = missing.
+        source: where the trial came from (a path), for messages.
+    """
+
+    labels: tuple[str, ...]
+    time: np.ndarray
+    positions: np.ndarray
+    source: str = ""
+    meta: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        n = len(self.time)
+        if self.positions.shape != (n, len(self.labels), 3):
+            raise Recon3dError(
+                f"{self.source or 'trial'}: positions shape {self.positions.shape} does not match "
+                f"{n} frames and {len(self.labels)} labels"
+            )
+
+    @property
+    def n_frames(self) -> int:
+        """Number of samples."""
+        return len(self.time)
+
+    @property
+    def rate(self) -> float:
+        """Sampling rate [Hz] from the median time step (0 for a single frame)."""
+        if self.n_frames < 2:
+            return 0.0
+        return float(1.0 / np.median(np.diff(self.time)))
+
+    def select(self, names: Sequence[str | None]) -> np.ndarray:
+        """Positions [m] of ``names`` in that order, shape (n, len(names), 3).
+
+        A name that is ``None`` or absent from the trial gives an all-NaN column.
+        """
+        index = {label: i for i, label in enumerate(self.labels)}
+        out = np.full((self.n_frames, len(names), 3), np.nan)
+        for k, name in enumerate(names):
+            i = index.get(name) if name is not None else None
+            if i is not None:
+                out[:, k] = self.positions[:, i]
+        return out

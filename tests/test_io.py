@@ -1,0 +1,383 @@
+"""Readers and writers of recon3d.io, on real files written in tmp_path (C3D through ezc3d)."""
+
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+
+import ezc3d
+import numpy as np
+import pytest
+
+from recon3d.exceptions import Recon3dError
+from recon3d.io import (
+    atomic_path,
+    read_c3d,
+    read_result_csv,
+    read_trc,
+    read_trial,
+    write_c3d,
+    write_mot,
+    write_result_csv,
+    write_trc,
+)
+
+
+def motion(n: int = 40, m: int = 5, seed: int = 0) -> np.ndarray:
+    """Marker positions [m], shape (n, m, 3), with a few NaN gaps."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-1.5, 1.5, (n, m, 3))
+    xyz[5:9, 0] = np.nan
+    xyz[0, m - 1] = np.nan
+    xyz[-3:, 1] = np.nan
+    return xyz
+
+
+def raw_c3d(
+    path: Path,
+    labels: list[str],
+    xyz: np.ndarray,
+    unit: str = "mm",
+    rate: float = 100.0,
+    residuals: np.ndarray | None = None,
+    params: dict[str, list[str]] | None = None,
+) -> Path:
+    """Write a C3D file straight with ezc3d; ``xyz`` (n, m, 3) is in ``unit``."""
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [rate]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = [unit]
+    for name, value in (params or {}).items():
+        c3d.add_parameter("POINT", name, [tuple(value)])
+    points = np.ones((4, len(labels), len(xyz)))
+    points[:3] = xyz.transpose(2, 1, 0)
+    c3d["data"]["points"] = points
+    if residuals is not None:
+        c3d["data"]["meta_points"] = {"residuals": residuals.T[np.newaxis]}
+    c3d.write(str(path))
+    return path
+
+
+def assert_same(actual: np.ndarray, expected: np.ndarray, atol: float) -> None:
+    """Equal NaN masks and close finite values."""
+    np.testing.assert_array_equal(np.isnan(actual), np.isnan(expected))
+    np.testing.assert_allclose(actual, expected, atol=atol, equal_nan=True)
+
+
+LABELS = ["RASI", "LASI", "RKNE", "LKNE", "RANK"]
+
+
+# --- C3D ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("unit", ["mm", "m"])
+def test_c3d_round_trip(tmp_path: Path, unit: str) -> None:
+    xyz = motion()
+    path = tmp_path / "trial.c3d"
+    write_c3d(path, LABELS, 100.0, xyz, unit=unit)
+    trial = read_trial(path)
+    assert trial.labels == tuple(LABELS)
+    assert trial.meta["unit"] == unit and trial.meta["first_frame"] == 0
+    np.testing.assert_allclose(trial.time, np.arange(40) / 100.0)
+    assert_same(trial.positions, xyz, atol=1e-6)
+    # the gaps are stored with residual -1 and zero coordinates, not as NaN
+    raw = ezc3d.c3d(str(path), ignore_bad_formatting=False)
+    residuals = raw["data"]["meta_points"]["residuals"][0].T
+    np.testing.assert_array_equal(residuals < 0, np.isnan(xyz).any(axis=2))
+
+
+def test_c3d_in_cm_and_case_insensitive_suffix(tmp_path: Path) -> None:
+    xyz = motion()
+    path = raw_c3d(tmp_path / "trial.c3d", LABELS, np.nan_to_num(xyz) * 100, unit="cm")
+    trial = read_trial(path.rename(tmp_path / "TRIAL.C3D"))
+    expected = np.where(np.isnan(xyz), 0.0, xyz)
+    expected[(expected == 0).all(axis=2)] = np.nan
+    assert_same(trial.positions, expected, atol=1e-6)
+
+
+def test_c3d_non_integer_rate_and_first_frame(tmp_path: Path) -> None:
+    rate = 69.99261474609375
+    time = (704 + np.arange(40)) / rate
+    xyz = motion()
+    path = tmp_path / "t.c3d"
+    write_c3d(path, LABELS, time, xyz)
+    trial = read_c3d(path)
+    assert trial.meta["first_frame"] == 704
+    assert trial.meta["rate"] == pytest.approx(rate, rel=1e-7)
+    np.testing.assert_allclose(trial.time, time, rtol=1e-7)
+    assert_same(trial.positions, xyz, atol=1e-6)
+
+
+def test_c3d_more_than_255_labels(tmp_path: Path) -> None:
+    labels = [f"M{i:03d}" for i in range(300)]
+    xyz = motion(n=6, m=300)
+    path = tmp_path / "many.c3d"
+    write_c3d(path, labels, 50.0, xyz, unit="m")
+    assert "LABELS2" in ezc3d.c3d(str(path))["parameters"]["POINT"]
+    trial = read_c3d(path)
+    assert trial.labels == tuple(labels)
+    assert_same(trial.positions, xyz, atol=1e-6)
+
+
+def test_c3d_prefixes_duplicates_and_skipped_points(tmp_path: Path) -> None:
+    labels = ["Bob:RASI ", " Bob:LASI", "Ann:RASI", "LHipAngles", "*12", "RKNE"]
+    xyz = np.arange(1.0, 1 + 4 * 6 * 3).reshape(4, 6, 3)
+    params = {"ANGLES": ["LHipAngles"]}
+    trial = read_c3d(raw_c3d(tmp_path / "p.c3d", labels, xyz, params=params))
+    assert trial.labels == ("RASI_1", "LASI", "RASI_2", "RKNE")
+    assert trial.meta["raw_labels"] == ("Bob:RASI", " Bob:LASI", "Ann:RASI", "RKNE")
+    assert trial.meta["prefixes"] == ["Ann:", "Bob:"]
+    assert trial.meta["duplicates"] == {"RASI": ["RASI_1", "RASI_2"]}
+    assert trial.meta["skipped"] == ("LHipAngles",)
+    assert trial.meta["unlabelled"] == 1
+    np.testing.assert_allclose(trial.positions, xyz[:, [0, 1, 2, 5]] / 1000, rtol=1e-6)
+
+
+def test_c3d_zero_point_and_negative_residual_are_missing(tmp_path: Path) -> None:
+    xyz = np.full((3, 2, 3), 10.0)
+    xyz[1, 0] = 0.0  # exact (0, 0, 0): missing
+    xyz[2, 1] = [0.0, 0.0, 5.0]  # one zero coordinate: a real point
+    residuals = np.zeros((3, 2))
+    residuals[0, 1] = -1.0
+    trial = read_c3d(raw_c3d(tmp_path / "z.c3d", ["A", "B"], xyz, residuals=residuals))
+    expected = np.array([[1, 0], [0, 1], [1, 1]], dtype=bool)
+    np.testing.assert_array_equal(np.isfinite(trial.positions).all(axis=2), expected)
+    np.testing.assert_allclose(trial.positions[2, 1], [0.0, 0.0, 0.005])
+
+
+# --- TRC ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("unit", ["mm", "m", "cm"])
+def test_trc_round_trip(tmp_path: Path, unit: str) -> None:
+    xyz = motion()
+    time = np.arange(40) / 120.0
+    path = tmp_path / "t.trc"
+    write_trc(path, LABELS, time, xyz, unit=unit)
+    trial = read_trial(path)
+    assert trial.labels == tuple(LABELS)
+    assert trial.meta["unit"] == unit and trial.meta["rate"] == pytest.approx(120.0)
+    np.testing.assert_allclose(trial.time, time)
+    assert_same(trial.positions, xyz, atol=1e-9)
+
+
+TRC_HEAD = (
+    "PathFileType\t4\t(X/Y/Z)\thand.trc\n"
+    "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\n"
+    "100\t100\t3\t2\t{unit}\t100\n"
+    "Frame#\tTime\tS:A\t\t\tB\t\t\n"
+    "\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n"
+    "\n"
+)
+
+
+def write_text(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("end", ["", "\t"])
+def test_trc_by_hand_with_gaps_and_short_rows(tmp_path: Path, end: str) -> None:
+    rows = [
+        "1\t0.00\t1\t2\t3\t4\t5\t6",
+        "2\t0.01\t\t\t\t4\t5\t6",  # A missing
+        "3\t0.02\t7\t8\t9",  # B missing: the row stops early
+    ]
+    text = TRC_HEAD.format(unit="mm") + "".join(row + end + "\n" for row in rows)
+    trial = read_trc(write_text(tmp_path / "hand.trc", text))
+    assert trial.labels == ("A", "B") and trial.meta["prefixes"] == ["S:"]
+    expected = np.array([[[1, 2, 3], [4, 5, 6]], [[np.nan] * 3, [4, 5, 6]], [[7, 8, 9], [np.nan] * 3]])
+    assert_same(trial.positions, expected / 1000, atol=1e-12)
+    np.testing.assert_allclose(trial.time, [0.0, 0.01, 0.02])
+
+
+def test_trc_names_one_column_apart(tmp_path: Path) -> None:
+    """Mokka-style header: the names every other column, an extra leading tab on line 5."""
+    head = TRC_HEAD.format(unit="m").replace("S:A\t\t\tB\t\t", "\tA\t\tB").replace("\t\tX1", "\t\t\tX1")
+    trial = read_trc(write_text(tmp_path / "m.trc", head + "1\t0\t1\t2\t3\tNaN\tNaN\tNaN\n"))
+    assert trial.labels == ("A", "B")
+    assert_same(trial.positions, np.array([[[1, 2, 3], [np.nan] * 3]]), atol=0)
+
+
+# --- result tables -----------------------------------------------------------------------
+
+
+def test_result_csv_schema_and_round_trip(tmp_path: Path) -> None:
+    names = ["root_joint:x", "knee_angle_r", "ankle:qw"]
+    time = np.array([0.0, 0.01, 0.02])
+    q = np.array([[0.1, -0.5, 1.0], [np.nan] * 3, [0.3, 1 / 3, 0.5]])
+    path = tmp_path / "r.csv"
+    write_result_csv(path, time, q, names)
+    lines = path.read_text().splitlines()
+    assert lines[0] == "time,root_joint:x,knee_angle_r,ankle:qw"
+    assert lines[2] == "0.01,,,"
+    t, n, q2 = read_result_csv(path)
+    assert n == names
+    np.testing.assert_array_equal(t, time)
+    np.testing.assert_array_equal(q2, q)
+
+
+def test_mot_header_and_degrees(tmp_path: Path) -> None:
+    path = tmp_path / "r.mot"
+    values = np.array([[np.pi / 2, 0.25], [np.pi, 0.5]])
+    write_mot(path, np.array([0.0, 0.01]), values, ["knee", "pelvis_tx"], [True, False])
+    lines = path.read_text().splitlines()
+    assert lines[:7] == [
+        "r",
+        "version=1",
+        "nRows=2",
+        "nColumns=3",
+        "inDegrees=yes",
+        "endheader",
+        "time\tknee\tpelvis_tx",
+    ]
+    data = np.array([[float(v) for v in line.split("\t")] for line in lines[7:]])
+    np.testing.assert_allclose(data, [[0.0, 90.0, 0.25], [0.01, 180.0, 0.5]])
+
+
+# --- atomic output -----------------------------------------------------------------------
+
+
+def test_atomic_path_leaves_nothing_on_failure(tmp_path: Path) -> None:
+    target = tmp_path / "out.csv"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("partial")
+        raise RuntimeError("boom")
+    assert os.listdir(tmp_path) == ["out.csv"] and target.read_text() == "old"
+    with pytest.raises(Recon3dError, match="values shape"):
+        write_result_csv(target, np.zeros(2), np.zeros((3, 1)), ["a"])
+    assert os.listdir(tmp_path) == ["out.csv"]
+
+
+def test_writers_replace_and_leave_no_temporary(tmp_path: Path) -> None:
+    xyz = motion(n=4, m=2)
+    write_c3d(tmp_path / "a.C3D", ["A", "B"], 10.0, xyz)
+    write_c3d(tmp_path / "a.C3D", ["A", "B"], 10.0, xyz + 1)
+    write_trc(tmp_path / "a.trc", ["A", "B"], np.arange(4) / 10, xyz)
+    assert sorted(os.listdir(tmp_path)) == ["a.C3D", "a.trc"]
+    assert_same(read_c3d(tmp_path / "a.C3D").positions, xyz + 1, atol=1e-6)
+    with pytest.raises(Recon3dError, match="needs the extension .c3d"):
+        write_c3d(tmp_path / "a.dat", ["A", "B"], 10.0, xyz)
+
+
+@pytest.mark.parametrize(
+    "write",
+    [
+        lambda p: write_c3d(p / "x.c3d", ["A"], 10.0, np.zeros((2, 1, 3))),
+        lambda p: write_trc(p / "x.trc", ["A"], np.arange(2.0), np.zeros((2, 1, 3))),
+        lambda p: write_result_csv(p / "x.csv", np.zeros(1), np.zeros((1, 1)), ["a"]),
+        lambda p: write_mot(p / "x.mot", np.zeros(1), np.zeros((1, 1)), ["a"], [True]),
+    ],
+)
+def test_missing_destination_folder(tmp_path: Path, write) -> None:
+    with pytest.raises(Recon3dError, match="folder .*nope does not exist"):
+        write(tmp_path / "nope")
+
+
+# --- bad input ---------------------------------------------------------------------------
+
+
+def valid_c3d(path: Path) -> Path:
+    write_c3d(path, LABELS, 100.0, motion())
+    return path
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(Recon3dError, match=r"gone\.c3d: not found"):
+        read_trial(tmp_path / "gone.c3d")
+    with pytest.raises(Recon3dError, match=r"gone\.trc: not found"):
+        read_trc(tmp_path / "gone.trc")
+
+
+def test_unknown_extension(tmp_path: Path) -> None:
+    with pytest.raises(Recon3dError, match=r"unsupported extension '\.csv' \(supported: \.c3d"):
+        read_trial(write_text(tmp_path / "t.csv", "x"))
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"", "empty file"),
+        (np.random.default_rng(1).bytes(4096), "not a C3D file"),
+        (b"\x02\x50" + bytes(2000), "not a C3D file"),
+    ],
+)
+def test_not_a_c3d(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "bad.c3d"
+    path.write_bytes(content)
+    with pytest.raises(Recon3dError, match=f"bad.c3d: {message}"):
+        read_trial(path)
+
+
+@pytest.mark.parametrize("keep", [100, 600, 1200, -500])
+def test_truncated_c3d(tmp_path: Path, keep: int) -> None:
+    data = valid_c3d(tmp_path / "t.c3d").read_bytes()
+    path = tmp_path / "cut.c3d"
+    path.write_bytes(data[:keep])
+    with pytest.raises(Recon3dError, match=r"cut\.c3d: (truncated|not a C3D|cannot read)"):
+        read_c3d(path)
+
+
+def test_c3d_without_frames(tmp_path: Path) -> None:
+    """ezc3d cannot write zero frames: patch the header's last frame to first - 1."""
+    data = bytearray(valid_c3d(tmp_path / "t.c3d").read_bytes())
+    words = list(struct.unpack("<12H", data[:24]))
+    words[4] = words[3] - 1
+    data[:24] = struct.pack("<12H", *words)
+    path = tmp_path / "empty.c3d"
+    path.write_bytes(bytes(data))
+    with pytest.raises(Recon3dError, match=r"empty\.c3d: no frames"):
+        read_c3d(path)
+
+
+def test_unknown_units(tmp_path: Path) -> None:
+    path = raw_c3d(tmp_path / "u.c3d", ["A"], np.ones((2, 1, 3)), unit="inch")
+    with pytest.raises(Recon3dError, match=r"u\.c3d: unknown unit 'inch'"):
+        read_c3d(path)
+    trc = write_text(tmp_path / "u.trc", TRC_HEAD.format(unit="ft") + "1\t0\t1\t2\t3\n")
+    with pytest.raises(Recon3dError, match=r"u\.trc: unknown unit 'ft'"):
+        read_trc(trc)
+    with pytest.raises(Recon3dError, match="unknown unit 'cm'"):
+        write_c3d(tmp_path / "w.c3d", ["A"], 10.0, np.ones((2, 1, 3)), unit="cm")
+
+
+def test_trc_without_data_rows(tmp_path: Path) -> None:
+    path = write_text(tmp_path / "e.trc", TRC_HEAD.format(unit="mm"))
+    with pytest.raises(Recon3dError, match=r"e\.trc: no data rows"):
+        read_trc(path)
+
+
+@pytest.mark.parametrize(
+    "row, message",
+    [
+        ("2\t0.01\t1\tx\t3", "line 8: 'x' is not a number"),
+        ("2\t0.01\t1\t2\t3\t4\t5\t6\t7", "line 8: 7 values for 2 markers"),
+        ("2", "line 8: no time value"),
+    ],
+)
+def test_malformed_trc_row(tmp_path: Path, row: str, message: str) -> None:
+    text = TRC_HEAD.format(unit="mm") + "1\t0\t1\t2\t3\n" + row + "\n"
+    with pytest.raises(Recon3dError, match=message):
+        read_trc(write_text(tmp_path / "bad.trc", text))
+
+
+def test_not_a_trc(tmp_path: Path) -> None:
+    with pytest.raises(Recon3dError, match="not a TRC file"):
+        read_trc(write_text(tmp_path / "x.trc", ""))
+
+
+def test_writers_check_time(tmp_path: Path) -> None:
+    with pytest.raises(Recon3dError, match="uniformly sampled"):
+        write_c3d(tmp_path / "x.c3d", ["A"], np.array([0, 0.1, 0.3]), np.ones((3, 1, 3)))
+    with pytest.raises(Recon3dError, match="times must increase"):
+        write_trc(tmp_path / "x.trc", ["A"], np.zeros(2), np.ones((2, 1, 3)))
+    assert not list(tmp_path.iterdir())
+
+
+def test_bad_result_csv(tmp_path: Path) -> None:
+    with pytest.raises(Recon3dError, match="header must start with 'time'"):
+        read_result_csv(write_text(tmp_path / "a.csv", "x,y\n1,2\n"))
+    with pytest.raises(Recon3dError, match="line 3: expected a time and 1 values"):
+        read_result_csv(write_text(tmp_path / "b.csv", "time,a\n0,1\n0.1\n"))
