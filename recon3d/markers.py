@@ -149,7 +149,3 @@ def load_marker_map(path: str | Path) -> MarkerMap:
     constraints = tuple(_constraint(str(path), k, c) for k, c in enumerate(raw))
     return MarkerMap(markers, constraints, str(path))
 
-
-def default_map_path(urdf: Path) -> Path:
-    """The map beside the URDF with the same stem (``leg.urdf`` → ``leg.yaml``)."""
-    return urdf.with_suffix(".yaml")

@@ -68,6 +68,14 @@ def resolve_urdf(name: str | Path) -> Path:
     return path
 
 
+def default_map_path(urdf: Path, given: str | Path) -> Path:
+    """The marker map of a model: the bundled one for a bundled name, else the YAML beside the URDF
+    with the same stem (``leg.urdf`` → ``leg.yaml``)."""
+    if str(given) in BUNDLED_URDFS:
+        return models_dir() / f"{given}.yaml"
+    return urdf.with_suffix(".yaml")
+
+
 @contextlib.contextmanager
 def _captured_stderr() -> Iterator[list[str]]:
     """Capture what C++ code writes to file descriptor 2 (urdfdom prints its parse errors there)."""

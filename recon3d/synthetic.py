@@ -104,3 +104,41 @@ def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
         specs.append(MarkerSpec(spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d,
                                 spec.weight))
     return Kinematics(kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced"))
+
+
+def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
+                        turns_per_second: float = 1.0, phase: float = 0.0) -> np.ndarray:
+    """The crank-slider of ``models/crank_slider.urdf`` driven by its crank angle
+    φ₂(t) = ``phase`` + 2π ``turns_per_second`` t [rad], configurations (n, nq).
+
+    The coupler angle and the slider position solve the map's first loop closure Φ(q) = 0 in closed
+    form, on the branch where the coupler end lies right of the crank tip. The lengths come from the
+    model and the map (all in the x-y plane, joint placements unrotated): crank tip = origin of
+    ``coupler_angle`` in the crank frame, coupler end = the constraint's ``point_a``, slider pin =
+    ``point_b`` on the ``slider_position`` axis (world x) [m].
+    """
+    model = kin.model
+    crank, coupler, slider = (model.getJointId(name)
+                              for name in ("crank_angle", "coupler_angle", "slider_position"))
+    closure = kin.marker_map.constraints[0]
+
+    def in_joint_frame(frame: str, point: np.ndarray) -> np.ndarray:
+        return model.frames[model.getFrameId(frame)].placement.act(point)
+
+    pivot = model.jointPlacements[crank].translation
+    tip = model.jointPlacements[coupler].translation
+    end = in_joint_frame(closure.frame_a, closure.point_a)
+    pin_at_zero = model.jointPlacements[slider].translation + in_joint_frame(closure.frame_b,
+                                                                             closure.point_b)
+    t = np.arange(max(int(round(seconds * rate)), 1)) / rate
+    phi2 = phase + 2 * np.pi * turns_per_second * t
+    tip_x = pivot[0] + tip[0] * np.cos(phi2) - tip[1] * np.sin(phi2)
+    tip_y = pivot[1] + tip[0] * np.sin(phi2) + tip[1] * np.cos(phi2)
+    length, offset = np.hypot(end[0], end[1]), np.arctan2(end[1], end[0])
+    phi3 = np.arcsin((pin_at_zero[1] - tip_y) / length) - offset
+    Q = np.tile(pin.neutral(model), (len(t), 1))
+    Q[:, model.idx_qs[crank] : model.idx_qs[crank] + 2] = np.c_[np.cos(phi2), np.sin(phi2)]
+    Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[np.cos(phi3 - phi2),
+                                                                    np.sin(phi3 - phi2)]
+    Q[:, model.idx_qs[slider]] = tip_x + length * np.cos(phi3 + offset) - pin_at_zero[0]
+    return Q

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import re
 import struct
+import subprocess
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +31,7 @@ NON_MARKER_GROUPS = (
 )
 _UNLABELLED = re.compile(r"\*\d+")
 _BLOCK = 512
+_PROBE_SECONDS = 300
 _PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
 
 
@@ -79,8 +82,21 @@ def _strings(point: dict, name: str) -> list[str]:
     return values
 
 
+def _probe(path: Path) -> None:
+    """Parse the file with ezc3d in a child process first: a corrupt parameter section can
+    make ezc3d crash the interpreter or run for ever, which must become a ``Recon3dError``."""
+    command = [sys.executable, "-c", "import sys, ezc3d; ezc3d.c3d(sys.argv[1])", str(path)]
+    try:
+        done = subprocess.run(command, capture_output=True, timeout=_PROBE_SECONDS, check=False)
+    except subprocess.TimeoutExpired:
+        raise Recon3dError(f"{path}: corrupt C3D file (ezc3d did not finish reading it)") from None
+    if done.returncode < 0:
+        raise Recon3dError(f"{path}: corrupt C3D file (ezc3d crashed reading it)")
+
+
 def _load(path: Path) -> dict:
-    """Parse with ezc3d, turning its exceptions into ``Recon3dError``."""
+    """Parse with ezc3d, turning its exceptions and crashes into ``Recon3dError``."""
+    _probe(path)
     try:
         return ezc3d.c3d(str(path))
     except (RuntimeError, OSError, ValueError, IndexError) as err:

@@ -179,7 +179,8 @@ class FrameSolver:
             previous_move = move
             small_phi = not self.n_eq or np.max(np.abs(ev.phi)) < s.constraint_tolerance
             if small_phi and remaining < max(s.relative_tolerance**2 * cost / dof, s.step_tolerance**2):
-                residuals = np.linalg.norm(zf - ev.markers, axis=1)
+                # Residuals after the last step, to first order (the step is negligibly small).
+                residuals = np.linalg.norm(zf - ev.markers - ev.marker_jacobian @ dq, axis=1)
                 residuals[~visible] = np.nan
                 return FrameSolution(q, it, CONVERGED, residuals, cost)
             if not math.isfinite(move):

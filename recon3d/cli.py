@@ -1,0 +1,206 @@
+"""The ``recon3d`` command line: ``fit``, ``view``, ``simulate`` and ``batch`` (see DESIGN.md)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .exceptions import Recon3dError
+from .markers import load_marker_map
+from .model import default_map_path, load_skeleton, resolve_urdf
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line ``error: …`` messages and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise Recon3dError(f"{self.prog}: {message}")
+
+
+class Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal)."""
+
+    def __init__(self, total: int, label: str, enabled: bool) -> None:
+        self.total, self.label = max(total, 1), label
+        self.enabled = enabled and sys.stderr.isatty()
+
+    def __call__(self, done: int) -> None:
+        if self.enabled:
+            filled = int(30 * done / self.total)
+            sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (30 - filled)}] {done}/{self.total}")
+            if done >= self.total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        print(text)
+
+
+def _check_output(path: str | None, what: str) -> Path | None:
+    """Fail before any work if an output's folder does not exist."""
+    if path is None:
+        return None
+    out = Path(path)
+    if not out.parent.is_dir():
+        raise Recon3dError(f"{what} {out}: folder {out.parent} does not exist")
+    return out
+
+
+def _load_model_and_map(args: argparse.Namespace):
+    skeleton = load_skeleton(args.urdf, root=args.root)
+    map_path = Path(args.map) if args.map else default_map_path(resolve_urdf(args.urdf), args.urdf)
+    marker_map = load_marker_map(map_path)
+    marker_map.validate(skeleton.model)
+    return skeleton, marker_map
+
+
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--urdf", required=True, help="model URDF, or 'human' for the bundled full body")
+    p.add_argument("--map", help="YAML marker map (default: the .yaml beside the URDF)")
+    p.add_argument("--root", choices=("free", "fixed"), default="free",
+                   help="free: a free-flyer root joint (default); fixed: root welded to the world")
+
+
+def _fit_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fit", help="reconstruct a trial")
+    _add_model_args(p)
+    p.add_argument("--markers", required=True, help="trial: .c3d or .trc")
+    p.add_argument("--method", choices=("gn", "ukf", "smooth"), default="gn")
+    p.add_argument("--out", help="result CSV (default: <trial>.recon3d.csv beside the trial)")
+    p.add_argument("--report", help="JSON report")
+    p.add_argument("--mot", help="OpenSim .mot of the coordinates (degrees for rotations)")
+    p.add_argument("--markers-out", help="C3D of the model markers at the solution")
+    p.add_argument("--std-out", help="CSV of tangent-space standard deviations")
+    p.add_argument("--rrd", help="save a rerun recording")
+    p.add_argument("--view", action="store_true", help="spawn the rerun viewer")
+    p.add_argument("--marker-noise", type=float, help="marker noise σ [m] for ukf/smooth")
+    p.add_argument("--process-noise", type=float, help="process noise for ukf/smooth")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    p.set_defaults(func=cmd_fit)
+
+
+def cmd_fit(args: argparse.Namespace) -> int:
+    """``recon3d fit``: solve, then write every requested output (all or nothing)."""
+    from .io import read_trial, write_c3d, write_mot, write_result_csv
+    from .pipeline import run_fit
+    from .report import build_report, summary, write_report
+
+    if args.rrd and args.view:
+        raise Recon3dError("use either --rrd or --view, not both")
+    for name in ("marker_noise", "process_noise"):
+        value = getattr(args, name)
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise Recon3dError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
+    skeleton, marker_map = _load_model_and_map(args)
+    trial = read_trial(args.markers)
+    out = _check_output(args.out, "--out") or Path(args.markers).with_suffix(".recon3d.csv")
+    outputs = {k: _check_output(getattr(args, k), f"--{k.replace('_', '-')}")
+               for k in ("report", "mot", "markers_out", "std_out", "rrd")}
+    from .preflight import match_markers
+
+    _say(args, match_markers(marker_map.names, trial).format())
+    progress = Progress(trial.n_frames, "fit", not args.quiet)
+    result = run_fit(skeleton, marker_map, trial, method=args.method,
+                     marker_noise=args.marker_noise, process_noise=args.process_noise,
+                     progress=progress)
+    std = result.std
+    if outputs["std_out"] is not None and std is None:
+        from .uncertainty import gn_std
+
+        std = gn_std(result.kin, result.gn, marker_map.weights)
+    write_result_csv(out, trial.time, result.q, skeleton.q_names)
+    if outputs["report"]:
+        write_report(outputs["report"], build_report(result))
+    if outputs["mot"]:
+        write_mot(outputs["mot"], trial.time, result.q, skeleton.q_names, skeleton.rotation_q_mask)
+    if outputs["markers_out"]:
+        write_c3d(outputs["markers_out"], marker_map.names, trial.time,
+                  result.kin.marker_trajectory(result.q))
+    if outputs["std_out"]:
+        write_result_csv(outputs["std_out"], trial.time, std, skeleton.v_names)
+    if outputs["rrd"] or args.view:
+        from .viz import record_fit
+
+        record_fit(result, rrd=outputs["rrd"], spawn=args.view)
+    _say(args, f"wrote {out}\n{summary(result)}")
+    return 0
+
+
+def _simulate_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="make a synthetic walking trial with known truth")
+    _add_model_args(p)
+    p.add_argument("--out", required=True, help="trial to write: .c3d or .trc")
+    p.add_argument("--noise-mm", type=float, default=2.0, help="marker noise σ [mm] (default 2)")
+    p.add_argument("--seconds", type=float, default=10.0, help="duration [s] (default 10)")
+    p.add_argument("--rate", type=float, default=100.0, help="sampling rate [Hz] (default 100)")
+    p.add_argument("--gaps", action="store_true", help="add a 0.6 s occlusion and 1 %% drop-outs")
+    p.add_argument("--placement-error-mm", type=float, default=0.0,
+                   help="displace each marker in its segment by this much [mm]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--truth", help="also write the true configurations as a result CSV")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """``recon3d simulate``: walking-like motion of every joint → markers + noise → C3D/TRC."""
+    from .io import write_c3d, write_result_csv, write_trc
+    from .kinematics import Kinematics
+    from .synthetic import simulate, walking_motion
+
+    for name in ("noise_mm", "placement_error_mm"):
+        if not (np.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
+            raise Recon3dError(f"--{name.replace('_', '-')} must be ≥ 0")
+    if not (args.seconds > 0 and args.rate > 0):
+        raise Recon3dError("--seconds and --rate must be positive")
+    out = _check_output(args.out, "--out")
+    truth_out = _check_output(args.truth, "--truth")
+    if out.suffix.lower() not in (".c3d", ".trc"):
+        raise Recon3dError(f"--out {out}: use a .c3d or .trc file name")
+    skeleton, marker_map = _load_model_and_map(args)
+    kin = Kinematics(skeleton, marker_map)
+    Q = walking_motion(skeleton, args.seconds, args.rate, seed=args.seed)
+    sim = simulate(kin, Q, args.rate, noise_m=args.noise_mm / 1000, gaps=args.gaps,
+                   dropout=0.01 if args.gaps else 0.0,
+                   placement_error_m=args.placement_error_mm / 1000, seed=args.seed)
+    writer = write_c3d if out.suffix.lower() == ".c3d" else write_trc
+    writer(out, sim.trial.labels, sim.trial.time, sim.trial.positions)
+    if truth_out:
+        write_result_csv(truth_out, sim.trial.time, Q, skeleton.q_names)
+    _say(args, f"wrote {out}: {len(Q)} frames, {len(marker_map.names)} markers, "
+               f"noise {args.noise_mm} mm")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    parser = _Parser(prog="recon3d", description="Marker-based motion reconstruction.")
+    parser.add_argument("--version", action="version", version=f"recon3d {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _fit_parser(sub)
+    _simulate_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; 0 on success, 2 on bad input (one ``error:`` line on stderr)."""
+    try:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except Recon3dError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""The whole fit of one trial: match markers, solve (gn / ukf / smooth), summarise."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .exceptions import Recon3dError
+from .kinematics import Kinematics
+from .markers import MarkerMap
+from .model import Skeleton
+from .preflight import MarkerMatch, match_markers, require_markers
+from .solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
+from .trial import Trial
+
+METHODS = ("gn", "ukf", "smooth")
+
+
+@dataclass
+class FitResult:
+    """A reconstructed trial.
+
+    Attributes:
+        method: ``gn``, ``ukf`` or ``smooth``.
+        kin: kinematics of the model and marker map used.
+        trial: the measured trial.
+        match: how the map's markers were found in the trial.
+        measured: measured markers [m] in map order, (n, m, 3), NaN = missing.
+        q: configurations (n, nq), NaN rows for frames that could not be solved.
+        status: per frame, ``converged`` or why the frame failed.
+        residuals: distance between measured and model markers [m], (n, m); NaN where missing.
+        gn: the Gauss–Newton fit (also the start of the filters).
+        solve_seconds: time of the solve alone [s] (Gauss–Newton plus filter, no file IO).
+        std: tangent-space standard deviations (n, nv) for ukf/smooth (GN: see ``uncertainty``).
+        filter: the filter's result for ukf/smooth (noise values, diagnostics).
+    """
+
+    method: str
+    kin: Kinematics
+    trial: Trial
+    match: MarkerMatch
+    measured: np.ndarray
+    q: np.ndarray
+    status: list[str]
+    residuals: np.ndarray
+    gn: TrajectoryFit
+    solve_seconds: float
+    std: np.ndarray | None = None
+    filter: object | None = field(default=None, repr=False)
+
+    @property
+    def skeleton(self) -> Skeleton:
+        """The model."""
+        return self.kin.skeleton
+
+    @property
+    def failed(self) -> np.ndarray:
+        """Indices of the frames without a solution."""
+        return np.array([k for k, s in enumerate(self.status) if s != CONVERGED], dtype=int)
+
+
+def measured_in_map_order(trial: Trial, match: MarkerMatch) -> np.ndarray:
+    """Trial positions [m] reordered to the map, (n, m, 3); markers the trial lacks are NaN."""
+    out = np.full((trial.n_frames, len(match.columns), 3), np.nan)
+    for k, column in enumerate(match.columns):
+        if column is not None:
+            out[:, k] = trial.positions[:, column]
+    return out
+
+
+def marker_residuals(kin: Kinematics, q: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """|measured − model marker| [m] per frame and marker, (n, m); NaN where missing or unsolved."""
+    return np.linalg.norm(measured - kin.marker_trajectory(q), axis=2)
+
+
+def run_fit(skeleton: Skeleton, marker_map: MarkerMap, trial: Trial, *, method: str = "gn",
+            marker_noise: float | None = None, process_noise: float | None = None,
+            settings: GNSettings | None = None,
+            progress: Callable[[int], None] | None = None) -> FitResult:
+    """Reconstruct ``trial`` with ``method``.
+
+    Args:
+        skeleton: the model.
+        marker_map: markers and loop constraints of the model.
+        trial: measured markers.
+        method: ``gn`` (per-frame constrained Gauss–Newton), ``ukf`` or ``smooth``.
+        marker_noise: measurement noise σ [m] for the filters (estimated when None).
+        process_noise: acceleration random-walk intensity for the filters (chosen when None).
+        settings: Gauss–Newton options.
+        progress: called with the number of Gauss–Newton frames done.
+
+    Raises:
+        Recon3dError: unknown method, no usable marker in common, or no frame could be solved.
+    """
+    if method not in METHODS:
+        raise Recon3dError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
+    if trial.n_frames == 0:
+        raise Recon3dError(f"{trial.source}: the trial has no frames")
+    kin = Kinematics(skeleton, marker_map)
+    match = require_markers(match_markers(marker_map.names, trial), marker_map.source)
+    measured = measured_in_map_order(trial, match)
+    weights = marker_map.weights
+    gn = fit_trajectory(kin, measured, weights, settings, progress)
+    if len(gn.failed) == trial.n_frames:
+        reasons = sorted(set(gn.status))
+        raise Recon3dError(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})")
+    if method == "gn":
+        return FitResult(method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn,
+                         gn.solve_seconds)
+    from .solvers.ukf import run_filter
+
+    rate = trial.rate
+    if rate <= 0:
+        raise Recon3dError(f"{trial.source}: the filters need at least two frames")
+    fr = run_filter(kin, measured, weights, rate, gn, smooth=method == "smooth",
+                    marker_noise=marker_noise, process_noise=process_noise)
+    status = [CONVERGED] * trial.n_frames
+    return FitResult(method, kin, trial, match, measured, fr.q, status,
+                     marker_residuals(kin, fr.q, measured), gn, gn.solve_seconds + fr.solve_seconds,
+                     std=fr.std, filter=fr)

@@ -1,0 +1,115 @@
+"""The JSON report of a fit and the closing summary printed on a terminal."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .io.atomic import atomic_path
+from .pipeline import FitResult
+
+
+def _mm(values: np.ndarray) -> float | None:
+    """RMS of finite values, in mm (None when there is none)."""
+    finite = values[np.isfinite(values)]
+    return float(1000 * np.sqrt(np.mean(finite**2))) if finite.size else None
+
+
+def _max_mm(values: np.ndarray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return float(1000 * finite.max()) if finite.size else None
+
+
+def _clean(value: object) -> object:
+    """Replace non-finite floats by None so the report is strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def build_report(result: FitResult) -> dict:
+    """The report's content (see DESIGN.md): per-marker and per-frame residuals, status, timing."""
+    res = result.residuals
+    names = result.kin.marker_map.names
+    n = result.trial.n_frames
+    time = result.trial.time
+    v_names = result.skeleton.v_names
+    failures = [{"frame": int(k), "time": float(time[k]), "reason": result.status[k]}
+                for k in result.failed]
+    report = {
+        "method": result.method,
+        "trial": result.trial.source,
+        "model": str(result.skeleton.urdf),
+        "map": result.kin.marker_map.source,
+        "frames": n,
+        "failed_frames": len(failures),
+        "failures": failures,
+        "marker_rms_mm": _mm(res),
+        "markers": {
+            name: {"rms_mm": _mm(res[:, j]), "max_mm": _max_mm(res[:, j]),
+                   "missing_frames": int(np.sum(~np.isfinite(result.measured[:, j]).any(axis=1)))}
+            for j, name in enumerate(names)
+        },
+        "preflight": {"matched": list(result.match.matched), "missing": list(result.match.missing),
+                      "unused": list(result.match.unused)},
+        "iterations_per_frame": float(np.mean(result.gn.iterations[result.gn.iterations > 0]))
+        if np.any(result.gn.iterations > 0) else 0.0,
+        "solve_seconds": result.solve_seconds,
+        "frames_per_second": n / result.solve_seconds if result.solve_seconds > 0 else None,
+        "jumps": [dict(j, coordinate=v_names[j["coordinate"]]) for j in result.gn.jumps],
+        "per_frame": {
+            "time": time.tolist(),
+            "marker_rms_mm": [_mm(row) for row in res],
+            "status": result.status,
+            "iterations": result.gn.iterations.tolist(),
+            "at_limit": result.gn.at_limit,
+        },
+    }
+    fr = result.filter
+    if fr is not None:
+        nis = np.asarray(fr.nis)
+        dof = np.asarray(fr.nis_dof)
+        ok = np.isfinite(nis)
+        report.update({
+            "marker_noise_m": fr.marker_noise_m,
+            "process_noise": fr.process_noise,
+            "noise_estimated": fr.noise_estimated,
+            "nis_mean": float(np.mean(nis[ok])) if ok.any() else None,
+            "nis_expected": float(np.mean(dof[ok])) if ok.any() else None,
+        })
+        report["per_frame"]["nis"] = nis.tolist()
+    return _clean(report)
+
+
+def write_report(path: str | Path, report: dict) -> None:
+    """Write the report as JSON, atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+
+
+def summary(result: FitResult) -> str:
+    """A short closing table: frames, failed frames, marker RMS [mm], the three worst markers."""
+    res = result.residuals
+    names = result.kin.marker_map.names
+    per_marker = [(_mm(res[:, j]), name) for j, name in enumerate(names)]
+    worst = sorted((v, nm) for v, nm in per_marker if v is not None)[::-1][:3]
+    rms = _mm(res)
+    fps = result.trial.n_frames / result.solve_seconds if result.solve_seconds > 0 else float("inf")
+    rows = [
+        ("method", result.method),
+        ("frames", f"{result.trial.n_frames}"),
+        ("failed frames", f"{len(result.failed)}"),
+        ("marker RMS", "n/a" if rms is None else f"{rms:.2f} mm"),
+        ("worst markers", ", ".join(f"{nm} {v:.1f} mm" for v, nm in worst) or "n/a"),
+        ("solve", f"{result.solve_seconds:.2f} s ({fps:,.0f} frames/s)"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
