@@ -65,7 +65,8 @@ class Kinematics:
                 self._support[k, jm.idx_v : jm.idx_v + jm.nv] = 1.0
                 j = self.model.parents[j]
         self._support3 = self._support[:, None, :]
-        self._oMi = self.data.oMi  # a live view of data.oMi, valid after each kinematics update
+        # References into data.oMi: they stay valid and current after each kinematics update.
+        self._placements = [self.data.oMi[j] for j in self._joints]
         # −[r]_× as a linear map of r: (r @ _NEG_SKEW).reshape(3, 3) == −skew(r).
         self._neg_skew = -np.stack([pin.skew(e).ravel() for e in np.eye(3)])
         self.marker_joints = np.array(joints[: self.n_markers], dtype=int)
@@ -82,7 +83,7 @@ class Kinematics:
         return self.model.nv
 
     def _points(self) -> np.ndarray:
-        T = np.array([self._oMi[j].homogeneous for j in self._joints])[self._slot]
+        T = np.array([M.homogeneous for M in self._placements])[self._slot]
         return (T[:, :3, :3] @ self._local[:, :, None])[:, :, 0] + T[:, :3, 3]
 
     def points(self, q: np.ndarray) -> np.ndarray:
@@ -112,7 +113,7 @@ class Kinematics:
         pin.computeJointJacobians(self.model, self.data, q)
         r = self._points()
         J = self.data.J
-        jac = (r @ self._neg_skew).reshape(-1, 3, 3) @ J[3:]
+        jac = ((r @ self._neg_skew).reshape(-1, 3) @ J[3:]).reshape(-1, 3, self.nv)
         jac += J[:3]
         jac *= self._support3
         m = self.n_markers

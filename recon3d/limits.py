@@ -10,13 +10,20 @@ import pinocchio as pin
 UNBOUNDED = 1e20
 
 
+def _compact(index: np.ndarray) -> np.ndarray | slice:
+    """A run of consecutive indices as a slice (much cheaper to apply than fancy indexing)."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]), int(index[0]) + len(index))
+    return index
+
+
 @dataclass(frozen=True)
 class JointLimits:
     """Finite limits [rad or m] of the 1-dof joints: q entries ``q_index`` ↔ tangent entries ``v_index``."""
 
     names: tuple[str, ...]
-    q_index: np.ndarray
-    v_index: np.ndarray
+    q_index: np.ndarray | slice
+    v_index: np.ndarray | slice
     lower: np.ndarray
     upper: np.ndarray
 
@@ -33,7 +40,8 @@ class JointLimits:
                     qi.append(i)
                     vi.append(joint.idx_v)
         qi_arr = np.array(qi, dtype=int)
-        return cls(tuple(names), qi_arr, np.array(vi, dtype=int), lo[qi_arr].copy(), hi[qi_arr].copy())
+        return cls(tuple(names), _compact(qi_arr), _compact(np.array(vi, dtype=int)),
+                   lo[qi_arr].copy(), hi[qi_arr].copy())
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         """``q`` with the limited entries clipped into their range (a copy)."""

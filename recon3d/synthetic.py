@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from .exceptions import Recon3dError
 from .kinematics import Kinematics
 from .limits import JointLimits
 from .model import Skeleton
@@ -38,7 +39,7 @@ def walking_motion(skeleton: Skeleton, seconds: float, rate: float, *, speed: fl
     rng = np.random.default_rng(seed)
     Q = np.tile(pin.neutral(model), (n, 1))
     limits = JointLimits.from_model(model)
-    for i, lo, hi in zip(limits.q_index, limits.lower, limits.upper, strict=True):
+    for i, lo, hi in zip(np.arange(model.nq)[limits.q_index], limits.lower, limits.upper, strict=True):
         centre = np.clip(0.0, lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo))
         amplitude = min(0.45, 0.25 * (hi - lo))
         phase, harmonic = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.3)
@@ -116,6 +117,9 @@ def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
     model and the map (all in the x-y plane, joint placements unrotated): crank tip = origin of
     ``coupler_angle`` in the crank frame, coupler end = the constraint's ``point_a``, slider pin =
     ``point_b`` on the ``slider_position`` axis (world x) [m].
+
+    Raises:
+        Recon3dError: the coupler cannot reach the slider line at some crank angle.
     """
     model = kin.model
     crank, coupler, slider = (model.getJointId(name)
@@ -135,7 +139,11 @@ def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
     tip_x = pivot[0] + tip[0] * np.cos(phi2) - tip[1] * np.sin(phi2)
     tip_y = pivot[1] + tip[0] * np.sin(phi2) + tip[1] * np.cos(phi2)
     length, offset = np.hypot(end[0], end[1]), np.arctan2(end[1], end[0])
-    phi3 = np.arcsin((pin_at_zero[1] - tip_y) / length) - offset
+    reach = (pin_at_zero[1] - tip_y) / length
+    if np.any(np.abs(reach) > 1):
+        raise Recon3dError(f"{kin.marker_map.source}: the coupler ({length:g} m) cannot reach the "
+                           "slider line at every crank angle")
+    phi3 = np.arcsin(reach) - offset
     Q = np.tile(pin.neutral(model), (len(t), 1))
     Q[:, model.idx_qs[crank] : model.idx_qs[crank] + 2] = np.c_[np.cos(phi2), np.sin(phi2)]
     Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[np.cos(phi3 - phi2),

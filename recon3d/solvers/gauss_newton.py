@@ -37,7 +37,7 @@ class GNSettings:
     """
 
     max_iterations: int = 30
-    relative_tolerance: float = 1e-2
+    relative_tolerance: float = 2e-2
     step_tolerance: float = 1e-7
     constraint_tolerance: float = 1e-10
     damping: float = 1e-9
@@ -228,8 +228,8 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
         progress: called with the number of frames done, now and then.
 
     A frame with too few visible markers, or that does not converge, is a NaN row with its reason in
-    ``status``; the next frame starts afresh. Frames are warm-started from a constant-velocity
-    prediction of the two previous solutions.
+    ``status``; the next frame starts afresh. Each frame starts from the previous solution (a
+    constant-velocity prediction would amplify the previous frames' noise and cost iterations).
     """
     settings = settings or GNSettings()
     solver = FrameSolver(kin, weights, settings)
@@ -244,7 +244,7 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
     jumps: list[dict] = []
     scale = np.zeros(kin.nv)  # running mean of |frame-to-frame change| per tangent coordinate
     settled = 0
-    prev = prev2 = None
+    prev = None
     t0 = time.perf_counter()
     for k in range(n):
         z, vis = positions[k], visible[k]
@@ -254,8 +254,7 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
         elif prev is None:
             sol = solver.solve(initial, z, vis)
         else:
-            start = prev if prev2 is None else pin.integrate(model, prev, pin.difference(model, prev2, prev))
-            sol = solver.solve(start, z, vis)
+            sol = solver.solve(prev, z, vis)
             if sol.status == CONVERGED and not solver.observable(sol.q, vis):
                 sol.status = "too few visible markers"
         if sol.status == CONVERGED and prev is not None:
@@ -270,9 +269,9 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
         if sol.status == CONVERGED:
             Q[k] = sol.q
             residuals[k] = sol.residuals
-            prev2, prev = prev, sol.q
+            prev = sol.q
         else:
-            prev = prev2 = None
+            prev = None
             settled = 0
             scale[:] = 0.0
         if progress is not None and (k % 256 == 255 or k == n - 1):

@@ -1,0 +1,80 @@
+"""Benchmark of the per-frame Gauss–Newton solve: frames/s, iterations, accuracy vs truth and CRB.
+
+    python scripts/bench_fit.py [--model leg|human] [--seconds 60] [--noise-mm 2] [--runs 5]
+
+A synthetic walking trial with known truth is fitted ``--runs`` times; the table gives the median
+(and best) frames/s of the solve alone, the mean Gauss–Newton iterations per frame, and the RMS
+error of every coordinate against the truth divided by the per-frame Cramér–Rao bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import tracemalloc
+
+import numpy as np
+import pinocchio as pin
+
+from recon3d.kinematics import Kinematics
+from recon3d.markers import load_marker_map
+from recon3d.model import default_map_path, load_skeleton, resolve_urdf
+from recon3d.solvers.gauss_newton import fit_trajectory
+from recon3d.synthetic import simulate, walking_motion
+
+
+def crlb(kin: Kinematics, truth: np.ndarray, positions: np.ndarray, sigma: float) -> np.ndarray:
+    """Per-coordinate Cramér–Rao bound: sqrt(mean over frames of σ² diag (JᵀJ)⁻¹)."""
+    var = []
+    for q, z in zip(truth, positions, strict=True):
+        vis = np.isfinite(z).all(axis=1)
+        J = (kin.evaluate(q).marker_jacobian * vis[:, None, None]).reshape(-1, kin.nv)
+        var.append(np.diag(np.linalg.pinv(J.T @ J)))
+    return sigma * np.sqrt(np.mean(var, axis=0))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="leg", help="leg, human, or a URDF path")
+    parser.add_argument("--map", help="marker map (default: the model's)")
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--rate", type=float, default=100.0)
+    parser.add_argument("--noise-mm", type=float, default=2.0)
+    parser.add_argument("--runs", type=int, default=5)
+    args = parser.parse_args()
+
+    urdf = resolve_urdf(args.model)
+    skeleton = load_skeleton(urdf)
+    marker_map = load_marker_map(args.map or default_map_path(urdf, args.model))
+    kin = Kinematics(skeleton, marker_map)
+    truth = walking_motion(skeleton, args.seconds, args.rate)
+    sim = simulate(kin, truth, args.rate, noise_m=args.noise_mm / 1000, gaps=True, dropout=0.005)
+    n = len(truth)
+    rates, fit = [], None
+    for _ in range(args.runs):
+        t0 = time.perf_counter()
+        fit = fit_trajectory(kin, sim.trial.positions, marker_map.weights)
+        rates.append(n / (time.perf_counter() - t0))
+    tracemalloc.start()
+    fit_trajectory(kin, sim.trial.positions[: n // 10], marker_map.weights)
+    peak_tenth = tracemalloc.get_traced_memory()[1]
+    tracemalloc.reset_peak()
+    fit_trajectory(kin, sim.trial.positions, marker_map.weights)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    ok = np.isfinite(fit.q).all(axis=1)
+    err = np.array([pin.difference(skeleton.model, a, b) for a, b in zip(truth[ok], fit.q[ok], strict=True)])
+    rms = np.sqrt(np.mean(err**2, axis=0))
+    ratio = rms / crlb(kin, truth[ok], sim.trial.positions[ok], args.noise_mm / 1000)
+    print(f"| model | nv | markers | frames | noise | frames/s (median of {args.runs}) | best | "
+          "iterations/frame | failed | RMS/CRB median | RMS/CRB max | peak memory (n, n/10) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"| {args.model} | {kin.nv} | {kin.n_markers} | {n} | {args.noise_mm} mm | "
+          f"{statistics.median(rates):,.0f} | {max(rates):,.0f} | {fit.iterations[ok].mean():.2f} | "
+          f"{len(fit.failed)} | {np.median(ratio):.3f} | {ratio.max():.3f} | "
+          f"{peak / 1e6:.1f} MB, {peak_tenth / 1e6:.1f} MB |")
+
+
+if __name__ == "__main__":
+    main()
