@@ -133,6 +133,32 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("view", help="rerun recording of a saved result, without refitting")
+    p.add_argument("result", help="result CSV written by recon3d fit")
+    _add_model_args(p)
+    p.add_argument("--markers", required=True, help="the trial the result was fitted to")
+    p.add_argument("--rrd", help="save the recording to this file (default: spawn the viewer)")
+    p.add_argument("--quiet", action="store_true", help="no summary")
+    p.set_defaults(func=cmd_view)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    """``recon3d view``: the recording of ``fit --rrd`` rebuilt from a result CSV and its trial."""
+    from .io import read_result_csv, read_trial
+    from .viz import record_result
+
+    rrd = _check_output(args.rrd, "--rrd")
+    skeleton, marker_map = _load_model_and_map(args)
+    time, columns, q = read_result_csv(args.result)
+    trial = read_trial(args.markers)
+    record_result(skeleton, marker_map, trial, time, columns, q, rrd=rrd, spawn=rrd is None,
+                  source=args.result)
+    if rrd is not None:
+        _say(args, f"wrote {rrd} ({len(time)} frames; open it with: rerun {rrd})")
+    return 0
+
+
 def _simulate_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="make a synthetic walking trial with known truth")
     _add_model_args(p)
@@ -185,6 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"recon3d {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _fit_parser(sub)
+    _view_parser(sub)
     _simulate_parser(sub)
     return parser
 

@@ -46,17 +46,31 @@ def walking_motion(skeleton: Skeleton, seconds: float, rate: float, *, speed: fl
         Q[:, i] = centre + amplitude * (np.sin(w * t + phase) + harmonic * np.sin(2 * w * t + 2 * phase)) \
             / (1 + harmonic)
     if skeleton.root == "free":
+        upright, height = _standing(skeleton)
         heading = speed * t / turn_radius
         yaw = heading + np.pi / 2
         Q[:, 0] = turn_radius * np.cos(heading)
         Q[:, 1] = turn_radius * np.sin(heading)
-        Q[:, 2] = 0.95 + 0.02 * np.sin(2 * w * t)
+        Q[:, 2] = height + 0.02 * np.sin(2 * w * t)
         roll = 0.05 * np.sin(w * t)
         pitch = 0.04 * np.sin(2 * w * t + 0.5)
         for k in range(n):
-            R = pin.rpy.rpyToMatrix(roll[k], pitch[k], yaw[k])
+            R = pin.rpy.rpyToMatrix(roll[k], pitch[k], yaw[k]) @ upright
             Q[k, 3:7] = pin.Quaternion(R).coeffs()
     return Q
+
+
+def _standing(skeleton: Skeleton) -> tuple[np.ndarray, float]:
+    """Rotation that turns the model's long axis (y or z, from the frames' extent at the neutral
+    pose) to the world's z (up), and the root height [m] that puts the lowest frame 5 cm above
+    the floor."""
+    model = skeleton.model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, pin.neutral(model))
+    points = np.array([f.translation for f in data.oMf])
+    axis = int(np.argmax(np.ptp(points, axis=0)))
+    upright = pin.rpy.rpyToMatrix(np.pi / 2, 0.0, 0.0) if axis == 1 else np.eye(3)
+    return upright, float(0.05 - (points @ upright.T)[:, 2].min())
 
 
 def simulate(kin: Kinematics, truth: np.ndarray, rate: float, *, noise_m: float = 0.0,

@@ -82,7 +82,7 @@ def test_c3d_round_trip(tmp_path: Path, unit: str) -> None:
     np.testing.assert_allclose(trial.time, np.arange(40) / 100.0)
     assert_same(trial.positions, xyz, atol=1e-6)
     # the gaps are stored with residual -1 and zero coordinates, not as NaN
-    raw = ezc3d.c3d(str(path), ignore_bad_formatting=False)
+    raw = ezc3d.c3d(str(path))
     residuals = raw["data"]["meta_points"]["residuals"][0].T
     np.testing.assert_array_equal(residuals < 0, np.isnan(xyz).any(axis=2))
 
@@ -187,14 +187,20 @@ def test_trc_by_hand_with_gaps_and_short_rows(tmp_path: Path, end: str) -> None:
     text = TRC_HEAD.format(unit="mm") + "".join(row + end + "\n" for row in rows)
     trial = read_trc(write_text(tmp_path / "hand.trc", text))
     assert trial.labels == ("A", "B") and trial.meta["prefixes"] == ["S:"]
-    expected = np.array([[[1, 2, 3], [4, 5, 6]], [[np.nan] * 3, [4, 5, 6]], [[7, 8, 9], [np.nan] * 3]])
+    expected = np.array(
+        [[[1, 2, 3], [4, 5, 6]], [[np.nan] * 3, [4, 5, 6]], [[7, 8, 9], [np.nan] * 3]]
+    )
     assert_same(trial.positions, expected / 1000, atol=1e-12)
     np.testing.assert_allclose(trial.time, [0.0, 0.01, 0.02])
 
 
 def test_trc_names_one_column_apart(tmp_path: Path) -> None:
     """Mokka-style header: the names every other column, an extra leading tab on line 5."""
-    head = TRC_HEAD.format(unit="m").replace("S:A\t\t\tB\t\t", "\tA\t\tB").replace("\t\tX1", "\t\t\tX1")
+    head = (
+        TRC_HEAD.format(unit="m")
+        .replace("S:A\t\t\tB\t\t", "\tA\t\tB")
+        .replace("\t\tX1", "\t\t\tX1")
+    )
     trial = read_trc(write_text(tmp_path / "m.trc", head + "1\t0\t1\t2\t3\tNaN\tNaN\tNaN\n"))
     assert trial.labels == ("A", "B")
     assert_same(trial.positions, np.array([[[1, 2, 3], [np.nan] * 3]]), atol=0)
@@ -318,6 +324,20 @@ def test_truncated_c3d(tmp_path: Path, keep: int) -> None:
     path.write_bytes(data[:keep])
     with pytest.raises(Recon3dError, match=r"cut\.c3d: (truncated|not a C3D|cannot read)"):
         read_c3d(path)
+
+
+@pytest.mark.parametrize("offset, value", [(540, 248), (700, 244), (1016, 255), (1086, 128)])
+def test_corrupt_parameter_section(tmp_path: Path, offset: int, value: int) -> None:
+    """Single-byte corruptions that make ezc3d 1.7.2 segfault: read_c3d must survive them."""
+    path = tmp_path / "c.c3d"
+    write_c3d(path, list("ABCDE"), 100.0, np.ones((40, 5, 3)))
+    data = bytearray(path.read_bytes())
+    data[offset] = value
+    path.write_bytes(bytes(data))
+    try:
+        read_c3d(path)
+    except Recon3dError as err:
+        assert str(err).startswith(str(path))
 
 
 def test_c3d_without_frames(tmp_path: Path) -> None:

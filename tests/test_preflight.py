@@ -21,7 +21,9 @@ def trial(labels: list[str], meta: dict | None = None, visible: bool = True) -> 
 
 
 def test_exact_then_case_insensitive() -> None:
-    match = match_markers(["RASI", "lasi", "RKNE", "LKNE"], trial(["RASI", "LASI", "rkne", "LKNEE"]))
+    match = match_markers(
+        ["RASI", "lasi", "RKNE", "LKNE"], trial(["RASI", "LASI", "rkne", "LKNEE"])
+    )
     assert match.columns == (0, 1, 2, None)
     assert match.matched == ("RASI", "lasi", "RKNE")
     assert match.missing == ("LKNE",)
@@ -58,7 +60,9 @@ def test_format_is_a_short_report() -> None:
 
 def test_no_marker_in_common() -> None:
     match = match_markers(["RASI", "LASI"], trial(["RAS", "XYZ"]))
-    with pytest.raises(Recon3dError, match="no marker in common between map leg.yaml and trial t.c3d"):
+    with pytest.raises(
+        Recon3dError, match="no marker in common between map leg.yaml and trial t.c3d"
+    ):
         require_markers(match, "leg.yaml")
 
 

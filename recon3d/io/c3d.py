@@ -8,7 +8,6 @@ import struct
 import subprocess
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import ezc3d
@@ -35,17 +34,11 @@ _PROBE_SECONDS = 300
 _PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
 
 
-@dataclass(frozen=True)
-class _Header:
-    """What the raw C3D header says about the size of the file."""
+def _header_frames(path: Path) -> int:
+    """Validate the header and parameter-section bytes before ezc3d sees the file.
 
-    n_points: int
-    n_frames: int
-    expected_bytes: int
-
-
-def _read_header(path: Path) -> _Header:
-    """Validate the header and parameter-section bytes before ezc3d sees the file."""
+    Returns the number of frames the header announces; a file shorter than they need is an error.
+    """
     size = path.stat().st_size
     if size == 0:
         raise Recon3dError(f"{path}: empty file")
@@ -69,7 +62,7 @@ def _read_header(path: Path) -> _Header:
     expected = (data_start - 1) * _BLOCK + max(n_frames, 0) * frame_bytes
     if size < expected:
         raise Recon3dError(f"{path}: truncated C3D file ({size} bytes, expected {expected})")
-    return _Header(n_points, n_frames, expected)
+    return n_frames
 
 
 def _strings(point: dict, name: str) -> list[str]:
@@ -111,8 +104,7 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     trajectories are skipped; vendor prefixes (``Subject:RASI``) are stripped.
     """
     path = require_file(path)
-    header = _read_header(path)
-    if header.n_frames <= 0:
+    if _header_frames(path) <= 0:
         raise Recon3dError(f"{path}: no frames")
     c3d = _load(path)
     point = c3d["parameters"]["POINT"]

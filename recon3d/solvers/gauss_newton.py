@@ -24,6 +24,7 @@ from ..kinematics import Kinematics
 from ..limits import UNBOUNDED, JointLimits
 
 CONVERGED = "converged"
+_REFRESH = 25  # frames between fresh measurements of the convergence rate
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class GNSettings:
 
     max_iterations: int = 30
     relative_tolerance: float = 2e-2
-    step_tolerance: float = 1e-7
+    step_tolerance: float = 1e-8
     constraint_tolerance: float = 1e-10
     damping: float = 1e-9
     max_step: float = 0.5
@@ -106,6 +107,8 @@ class FrameSolver:
         self._initialised = False
         self._eye = np.eye(self.nv)
         self._observable: dict[bytes, bool] = {}
+        self._carried_rate: float | None = None
+        self._carried_age = 0
 
     def _qp_step(self, H: np.ndarray, g: np.ndarray, A: np.ndarray | None, b: np.ndarray | None,
                  lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
@@ -123,6 +126,30 @@ class FrameSolver:
         if self.settings.hard_limits:
             return self.limits.box(q, self.nv, self.settings.max_step)
         return np.full(self.nv, -self.settings.max_step), np.full(self.nv, self.settings.max_step)
+
+    def _rate(self, iteration: int, move: float, previous_move: float, carry: bool) -> float:
+        """Estimated linear convergence rate of the iteration (the contraction of the step).
+
+        Two steps alone overestimate it (the first step is still in the fast, nearly quadratic
+        phase), so at the second iteration the rate measured in the linear phase of a recent frame
+        is used when smaller, but never below the quadratic-phase prediction (the local ratio
+        squared); every ``_REFRESH`` frames, and after ``reset``, it is measured again. Without
+        ``carry`` (noiseless data, where the absolute tolerance rules) only the local ratio counts.
+        """
+        if iteration == 1 or previous_move <= 0.0:
+            return 0.9
+        local = min(math.sqrt(move / previous_move), 0.9)
+        if iteration >= 3:
+            self._carried_rate, self._carried_age = local, 0
+            return local
+        self._carried_age += 1
+        if not carry or self._carried_rate is None or self._carried_age > _REFRESH:
+            return local
+        return min(local, max(local * local, self._carried_rate))
+
+    def reset(self) -> None:
+        """Forget the carried convergence rate (the next frame does not follow the previous one)."""
+        self._carried_rate = None
 
     def observable(self, q: np.ndarray, visible: np.ndarray) -> bool:
         """Whether the visible markers determine every degree of freedom (cached per visibility set)."""
@@ -171,14 +198,18 @@ class FrameSolver:
             q = pin.integrate(self.model, q, dq)
             if s.hard_limits:
                 q = self.limits.clip(q)
-            cost = float(e.ravel() @ e.ravel())
             move = float(dq @ (H @ dq))
+            cost = max(float(e.ravel() @ e.ravel()) + 2.0 * float(g @ dq) + move, 0.0)  # after the step
+            relative = s.relative_tolerance**2 * cost / dof
+            rate = self._rate(it, move, previous_move, carry=relative > s.step_tolerance**2)
             # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
-            rate = min(math.sqrt(move / previous_move), 0.9)
             remaining = move * (rate / (1.0 - rate)) ** 2 if it > 1 else move
             previous_move = move
-            small_phi = not self.n_eq or np.max(np.abs(ev.phi)) < s.constraint_tolerance
-            if small_phi and remaining < max(s.relative_tolerance**2 * cost / dof, s.step_tolerance**2):
+            # With loop closures the accepted last step must be small enough that Φ, exact to first
+            # order after it, stays below the tolerance (its second-order change ~ |δ|²).
+            small_phi = not self.n_eq or (np.max(np.abs(ev.phi)) < s.constraint_tolerance
+                                          and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance)
+            if small_phi and remaining < max(relative, s.step_tolerance**2):
                 # Residuals after the last step, to first order (the step is negligibly small).
                 residuals = np.linalg.norm(zf - ev.markers - ev.marker_jacobian @ dq, axis=1)
                 residuals[~visible] = np.nan
@@ -252,6 +283,7 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
                 kin, z, vis), vis)):
             sol = FrameSolution(Q[k], 0, "too few visible markers", residuals[k], np.inf)
         elif prev is None:
+            solver.reset()
             sol = solver.solve(initial, z, vis)
         else:
             sol = solver.solve(prev, z, vis)

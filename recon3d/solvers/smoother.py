@@ -1,0 +1,113 @@
+"""Unscented Rauch–Tung–Striebel smoother: the backward pass over a forward filter's stored estimates
+and predictions, on the configuration manifold.
+
+For every frame k the forward filter (``ukf.py``) keeps its estimate x̂_k (configuration q̂_k, rates,
+covariance P_k of the local coordinates), its prediction x̂⁻_{k+1} of the next frame, and the smoother
+gain G_k = C_k (P⁻_{k+1})⁻¹, C_k the sigma points' cross-covariance of x_k and x_{k+1}. Backwards,
+
+    x^s_k = x̂_k ⊕ G_k (x^s_{k+1} ⊖ x̂⁻_{k+1}),    P^s_k = Σ_k + G_k P^s_{k+1} G_kᵀ,
+
+with Σ_k = P_k − G_k P⁻_{k+1} G_kᵀ the covariance of x_k given x_{k+1}; ⊖ is ``pin.difference`` read in
+the prediction's local basis and ⊕ the filter's retraction in frame k's basis. Where the forward
+chain breaks (before the filter starts, at a restart, at the end) the smoothed value is the
+filtered one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+
+
+class Retraction(Protocol):
+    """The filter's configuration space: ``retract(q, δ)`` returns the moved configuration first."""
+
+    model: pin.Model
+
+    def retract(self, q: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, object]:
+        """Configuration reached from ``q`` along the tangent vector ``delta``."""
+
+
+@dataclass
+class ForwardTrack:
+    """What the forward filter stores for the backward pass; row k is frame k.
+
+    Local coordinates have dimension d per block (q, ν, α); ν = vΔt and α = aΔt² are the rates.
+
+    Attributes:
+        q: filtered configurations (n, nq); NaN rows where the filter had not started.
+        rates: filtered rates (n, 2, nv) [rad or m per frame, per frame²].
+        q_pred: configuration of frame k predicted from frame k − 1 (n, nq).
+        rates_pred: rates predicted for frame k (n, 2, nv).
+        gain: G_k (n, 3d, 3d), single precision (half the memory; its rounding is far below the
+            statistical errors).
+        conditional: Σ_k (n, 3d, 3d), or P_k where frame k + 1 is not linked; single precision.
+        linked: (n,) frame k + 1 was predicted from frame k.
+        basis: local bases of the estimates (n, nv, d); None means the identity (no loops).
+        basis_pred: local bases of the predictions (n, nv, d), or None.
+    """
+
+    q: np.ndarray
+    rates: np.ndarray
+    q_pred: np.ndarray
+    rates_pred: np.ndarray
+    gain: np.ndarray
+    conditional: np.ndarray
+    linked: np.ndarray
+    basis: np.ndarray | None
+    basis_pred: np.ndarray | None
+
+    @classmethod
+    def empty(cls, n: int, nq: int, nv: int, dimension: int, loops: bool) -> ForwardTrack:
+        """Storage for ``n`` frames; bases are kept only with ``loops``."""
+        s = 3 * dimension
+        nan = np.full((n, nq), np.nan)
+        return cls(nan, np.zeros((n, 2, nv)), nan.copy(), np.zeros((n, 2, nv)),
+                   np.zeros((n, s, s), np.float32), np.zeros((n, s, s), np.float32),
+                   np.zeros(n, bool), np.zeros((n, nv, dimension)) if loops else None,
+                   np.zeros((n, nv, dimension)) if loops else None)
+
+    def basis_at(self, k: int, predicted: bool = False) -> np.ndarray:
+        """Local basis (nv, d) of frame k's estimate (or prediction)."""
+        bases = self.basis_pred if predicted else self.basis
+        return np.eye(self.rates.shape[2]) if bases is None else bases[k]
+
+
+def tangent_std(basis: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Standard deviations (nv,) of δq = B η for η ~ N(0, cov[:d, :d]) [rad or m]."""
+    d = basis.shape[1]
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov[:d, :d], basis), 0.0))
+
+
+def smooth_track(track: ForwardTrack, space: Retraction) -> tuple[np.ndarray, np.ndarray]:
+    """Backward pass: smoothed configurations (n, nq) and tangent standard deviations (n, nv)."""
+    n, nv = track.rates.shape[0], track.rates.shape[2]
+    d = track.gain.shape[1] // 3
+    q = np.full_like(track.q, np.nan)
+    std = np.full((n, nv), np.nan)
+    later: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    for k in range(n - 1, -1, -1):
+        if not np.isfinite(track.q[k, 0]):
+            later = None
+            continue
+        basis = track.basis_at(k)
+        cov = track.conditional[k].astype(float)
+        if track.linked[k] and later is not None:
+            q_next, rates_next, cov_next = later
+            basis_pred = track.basis_at(k + 1, predicted=True)
+            innovation = np.concatenate([
+                pin.difference(space.model, track.q_pred[k + 1], q_next) @ basis_pred,
+                ((rates_next - track.rates_pred[k + 1]) @ basis_pred).ravel()])
+            gain = track.gain[k].astype(float)
+            correction = gain @ innovation
+            q[k] = space.retract(track.q[k], basis @ correction[:d])[0]
+            rates = track.rates[k] + correction[d:].reshape(2, d) @ basis.T
+            cov += gain @ cov_next @ gain.T
+        else:
+            q[k], rates = track.q[k], track.rates[k]
+        std[k] = tangent_std(basis, cov)
+        later = (q[k], rates, cov)
+    return q, std

@@ -1,0 +1,115 @@
+"""Uncertainty of a per-frame fit: the covariance σ²(JᵀWJ)⁻¹ of the configuration, restricted to the
+directions the loop closures allow, and the marker noise σ estimated from the fit's residuals.
+
+Marker j has standard deviation σ/√w_j [m] on each coordinate (w_j its map weight), so the
+information of one frame is JᵀWJ / σ² with J the visible markers' Jacobian (3m_v, nv) with respect to
+the tangent increment of ``pin.integrate`` and W = diag(w_j). With loop closures Φ(q) = 0 the
+configuration moves only along N, an orthonormal basis of the null space of Φ_q, and the covariance
+is σ² N (Nᵀ JᵀWJ N)⁻¹ Nᵀ. This is also the Cramér–Rao bound of any unbiased per-frame estimator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .exceptions import Recon3dError
+from .kinematics import Kinematics
+from .solvers.gauss_newton import CONVERGED, TrajectoryFit
+
+RANK_TOLERANCE = 1e-9  # singular values of Φ_q below this fraction of the largest count as zero
+
+
+def constraint_rank(phi_jacobian: np.ndarray) -> int:
+    """Numerical rank of Φ_q (3c, nv); an identically zero row (the out-of-plane row of a planar
+    loop) does not count."""
+    if phi_jacobian.size == 0:
+        return 0
+    s = np.linalg.svd(phi_jacobian, compute_uv=False)
+    return int(np.sum(s > RANK_TOLERANCE * max(s[0], 1.0)))
+
+
+def null_space(phi_jacobian: np.ndarray, dimension: int) -> np.ndarray:
+    """Orthonormal basis (nv, ``dimension``) of the tangent directions that keep Φ = 0 to first
+    order: the right singular vectors of Φ_q with the ``dimension`` smallest singular values."""
+    nv = phi_jacobian.shape[1]
+    if dimension == nv:
+        return np.eye(nv)
+    return np.linalg.svd(phi_jacobian)[2][nv - dimension :].T
+
+
+def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:
+    """Degrees of freedom d = nv − rank Φ_q of the model at ``q`` (nv without loop closures)."""
+    if kin.n_constraints == 0:
+        return kin.nv
+    return kin.nv - constraint_rank(kin.evaluate(q).phi_jacobian)
+
+
+def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weights: np.ndarray,
+                     sigma: float, dimension: int | None = None) -> np.ndarray:
+    """σ² N (Nᵀ JᵀWJ N)⁻¹ Nᵀ at ``q`` with the ``visible`` (m,) markers, (nv, nv) [rad² or m²].
+
+    Args:
+        kin: kinematics of the model and marker map.
+        q: configuration (nq,).
+        visible: markers that count, (m,) bool.
+        weights: marker weights w_j (m,).
+        sigma: marker noise σ [m] of a unit-weight marker.
+        dimension: d = nv − rank Φ_q (found at ``q`` when None).
+
+    Raises:
+        numpy.linalg.LinAlgError: the visible markers do not determine the configuration.
+    """
+    ev = kin.evaluate(q)
+    scale = np.sqrt(np.asarray(weights, dtype=float)) * visible
+    J = (ev.marker_jacobian * scale[:, None, None]).reshape(-1, kin.nv)
+    if kin.n_constraints == 0:
+        return sigma**2 * np.linalg.inv(J.T @ J)
+    if dimension is None:
+        dimension = kin.nv - constraint_rank(ev.phi_jacobian)
+    N = null_space(ev.phi_jacobian, dimension)
+    JN = J @ N
+    return sigma**2 * N @ np.linalg.inv(JN.T @ JN) @ N.T
+
+
+def estimate_marker_noise(gn: TrajectoryFit, weights: np.ndarray, nv: int,
+                          constraint_rank: int = 0) -> float:
+    """Marker noise σ [m] of a unit-weight marker from the Gauss–Newton residuals, corrected for the
+    degrees of freedom the fit used: σ² = Σ w_j |e_j|² / Σ_k (3 m_k − nv + r) over the solved frames,
+    m_k the visible markers of frame k and r the rank of the loop closures.
+
+    Raises:
+        Recon3dError: no frame has more marker coordinates than degrees of freedom.
+    """
+    solved = np.array([s == CONVERGED for s in gn.status])
+    residuals = gn.residuals[solved]
+    seen = np.isfinite(residuals) & (np.asarray(weights) > 0)[None, :]
+    dof = 3 * seen.sum(axis=1) - (nv - constraint_rank)
+    usable = dof > 0
+    if not usable.any():
+        raise Recon3dError("cannot estimate the marker noise: no solved frame has more marker "
+                           "coordinates than degrees of freedom (give --marker-noise)")
+    squares = np.where(seen, residuals, 0.0) ** 2 * np.asarray(weights)[None, :]
+    return float(np.sqrt(squares[usable].sum() / dof[usable].sum()))
+
+
+def gn_std(kin: Kinematics, gn: TrajectoryFit, weights: np.ndarray,
+           sigma: float | None = None) -> np.ndarray:
+    """Standard deviations (n, nv) [rad or m] of a Gauss–Newton fit per tangent coordinate, from
+    σ²(JᵀWJ)⁻¹ on the loops' null space at each solved frame with its visible markers; NaN rows for
+    the frames that were not solved. ``sigma`` [m] is estimated from the residuals when None."""
+    weights = np.asarray(weights, dtype=float)
+    solved = [k for k, s in enumerate(gn.status) if s == CONVERGED]
+    std = np.full((len(gn.status), kin.nv), np.nan)
+    if not solved:
+        return std
+    dimension = loop_dimension(kin, gn.q[solved[0]])
+    if sigma is None:
+        sigma = estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
+    visible = np.isfinite(gn.residuals) & (weights > 0)[None, :]
+    for k in solved:
+        try:
+            cov = frame_covariance(kin, gn.q[k], visible[k], weights, sigma, dimension)
+        except np.linalg.LinAlgError:
+            continue
+        std[k] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return std
