@@ -1,4 +1,4 @@
-"""Many trials through Dask: one fit per trial on a worker, outputs and a report per trial, a summary.
+"""Many trials through Dask: one fit per trial on a worker, its outputs and report, a summary.
 
 Workers receive file paths and options only; each loads the model, the map and its trial itself, so
 the same code runs on a ``LocalCluster`` of this machine or on the workers of an existing Dask
@@ -87,8 +87,8 @@ def check_trials(trials: Sequence[str | Path]) -> list[Path]:
         if not path.is_file():
             raise Recon3dError(f"trial {trial} not found")
         if path.stem in by_stem:
-            raise Recon3dError(f"trials {by_stem[path.stem]} and {trial} would write the same outputs "
-                               f"({path.stem}.recon3d.csv); rename one")
+            raise Recon3dError(f"trials {by_stem[path.stem]} and {trial} would write the same "
+                               f"outputs ({path.stem}.recon3d.csv); rename one")
         by_stem[path.stem] = trial
         paths.append(path)
     return paths
@@ -124,13 +124,20 @@ def fit_trial(trial: str, out_dir: str, options: BatchOptions) -> TrialOutcome:
                         report["frames_per_second"], time.perf_counter() - start)
 
 
+def require_dask() -> None:
+    """Raise a Recon3dError that says how to install Dask when ``distributed`` is missing."""
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise Recon3dError(INSTALL_HINT) from None
+
+
 @contextmanager
 def _dask_client(jobs: int, scheduler: str | None) -> Iterator[object]:
     """A ``distributed.Client`` on ``scheduler``, or on a new LocalCluster of ``jobs`` processes."""
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError:
-        raise Recon3dError(INSTALL_HINT) from None
+    require_dask()
+    from distributed import Client, LocalCluster
+
     if scheduler is not None:
         try:
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
@@ -160,14 +167,14 @@ def run_batch(trials: Sequence[str | Path], out_dir: str | Path, options: BatchO
         on_done: called with each outcome as soon as its trial is finished.
 
     Returns:
-        One outcome per trial, in the order of ``trials``; a worker that died gives an error outcome.
+        One outcome per trial, in the order of ``trials`` (a worker that died: an error outcome).
 
     Raises:
         Recon3dError: Dask is not installed, or the scheduler cannot be reached.
     """
     names = [str(t) for t in trials]
     jobs = jobs or max(1, min(len(names), os.cpu_count() or 1))
-    outcomes: list[TrialOutcome | None] = [None] * len(names)
+    done: dict[int, TrialOutcome] = {}
     with _dask_client(jobs, scheduler) as client:
         from distributed import as_completed
 
@@ -178,11 +185,11 @@ def run_batch(trials: Sequence[str | Path], out_dir: str | Path, options: BatchO
             try:
                 outcome = future.result()
             except Exception as exc:  # the worker itself failed (killed, out of memory, …)
-                outcome = TrialOutcome(names[i], error=f"worker failed: {_one_line(exc)}")
-            outcomes[i] = outcome
+                outcome = TrialOutcome(names[i], error=_one_line(exc))
+            done[i] = outcome
             if on_done is not None:
                 on_done(outcome)
-    return [o for o in outcomes if o is not None]
+    return [done[i] for i in range(len(names))]
 
 
 def _cells(outcome: TrialOutcome) -> list[str]:

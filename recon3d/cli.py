@@ -94,6 +94,10 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     if args.rrd and args.view:
         raise Recon3dError("use either --rrd or --view, not both")
+    if args.view:
+        from .viz import require_display
+
+        require_display()  # before the fit, not after it
     for name in ("marker_noise", "process_noise"):
         value = getattr(args, name)
         if value is not None and not (np.isfinite(value) and value > 0):
@@ -205,6 +209,63 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _batch_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("batch", help="fit many trials in parallel with Dask (recon3d[batch])")
+    p.add_argument("trials", nargs="+", help="trials: .c3d or .trc")
+    _add_model_args(p)
+    p.add_argument("--method", choices=("gn", "ukf", "smooth"), default="gn")
+    p.add_argument("--out-dir", required=True,
+                   help="folder for <trial>.recon3d.csv, <trial>.report.json and summary.md/.csv")
+    engine = p.add_mutually_exclusive_group()
+    engine.add_argument("--jobs", type=int, help="local worker processes "
+                        "(default: one per core, at most one per trial)")
+    engine.add_argument("--scheduler", help="address of a running Dask scheduler "
+                        "(tcp://host:8786); its workers must see the trials and --out-dir at the "
+                        "same paths")
+    p.add_argument("--quiet", action="store_true", help="no per-trial lines, no summary table")
+    p.set_defaults(func=cmd_batch)
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    """``recon3d batch``: one fit per trial on Dask workers; 0 if all succeed, 1 if some failed."""
+    from .batch import (BatchOptions, check_trials, require_dask, run_batch, summary_markdown,
+                        write_summary)
+
+    require_dask()
+    if args.jobs is not None and args.jobs < 1:
+        raise Recon3dError(f"--jobs must be at least 1, got {args.jobs}")
+    _load_model_and_map(args)  # a bad model or map is bad input: fail before starting any worker
+    trials = check_trials(args.trials)
+    out_dir = Path(args.out_dir).resolve()
+    try:
+        out_dir.mkdir(exist_ok=True)
+    except OSError as exc:
+        raise Recon3dError(f"--out-dir {args.out_dir}: cannot create it ({exc.strerror})") from None
+    urdf = str(Path(args.urdf).resolve()) if Path(args.urdf).is_file() else args.urdf
+    options = BatchOptions(urdf, str(Path(args.map).resolve()) if args.map else None, args.root,
+                           args.method)
+    finished: list[str] = []
+
+    def report(outcome) -> None:
+        finished.append(outcome.trial)
+        if not args.quiet:
+            state = (f"{outcome.frames} frames, {outcome.marker_rms_mm:.2f} mm" if outcome.ok
+                     else f"failed: {outcome.error}")
+            print(f"[{len(finished)}/{len(trials)}] {Path(outcome.trial).name}: {state}",
+                  file=sys.stderr)
+
+    outcomes = run_batch(trials, out_dir, options, jobs=args.jobs, scheduler=args.scheduler,
+                         on_done=report)
+    md, _ = write_summary(out_dir, outcomes)
+    _say(args, summary_markdown(outcomes) + f"wrote {md}")
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        print(f"{len(failed)} of {len(outcomes)} trials failed "
+              f"({', '.join(Path(o.trial).name for o in failed)}); see {md}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = _Parser(prog="recon3d", description="Marker-based motion reconstruction.")
@@ -213,6 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     _fit_parser(sub)
     _view_parser(sub)
     _simulate_parser(sub)
+    _batch_parser(sub)
     return parser
 
 

@@ -110,6 +110,9 @@ def summary(result: FitResult) -> str:
         ("worst markers", ", ".join(f"{nm} {v:.1f} mm" for v, nm in worst) or "n/a"),
         ("solve", f"{result.solve_seconds:.2f} s ({fps:,.0f} frames/s)"),
     ]
+    if result.gn.jumps:
+        fixed = sum(j["resolved"] for j in result.gn.jumps)
+        rows.insert(3, ("jumps", f"{len(result.gn.jumps)} detected, {fixed} re-solved (see report)"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 

@@ -20,6 +20,7 @@ residual segments and every plot have no value.
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -385,6 +386,14 @@ def log_reconstruction(rec: rr.RecordingStream, kin: Kinematics, geometry: Model
                          columns=rr.Scalars.columns(scalars=phi_mm))
 
 
+def require_display() -> None:
+    """Raise ``Recon3dError`` when the rerun viewer cannot open a window (Linux, no display)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        raise Recon3dError("no display for the rerun viewer (DISPLAY is not set); save the "
+                           "recording with --rrd FILE and open it elsewhere with: rerun FILE")
+
+
 def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarray, *,
            std: np.ndarray | None = None, rrd: Path | None = None, spawn: bool = False,
            name: str = APPLICATION_ID) -> None:
@@ -396,36 +405,39 @@ def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarra
 
     Raises:
         Recon3dError: neither or both of ``rrd`` and ``spawn``, ``rrd``'s folder does not exist or
-            cannot be written, or the viewer cannot be started.
+            cannot be written, or the viewer cannot be reached.
     """
     if (rrd is None) == (not spawn):
         raise Recon3dError("give either a recording file or spawn the viewer, not both or neither")
+    if spawn:
+        require_display()
     geometry = load_geometry(kin.skeleton.urdf)
     if geometry.missing:
-        print(f"warning: {kin.skeleton.urdf}: mesh file{'s' if len(geometry.missing) > 1 else ''} "
-              f"not found or unreadable: {', '.join(geometry.missing)}; drawing bones instead",
-              file=sys.stderr)
+        print(f"warning: {kin.skeleton.urdf}: mesh file(s) not found or unreadable: "
+              f"{', '.join(geometry.missing)}; those links are drawn as bones", file=sys.stderr)
     rec = rr.RecordingStream(APPLICATION_ID)
     blueprint = _blueprint(kin.n_constraints > 0)
-
-    def write() -> None:
-        try:
-            rec.send_recording_name(name)
-            log_reconstruction(rec, kin, geometry, time, measured, q, std)
-            rec.flush()
-        finally:
-            rec.disconnect()
-
-    if rrd is None:
-        try:
+    try:
+        if rrd is None:
             rec.spawn(default_blueprint=blueprint)
-        except Exception as exc:  # the viewer binary raises various errors when it cannot start
-            raise Recon3dError(f"cannot start the rerun viewer ({exc}); use --rrd FILE") from None
-        write()
-        return
-    with atomic_path(rrd) as tmp:
-        rec.save(tmp, default_blueprint=blueprint)
-        write()
+            _write(rec, name, kin, geometry, time, measured, q, std)
+            return
+        with atomic_path(rrd) as tmp:
+            rec.save(tmp, default_blueprint=blueprint)
+            _write(rec, name, kin, geometry, time, measured, q, std)
+    except (RuntimeError, OSError) as exc:  # gRPC or file sink failures of the rerun SDK
+        raise Recon3dError(f"rerun could not record ({exc})") from None
+
+
+def _write(rec: rr.RecordingStream, name: str, *args: object) -> None:
+    """Log into ``rec`` (``log_reconstruction(rec, *args)``), then flush and close it: a file is
+    only complete, with its footer, after ``disconnect``."""
+    try:
+        rec.send_recording_name(name)
+        log_reconstruction(rec, *args)
+        rec.flush()
+    finally:
+        rec.disconnect()
 
 
 def record_fit(result: FitResult, rrd: Path | None = None, spawn: bool = False) -> None:

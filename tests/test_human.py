@@ -1,4 +1,4 @@
-"""The bundled full-body model: example-robot-data's human.urdf with the ``human.yaml`` marker map."""
+"""The bundled full-body model: example-robot-data's human.urdf with the ``human.yaml`` map."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def test_bundled_name_resolves_to_example_robot_data_with_meshes(human) -> None:
 
 
 def test_every_marker_sits_on_a_link_of_the_model(human) -> None:
-    """47 uniquely named markers, each on an existing link (BODY frame), weight 1; the map validates."""
+    """47 uniquely named markers, each on an existing link (BODY frame), weight 1; it validates."""
     skeleton, marker_map, _ = human
     model = skeleton.model
     marker_map.validate(model)
@@ -82,13 +82,14 @@ def test_markers_lie_on_the_skin_of_the_meshes(human) -> None:
     signed = np.array([trimesh.proximity.signed_distance(m, points) for m in meshes])  # > 0 inside
     assert np.all(signed < 0), [marker_map.names[i] for i in np.flatnonzero((signed >= 0).any(0))]
     gap = np.min(-signed, axis=0)
-    assert np.all((gap > 0.004) & (gap < 0.012)), dict(zip(marker_map.names, gap.round(4), strict=True))
+    off = (gap < 0.004) | (gap > 0.012)
+    assert not off.any(), {marker_map.names[i]: gap[i].round(4) for i in np.flatnonzero(off)}
 
 
 def test_every_dof_is_observed(human) -> None:
-    """The marker Jacobian has full rank nv at the neutral pose and along a walk, and at σ = 5 mm the
-    Cramér–Rao standard deviation of every joint stays below 4.5° (root below 3 mm and 2°). The
-    added markers matter: without them the ankle inversion bound exceeds 10°."""
+    """The marker Jacobian has full rank nv at the neutral pose and along a walk, and at σ = 5 mm
+    the Cramér–Rao standard deviation of every joint stays below 4.5° (root below 3 mm and 2°).
+    The added markers matter: without them the ankle inversion bound exceeds 10°."""
     skeleton, marker_map, kin = human
     poses = np.vstack([pin.neutral(skeleton.model), walking_motion(skeleton, 5.0, 10.0, seed=3)])
     for q in poses[::10]:
@@ -115,7 +116,8 @@ def test_gauss_newton_is_within_5_percent_of_the_cramer_rao_bound(human) -> None
     assert len(fit.failed) == 0
     rms = np.sqrt(np.mean(tangent_errors(skeleton.model, truth, fit.q) ** 2, axis=0))
     ratio = rms / crlb_std(kin, truth, sim.trial.positions, SIGMA)
-    assert np.all(np.abs(ratio - 1.0) < 0.05), dict(zip(skeleton.v_names, ratio.round(3), strict=True))
+    off = np.abs(ratio - 1.0) >= 0.05
+    assert not off.any(), {skeleton.v_names[i]: ratio[i].round(3) for i in np.flatnonzero(off)}
 
 
 @pytest.fixture(scope="module")
@@ -126,10 +128,9 @@ def placement(human):
     truth = walking_motion(skeleton, 6.0, RATE, seed=5)
     displaced = simulate(kin, truth, RATE, placement_error_m=0.005, seed=6).trial.positions
     offsets = displaced - kin.marker_trajectory(truth)
-    first_order = np.array([
-        np.linalg.lstsq(kin.evaluate(q).marker_jacobian.reshape(-1, kin.nv), b.ravel(), rcond=None)[0]
-        for q, b in zip(truth, offsets, strict=True)
-    ])
+    jacobians = [kin.evaluate(q).marker_jacobian.reshape(-1, kin.nv) for q in truth]
+    first_order = np.array([np.linalg.lstsq(J, b.ravel(), rcond=None)[0]
+                            for J, b in zip(jacobians, offsets, strict=True)])
     return truth, displaced, offsets, first_order
 
 
@@ -169,7 +170,8 @@ def test_simulate_then_fit_round_trip_through_the_cli(human, tmp_path: Path) -> 
     """``recon3d simulate --urdf human`` → C3D → ``recon3d fit --urdf human`` (default map): every
     frame solved, marker RMS and joint errors at their statistical values for σ = 5 mm."""
     skeleton, _, kin = human
-    trial, truth_csv, out, report = (tmp_path / n for n in ("walk.c3d", "truth.csv", "r.csv", "r.json"))
+    trial, truth_csv = tmp_path / "walk.c3d", tmp_path / "truth.csv"
+    out, report = tmp_path / "r.csv", tmp_path / "r.json"
     assert main(["simulate", "--urdf", "human", "--out", str(trial), "--seconds", "2",
                  "--noise-mm", "5", "--seed", "3", "--truth", str(truth_csv), "--quiet"]) == 0
     assert main(["fit", "--urdf", "human", "--markers", str(trial), "--out", str(out),

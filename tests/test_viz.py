@@ -326,9 +326,11 @@ def test_view_rebuilds_the_fit_recording(cli_trial, tmp_path) -> None:
         assert len(frames) == n and values == b.temporal(entity, component)[2], entity
 
 
-def test_bad_input_exits_2_with_one_line(cli_trial, tmp_path, capsys) -> None:
-    """--rrd into a missing folder, and a result whose columns are not the model's: exit 2, one
-    ``error:`` line, no recording left behind."""
+def test_bad_input_exits_2_with_one_line(cli_trial, tmp_path, capsys, monkeypatch) -> None:
+    """--rrd into a missing folder, a viewer without a display, and a result whose columns are not
+    the model's: exit 2, one ``error:`` line, no recording left behind."""
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     result = tmp_path / "r.csv"
     assert main(["fit", "--urdf", "leg", "--markers", str(cli_trial), "--out", str(result),
                  "--quiet"]) == 0
@@ -338,15 +340,21 @@ def test_bad_input_exits_2_with_one_line(cli_trial, tmp_path, capsys) -> None:
          "--rrd", str(tmp_path / "nowhere" / "x.rrd"), "--quiet"],
         ["view", str(result), "--urdf", "leg", "--markers", str(cli_trial),
          "--rrd", str(tmp_path / "nowhere" / "x.rrd")],
+        ["fit", "--urdf", "leg", "--markers", str(cli_trial), "--out", str(tmp_path / "x.csv"),
+         "--view", "--quiet"],
+        ["view", str(result), "--urdf", "leg", "--markers", str(cli_trial)],
         ["view", str(result), "--urdf", "leg", "--root", "fixed", "--markers", str(cli_trial),
          "--rrd", str(tmp_path / "x.rrd")],
     ]
+    messages = []
     for argv in cases:
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: "), err
-    assert "nowhere" in err[0] or "--root free" in err[0]
-    assert "root_joint:x" in err[0] and "(use --root free?)" in err[0]
+        messages.append(err[0])
+    assert all("nowhere" in m and "does not exist" in m for m in messages[:2])
+    assert all("no display" in m for m in messages[2:4])
+    assert "root_joint:x" in messages[4] and "(use --root free?)" in messages[4]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.csv"]
 
 

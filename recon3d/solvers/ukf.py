@@ -1,0 +1,445 @@
+"""Unscented Kalman filter on the model's configuration Lie group (the paper's eq. 12–14), with a
+constant-acceleration motion model, started from the Gauss–Newton fit and with noise levels taken
+from the trial.
+
+State of frame k: the configuration q (on Φ(q) = 0 for closed loops) and the rates ν = vΔt, α = aΔt²
+[rad or m per frame, per frame²] in the tangent space at q (the paper's u and K, scaled by the frame
+time Δt so that the three blocks of the covariance have similar sizes). The uncertainty lives in
+local coordinates x = (η, η_ν, η_α) ∈ R^{3d}:
+
+    q = q̂ ⊕ Bη,   ν = ν̂ + Bη_ν,   α = α̂ + Bη_α,
+
+with q ⊕ δ = ``pin.integrate(q, δ)`` projected back onto Φ = 0 and B (nv, d) an orthonormal basis of
+the tangent directions the loop closures allow (the identity without loops, d = nv).
+
+Motion, u̇ = K and K̇ = 0 driven by a white jerk of spectral density s [(rad or m)²/s⁵]:
+
+    q⁺ = q ⊕ (ν + ½α),   ν⁺ = ν + α,   α⁺ = α + w,   Cov(w) = s Δt⁵ JERK_COVARIANCE ⊗ I_d.
+
+Measurement: the visible markers' positions [m], marker j with standard deviation σ/√w_j per
+coordinate (w_j its map weight); missing markers drop their rows.
+
+Sigma points are the symmetric cubature set (2n points at ±√n columns of the Cholesky factor, equal
+weights): 6d points for the prediction, mapped with ``pin.integrate`` and averaged with the iterated
+mean through ``pin.difference``. The markers depend on q only, so the measurement update draws 2d
+points from the configuration block alone (one kinematics evaluation each); along the first d
+Cholesky columns these are exactly the full state's sigma points that move q, which gives the state
+-measurement cross-covariance without evaluating the others.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg import cho_solve, solve_triangular
+from scipy.stats import chi2
+
+from ..exceptions import Recon3dError
+from ..kinematics import Evaluation, Kinematics
+from ..uncertainty import estimate_marker_noise, frame_covariance, loop_dimension, null_space
+from .gauss_newton import CONVERGED, GNSettings, TrajectoryFit
+from .smoother import ForwardTrack, smooth_track, tangent_std
+
+# Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
+JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
+# (q, ν, α) at frame k of the parabola through frames k, k+1, k+2, as a map of their three values.
+PARABOLA = np.array([[1.0, 0.0, 0.0], [-1.5, 2.0, -0.5], [1.0, -2.0, 1.0]])
+# An innovation less likely than this under the filter restarts it from the Gauss–Newton fit.
+RESTART_PROBABILITY = 1e-6
+MEAN_TOLERANCE = 1e-6  # iterated mean: stop when the step is this fraction of the points' spread
+MEAN_ITERATIONS = 10
+NEWTON_ITERATIONS = 10
+# Process noise search: log10 of the jerk spectral density, a grid of decades then one parabolic step.
+LOG_JERK_GRID = np.arange(-1.0, 8.0)
+TUNING_FRAMES = 1200  # frames used to choose the process noise (spread over the trial in windows)
+TUNING_WINDOWS = 4
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """A filtered (``ukf``) or smoothed (``smooth``) trial.
+
+    Attributes:
+        q: configurations (n, nq); NaN rows before the filter could start.
+        std: tangent-space standard deviations (n, nv) [rad or m] from the covariance.
+        marker_noise_m: marker noise σ [m] of a unit-weight marker used.
+        process_noise: white-jerk spectral density s [(rad or m)²/s⁵] used.
+        noise_estimated: at least one of the two was taken from the trial (not given).
+        nis: normalised innovation squared per frame (NaN where no measurement was used).
+        nis_dof: its expected value per frame: the number of measurement rows.
+        solve_seconds: wall time of the filter (noise estimation, process-noise search, forward and
+            backward passes) [s].
+        marker_noise_estimated: σ was estimated from the Gauss–Newton residuals.
+        process_noise_estimated: s was chosen by maximising the innovation likelihood.
+        restarts: frames where the filter restarted from the Gauss–Newton fit (inconsistent
+            innovation).
+        tuning_seconds: the part of ``solve_seconds`` spent choosing s [s].
+    """
+
+    q: np.ndarray
+    std: np.ndarray
+    marker_noise_m: float
+    process_noise: float
+    noise_estimated: bool
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    solve_seconds: float
+    marker_noise_estimated: bool = False
+    process_noise_estimated: bool = False
+    restarts: tuple[int, ...] = ()
+    tuning_seconds: float = 0.0
+
+    @property
+    def nis_ratio(self) -> float:
+        """Mean NIS over its expected value (1 for a consistent filter); NaN without measurements."""
+        used = np.isfinite(self.nis)
+        return float(self.nis[used].sum() / self.nis_dof[used].sum()) if used.any() else math.nan
+
+
+class LoopManifold:
+    """Configurations that close the model's loops (every configuration without loops).
+
+    ``retract(q, δ)`` is ``pin.integrate`` followed by Newton steps on Φ with the minimum-norm update;
+    ``basis`` gives the orthonormal basis (nv, d) of the tangent directions that keep Φ = 0, from the
+    d smallest right singular vectors of Φ_q (rank-revealing: identically zero rows do not count).
+    """
+
+    def __init__(self, kin: Kinematics, dimension: int) -> None:
+        self.kin = kin
+        self.model = kin.model
+        self.dimension = dimension
+        self.loops = kin.n_constraints > 0
+        self.tolerance = GNSettings().constraint_tolerance
+        self.identity = np.eye(kin.nv)
+
+    def project(self, q: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
+        """The configuration on Φ = 0 near ``q`` and the kinematics there (None without loops)."""
+        if not self.loops:
+            return q, None
+        rank = self.kin.nv - self.dimension
+        for _ in range(NEWTON_ITERATIONS):
+            ev = self.kin.evaluate(q)
+            if np.max(np.abs(ev.phi)) <= self.tolerance:
+                return q, ev
+            U, s, Vt = np.linalg.svd(ev.phi_jacobian, full_matrices=False)
+            q = pin.integrate(self.model, q, -Vt[:rank].T @ ((U[:, :rank].T @ ev.phi) / s[:rank]))
+        return q, self.kin.evaluate(q)
+
+    def retract(self, q: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
+        """q ⊕ δ on the loops' manifold and the kinematics there (None without loops)."""
+        return self.project(pin.integrate(self.model, q, delta))
+
+    def markers(self, q: np.ndarray, ev: Evaluation | None) -> np.ndarray:
+        """Model marker positions [m] (m, 3) at ``q`` (reusing the projection's evaluation)."""
+        return self.kin.marker_positions(q) if ev is None else ev.markers
+
+    def basis(self, ev: Evaluation | None, reference: np.ndarray | None = None) -> np.ndarray:
+        """Local basis (nv, d) at the configuration of ``ev``, rotated to be closest to
+        ``reference`` (so that local coordinates change smoothly from frame to frame)."""
+        if ev is None:
+            return self.identity
+        N = null_space(ev.phi_jacobian, self.dimension)
+        if reference is None:
+            return N
+        U, _, Vt = np.linalg.svd(N.T @ reference)
+        return N @ U @ Vt
+
+
+@dataclass
+class Estimate:
+    """The filter's belief at one frame: mean configuration ``q`` (nq,), rates (2, nv) = (ν, α) in its
+    tangent space, local basis (nv, d) and covariance (3d, 3d) of the local coordinates."""
+
+    q: np.ndarray
+    rates: np.ndarray
+    basis: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass
+class ForwardPass:
+    """One forward run: per-frame estimates and diagnostics, and the innovation log-likelihood."""
+
+    q: np.ndarray
+    std: np.ndarray
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    log_likelihood: float = 0.0
+    restarts: list[int] = field(default_factory=list)
+    track: ForwardTrack | None = None
+
+
+def _cholesky(P: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of the symmetric part of P, with a growing diagonal jitter if needed."""
+    P = 0.5 * (P + P.T)
+    try:
+        return np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        jitter = 1e-12 * max(float(np.trace(P)) / len(P), 1e-300)
+        for _ in range(20):
+            try:
+                return np.linalg.cholesky(P + jitter * np.eye(len(P)))
+            except np.linalg.LinAlgError:
+                jitter *= 10.0
+        raise
+
+
+def _manifold_mean(model: pin.Model, points: list[np.ndarray],
+                   guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Equal-weight mean of configurations, iterated q̄ ← q̄ ⊕ mean_i(q_i ⊖ q̄); returns it and the
+    points' tangent deviations from it (p, nv)."""
+    mean = guess
+    for _ in range(MEAN_ITERATIONS):
+        dev = np.array([pin.difference(model, mean, p) for p in points])
+        step = dev.mean(axis=0)
+        mean = pin.integrate(model, mean, step)
+        dev -= step
+        if np.max(np.abs(step)) <= MEAN_TOLERANCE * np.max(np.abs(dev)):
+            break
+    return mean, dev
+
+
+class ManifoldUKF:
+    """The filter of one trial: data, noise model, Gauss–Newton starting points, forward passes."""
+
+    def __init__(self, kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
+                 gn: TrajectoryFit, marker_noise: float, dimension: int) -> None:
+        self.kin = kin
+        self.model = kin.model
+        self.space = LoopManifold(kin, dimension)
+        self.d = dimension
+        self.dt = 1.0 / rate
+        self.positions = positions
+        self.weights = np.asarray(weights, dtype=float)
+        self.visible = np.all(np.isfinite(positions), axis=2) & (self.weights > 0)[None, :]
+        self.sigma = marker_noise
+        self.gn = gn
+        solved = np.array([s == CONVERGED for s in gn.status] + [False, False])
+        self.can_start = solved[:-2] & solved[1:-1] & solved[2:]
+        m = kin.n_markers
+        self.gate = chi2.isf(RESTART_PROBABILITY, np.maximum(3 * np.arange(m + 1), 1))
+        self._variance = marker_noise**2 / np.where(self.weights > 0, self.weights, 1.0)
+        self._covariances: dict[int, np.ndarray] = {}
+
+    def _frame_covariance(self, k: int, basis: np.ndarray) -> np.ndarray:
+        """Gauss–Newton covariance of frame k in local coordinates (d, d), cached."""
+        if k not in self._covariances:
+            self._covariances[k] = frame_covariance(self.kin, self.gn.q[k], self.visible[k],
+                                                    self.weights, self.sigma, self.d)
+        return basis.T @ self._covariances[k] @ basis
+
+    def start(self, k: int) -> Estimate:
+        """Belief at frame k from the Gauss–Newton fit of frames k, k+1, k+2: the parabola through
+        them (configuration, rates) and its covariance from their σ²(JᵀWJ)⁻¹. The next two frames'
+        markers are already in it, so they are predicted, not updated."""
+        q0, ev = self.space.project(self.gn.q[k])
+        basis = self.space.basis(ev)
+        d1 = pin.difference(self.model, q0, self.gn.q[k + 1])
+        d2 = pin.difference(self.model, q0, self.gn.q[k + 2])
+        rates = np.array([2.0 * d1 - 0.5 * d2, d2 - 2.0 * d1]) @ basis @ basis.T
+        cov = sum(np.kron(np.outer(PARABOLA[:, j], PARABOLA[:, j]),
+                          self._frame_covariance(k + j, basis)) for j in range(3))
+        return Estimate(q0, rates, basis, cov)
+
+    def predict(self, est: Estimate, process: np.ndarray) -> tuple[Estimate, np.ndarray]:
+        """Unscented prediction of the next frame; returns it and the cross-covariance (3d, 3d) of
+        this frame's and the next frame's local coordinates."""
+        d, space = self.d, self.space
+        chol = _cholesky(est.cov)
+        X = math.sqrt(3 * d) * np.hstack([chol, -chol])  # (3d, 6d) local deviations
+        dq, dnu, dalpha = est.basis @ X.reshape(3, d, -1)  # tangent deviations, each (nv, 6d)
+        nu, alpha = est.rates
+        steps = (nu + 0.5 * alpha)[:, None] + dnu + 0.5 * dalpha
+        # Only the first d columns of L and of −L move q (the Cholesky factor is lower triangular).
+        moves_q = np.zeros(6 * d, dtype=bool)
+        moves_q[:d] = moves_q[3 * d : 4 * d] = True
+        points = [space.retract(space.retract(est.q, dq[:, i])[0] if moves_q[i] else est.q,
+                                steps[:, i])[0] for i in range(6 * d)]
+        guess = space.retract(est.q, nu + 0.5 * alpha)[0]
+        mean, dev = _manifold_mean(self.model, points, guess)
+        mean, ev = space.project(mean)
+        basis = space.basis(ev, est.basis)
+        rates = np.array([nu + alpha, alpha])
+        if space.loops:
+            dev = np.array([pin.difference(self.model, mean, p) for p in points])
+            to_new = basis.T @ est.basis
+            D = np.vstack([basis.T @ dev.T, to_new @ (X[d : 2 * d] + X[2 * d :]),
+                           to_new @ X[2 * d :]])
+            rates = rates @ basis @ basis.T
+        else:
+            D = np.vstack([dev.T, X[d : 2 * d] + X[2 * d :], X[2 * d :]])
+        n_points = 6 * d
+        cov = D @ D.T / n_points + process
+        return Estimate(mean, rates, basis, cov), X @ D.T / n_points
+
+    def update(self, pred: Estimate, chol: np.ndarray,
+               k: int) -> tuple[Estimate, float, int, float]:
+        """Unscented update with the markers visible in frame k; ``chol`` is the Cholesky factor of
+        the prediction's covariance. Returns the estimate, NIS, its degrees of freedom and the
+        innovation log-likelihood."""
+        d, space = self.d, self.space
+        vis = self.visible[k]
+        c = math.sqrt(d)
+        dq = c * pred.basis @ chol[:d, :d]
+        sigma_points = [space.retract(pred.q, sign * dq[:, j]) for sign in (1.0, -1.0)
+                        for j in range(d)]
+        Z = np.array([space.markers(q, ev)[vis].ravel() for q, ev in sigma_points])
+        z_mean = Z.mean(axis=0)
+        Z -= z_mean
+        S = Z.T @ Z / (2 * d)
+        S[np.diag_indices_from(S)] += np.repeat(self._variance[vis], 3)
+        cross = chol[:, :d] @ ((c / (2 * d)) * (Z[:d] - Z[d:]))  # (3d, 3m_v)
+        innovation = self.positions[k][vis].ravel() - z_mean
+        chol_s = np.linalg.cholesky(S)
+        W = solve_triangular(chol_s, np.column_stack([cross.T, innovation]), lower=True,
+                             check_finite=False)
+        gain_half, white = W[:, :-1].T, W[:, -1]
+        correction = gain_half @ white
+        cov = pred.cov - gain_half @ gain_half.T
+        q, ev = space.retract(pred.q, pred.basis @ correction[:d])
+        basis = space.basis(ev, pred.basis)
+        rates = pred.rates + correction[d:].reshape(2, d) @ pred.basis.T
+        if space.loops:
+            rates = rates @ basis @ basis.T
+        nis = float(white @ white)
+        rows = len(innovation)
+        log_likelihood = -0.5 * (nis + 2.0 * np.log(np.diag(chol_s)).sum() + rows * math.log(2 * math.pi))
+        return Estimate(q, rates, basis, 0.5 * (cov + cov.T)), nis, rows, log_likelihood
+
+    def run(self, frames: range, jerk_density: float, keep_track: bool = False) -> ForwardPass:
+        """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
+        ``keep_track``, store what the smoother needs."""
+        n, nq, nv, d = len(self.positions), self.kin.nq, self.kin.nv, self.d
+        out = ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
+                          np.zeros(n, dtype=int))
+        track = ForwardTrack.empty(n, nq, nv, d, self.space.loops) if keep_track else None
+        out.track = track
+        process = jerk_density * self.dt**5 * np.kron(JERK_COVARIANCE, np.eye(d))
+        est: Estimate | None = None
+        predicted_until = -1
+
+        def record(k: int, e: Estimate) -> None:
+            out.q[k] = e.q
+            out.std[k] = tangent_std(e.basis, e.cov)
+            if track is not None:
+                track.q[k], track.rates[k], track.conditional[k] = e.q, e.rates, e.cov
+                if track.basis is not None:
+                    track.basis[k] = e.basis
+
+        for k in frames:
+            if est is None:
+                if self.can_start[k]:
+                    est, predicted_until = self.start(k), k + 2
+                    record(k, est)
+                continue
+            pred, cross = self.predict(est, process)
+            chol = _cholesky(pred.cov)
+            new = pred
+            if k > predicted_until and self.visible[k].any():
+                new, nis, rows, log_likelihood = self.update(pred, chol, k)
+                out.log_likelihood += log_likelihood
+                if nis > self.gate[rows // 3] and self.can_start[k]:
+                    out.restarts.append(k)
+                    est, predicted_until = self.start(k), k + 2
+                    record(k, est)
+                    continue
+                out.nis[k], out.nis_dof[k] = nis, rows
+            if track is not None:
+                gain = cho_solve((chol, True), cross.T, check_finite=False).T
+                track.gain[k - 1] = gain
+                track.conditional[k - 1] = est.cov - gain @ cross.T
+                track.linked[k - 1] = True
+                track.q_pred[k], track.rates_pred[k] = pred.q, pred.rates
+                if track.basis_pred is not None:
+                    track.basis_pred[k] = pred.basis
+            est = new
+            record(k, est)
+        return out
+
+    def choose_process_noise(self) -> float:
+        """Jerk spectral density s maximising the innovation likelihood on up to ``TUNING_FRAMES``
+        frames (windows spread over the trial): a grid of decades, then one parabolic step in
+        log10 s through the best grid value and its neighbours."""
+        windows = _tuning_windows(len(self.positions))
+
+        def log_likelihood(log_s: float) -> float:
+            return sum(self.run(w, 10.0**log_s).log_likelihood for w in windows)
+
+        grid = list(LOG_JERK_GRID)
+        values = [log_likelihood(g) for g in grid]
+        best = int(np.argmax(values))
+        if 0 < best < len(grid) - 1:
+            y0, y1, y2 = values[best - 1 : best + 2]
+            curvature = y0 - 2 * y1 + y2
+            if curvature < 0:
+                vertex = grid[best] + 0.5 * (y0 - y2) / curvature
+                value = log_likelihood(vertex)
+                if value > values[best]:
+                    return 10.0**vertex
+        return 10.0 ** grid[best]
+
+
+def _tuning_windows(n: int) -> list[range]:
+    """The whole trial if short, else ``TUNING_WINDOWS`` windows totalling ``TUNING_FRAMES``."""
+    if n <= TUNING_FRAMES:
+        return [range(n)]
+    length = TUNING_FRAMES // TUNING_WINDOWS
+    starts = np.linspace(0, n - length, TUNING_WINDOWS).astype(int)
+    return [range(s, s + length) for s in starts]
+
+
+def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
+               gn: TrajectoryFit, *, smooth: bool, marker_noise: float | None = None,
+               process_noise: float | None = None) -> FilterResult:
+    """Filter (``smooth=False``: ``--method ukf``) or smooth (``--method smooth``) a trial.
+
+    Args:
+        kin: kinematics of the model and marker map.
+        positions: measured markers [m], world frame, (n, m, 3) in map order; NaN = missing.
+        weights: marker weights (m,); marker j has noise σ/√w_j.
+        rate: sampling rate [Hz].
+        gn: the Gauss–Newton fit of the same trial: the starting points, and σ from its residuals.
+        smooth: add the unscented RTS backward pass.
+        marker_noise: σ [m] of a unit-weight marker; estimated from ``gn`` when None.
+        process_noise: white-jerk spectral density s [(rad or m)²/s⁵]; chosen by maximising the
+            innovation likelihood when None.
+
+    Raises:
+        Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
+    """
+    t0 = time.perf_counter()
+    positions = np.asarray(positions, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    n = len(positions)
+    if positions.shape != (n, kin.n_markers, 3) or len(gn.status) != n:
+        raise Recon3dError(f"the filter needs positions of shape (n, {kin.n_markers}, 3) and a "
+                           f"Gauss–Newton fit of the same n frames, got {positions.shape} and "
+                           f"{len(gn.status)} frames")
+    if not (math.isfinite(rate) and rate > 0):
+        raise Recon3dError(f"the filter needs a positive sampling rate, got {rate}")
+    for name, value in (("marker noise", marker_noise), ("process noise", process_noise)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise Recon3dError(f"the {name} must be a positive number, got {value}")
+    solved = [k for k, s in enumerate(gn.status) if s == CONVERGED]
+    if not solved:
+        raise Recon3dError("the filter starts from Gauss–Newton, which solved no frame")
+    dimension = loop_dimension(kin, gn.q[solved[0]])
+    sigma = marker_noise if marker_noise is not None else estimate_marker_noise(
+        gn, weights, kin.nv, kin.nv - dimension)
+    filt = ManifoldUKF(kin, positions, weights, rate, gn, sigma, dimension)
+    if not filt.can_start.any():
+        raise Recon3dError("the filter needs three consecutive frames solved by Gauss–Newton to "
+                           "start; there are none")
+    t_tune = time.perf_counter()
+    jerk = process_noise if process_noise is not None else filt.choose_process_noise()
+    tuning_seconds = time.perf_counter() - t_tune
+    forward = filt.run(range(n), jerk, keep_track=smooth)
+    q, std = smooth_track(forward.track, filt.space) if smooth else (forward.q, forward.std)
+    estimated = (marker_noise is None, process_noise is None)
+    return FilterResult(q, std, sigma, jerk, any(estimated), forward.nis, forward.nis_dof,
+                        time.perf_counter() - t0, estimated[0], estimated[1],
+                        tuple(forward.restarts), tuning_seconds)
