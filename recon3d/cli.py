@@ -133,7 +133,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
         from .viz import record_fit
 
         record_fit(result, rrd=outputs["rrd"], spawn=args.view)
-    _say(args, f"wrote {out}\n{summary(result)}")
+    written = [out, *(p for p in outputs.values() if p is not None)]
+    opened = f" (open it with: rerun {outputs['rrd']})" if outputs["rrd"] else ""
+    _say(args, f"wrote {', '.join(map(str, written))}{opened}\n{summary(result)}")
     return 0
 
 
@@ -228,25 +230,24 @@ def _batch_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_batch(args: argparse.Namespace) -> int:
     """``recon3d batch``: one fit per trial on Dask workers; 0 if all succeed, 1 if some failed."""
-    from .batch import (BatchOptions, check_trials, require_dask, run_batch, summary_markdown,
-                        write_summary)
+    from . import batch
 
-    require_dask()
+    batch.require_dask()
     if args.jobs is not None and args.jobs < 1:
         raise Recon3dError(f"--jobs must be at least 1, got {args.jobs}")
     _load_model_and_map(args)  # a bad model or map is bad input: fail before starting any worker
-    trials = check_trials(args.trials)
+    trials = batch.check_trials(args.trials)
     out_dir = Path(args.out_dir).resolve()
     try:
         out_dir.mkdir(exist_ok=True)
     except OSError as exc:
         raise Recon3dError(f"--out-dir {args.out_dir}: cannot create it ({exc.strerror})") from None
     urdf = str(Path(args.urdf).resolve()) if Path(args.urdf).is_file() else args.urdf
-    options = BatchOptions(urdf, str(Path(args.map).resolve()) if args.map else None, args.root,
-                           args.method)
+    map_path = str(Path(args.map).resolve()) if args.map else None
+    options = batch.BatchOptions(urdf, map_path, args.root, args.method)
     finished: list[str] = []
 
-    def report(outcome) -> None:
+    def report(outcome: batch.TrialOutcome) -> None:
         finished.append(outcome.trial)
         if not args.quiet:
             state = (f"{outcome.frames} frames, {outcome.marker_rms_mm:.2f} mm" if outcome.ok
@@ -254,10 +255,10 @@ def cmd_batch(args: argparse.Namespace) -> int:
             print(f"[{len(finished)}/{len(trials)}] {Path(outcome.trial).name}: {state}",
                   file=sys.stderr)
 
-    outcomes = run_batch(trials, out_dir, options, jobs=args.jobs, scheduler=args.scheduler,
-                         on_done=report)
-    md, _ = write_summary(out_dir, outcomes)
-    _say(args, summary_markdown(outcomes) + f"wrote {md}")
+    outcomes = batch.run_batch(trials, out_dir, options, jobs=args.jobs, scheduler=args.scheduler,
+                               on_done=report)
+    md, _ = batch.write_summary(out_dir, outcomes)
+    _say(args, batch.summary_markdown(outcomes) + f"wrote {md}")
     failed = [o for o in outcomes if not o.ok]
     if failed:
         print(f"{len(failed)} of {len(outcomes)} trials failed "

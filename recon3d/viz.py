@@ -237,7 +237,7 @@ def _series(path: str, label: str, value: np.ndarray, sigma: np.ndarray | None) 
     return _Series(path, label, np.stack([value, value - 2 * sigma, value + 2 * sigma], 1))
 
 
-def coordinate_series(skeleton: Skeleton, q: np.ndarray, std: np.ndarray | None) -> list[_Series]:
+def _coordinate_series(skeleton: Skeleton, q: np.ndarray, std: np.ndarray | None) -> list[_Series]:
     """Every coordinate as a plot: 1-dof joints as an angle [deg] (continuous joints unwrapped) or a
     length [m], multi-dof joints component by component (free-flyer translation in [m]).
 
@@ -301,81 +301,24 @@ def log_reconstruction(rec: rr.RecordingStream, kin: Kinematics, geometry: Model
     if measured.shape != (n, m, 3) or q.shape != (n, kin.nq) or (
             std is not None and std.shape != (n, kin.nv)):
         raise ValueError(f"shapes do not match {n} frames, {m} markers, nq {kin.nq}, nv {kin.nv}")
-    model = kin.model
-    frames = np.arange(n)
     solved = np.all(np.isfinite(q), axis=1)
-    links = list(dict.fromkeys([m.link for m in geometry.meshes] + [x for j in geometry.joints
-                                                                      for x in j]))
-    frame_ids = [int(model.getFrameId(link, pin.FrameType.BODY)) for link in links]
+    links = list(dict.fromkeys([mesh.link for mesh in geometry.meshes]
+                               + [link for joint in geometry.joints for link in joint]))
+    frame_ids = [int(kin.model.getFrameId(link, pin.FrameType.BODY)) for link in links]
     points, poses = _trajectory(kin, q, solved, frame_ids)
-    model_markers = points[:, :m]
+    at_solved = _times(time, np.flatnonzero(solved))
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-
-    at_solved = _times(time, frames[solved])
-    first = np.flatnonzero(solved)[:1]
-    for i, link in enumerate(links):
-        path = f"world/model/{_escape(link)}"
-        meshes = [mesh for mesh in geometry.meshes if mesh.link == link]
-        if not meshes or not first.size:
-            continue
-        pose = poses[solved, i]
-        if model.frames[frame_ids[i]].parentJoint == 0:  # welded to the world
-            rec.log(path, rr.Transform3D(translation=pose[0, :3], quaternion=pose[0, 3:]),
-                    static=True)
-        else:
-            rec.send_columns(path, indexes=at_solved, columns=rr.Transform3D.columns(
-                translation=pose[:, :3], quaternion=pose[:, 3:]))
-        for j, mesh in enumerate(meshes):
-            rec.log(f"{path}/visual_{j}", rr.Mesh3D(
-                vertex_positions=mesh.vertices, triangle_indices=mesh.faces,
-                vertex_normals=mesh.normals, albedo_factor=mesh.color), static=True)
-
-    pairs = np.array([[links.index(a), links.index(b)] for a, b in geometry.bones], dtype=int)
-    ends = poses[solved, :, :3][:, pairs.reshape(-1, 2)]  # (solved frames, bones, 2, 3)
-    ends = ends[:, np.linalg.norm(ends[:, :, 1] - ends[:, :, 0], axis=2).max(axis=0) > 1e-6]
-    if ends.size:
-        rec.log("world/model/bones", rr.LineStrips3D.from_fields(**_BONE_STYLE), static=True)
-        rec.send_columns("world/model/bones", indexes=at_solved, columns=rr.LineStrips3D.columns(
-            strips=ends.reshape(-1, 2, 3)).partition(lengths=[ends.shape[1]] * len(ends)))
-
-    at_all = _times(time, frames)
-    visible = np.all(np.isfinite(measured), axis=2)
-    names = np.array(kin.marker_map.names)
-    rec.log("world/markers/measured", rr.Points3D.from_fields(**_MEASURED_STYLE), static=True)
-    rec.send_columns("world/markers/measured", indexes=at_all, columns=rr.Points3D.columns(
-        positions=measured[visible], labels=names[np.nonzero(visible)[1]]).partition(
-        lengths=visible.sum(axis=1)))
-    rec.log("world/markers/model", rr.Points3D.from_fields(**_MODEL_STYLE), static=True)
-    rec.send_columns("world/markers/model", indexes=at_all, columns=rr.Points3D.columns(
-        positions=model_markers[solved].reshape(-1, 3)).partition(lengths=m * solved))
-    pair = visible & solved[:, None]
-    residual = np.where(pair, np.linalg.norm(measured - model_markers, axis=2), np.nan)
-    rec.log("world/markers/residuals", rr.LineStrips3D.from_fields(radii=_RESIDUAL_RADIUS),
-            static=True)
-    rec.send_columns("world/markers/residuals", indexes=at_all, columns=rr.LineStrips3D.columns(
-        strips=np.stack([measured[pair], model_markers[pair]], axis=1),
-        colors=_residual_colors(residual[pair])).partition(lengths=pair.sum(axis=1)))
-
-    for s in coordinate_series(kin.skeleton, q, std):
+    if solved.any():
+        _log_model(rec, kin.model, geometry, links, frame_ids, poses[solved], at_solved)
+    residual = _log_markers(rec, kin.marker_map.names, time, measured, points[:, :m], solved)
+    for s in _coordinate_series(kin.skeleton, q, std):
         path = f"plots/coordinates/{s.path}"
         labels = [s.label] if s.values.shape[1] == 1 else [s.label, "−2σ", "+2σ"]
         colors = None if s.values.shape[1] == 1 else [[60, 160, 255, 255], _BAND_RGBA, _BAND_RGBA]
         rec.log(path, rr.SeriesLines(names=labels, colors=colors), static=True)
         rec.send_columns(path, indexes=at_solved,
                          columns=rr.Scalars.columns(scalars=s.values[solved]))
-
-    any_pair = pair.any(axis=1)
-    rms_mm = 1000 * np.sqrt(np.nanmean(residual[any_pair] ** 2, axis=1))
-    rec.log("plots/markers/rms_mm", rr.SeriesLines(names=["marker RMS [mm]"], widths=2.0),
-            static=True)
-    rec.send_columns("plots/markers/rms_mm", indexes=_times(time, frames[any_pair]),
-                     columns=rr.Scalars.columns(scalars=rms_mm))
-    for j, name in enumerate(names):
-        path = f"plots/markers/residual_mm/{_escape(name)}"
-        rec.log(path, rr.SeriesPoints(names=[f"{name} [mm]"], marker_sizes=1.5), static=True)
-        rec.send_columns(path, indexes=_times(time, frames[pair[:, j]]),
-                         columns=rr.Scalars.columns(scalars=1000 * residual[pair[:, j], j]))
-
+    _log_residual_plots(rec, kin.marker_map.names, time, residual)
     if kin.n_constraints:
         anchors = points[solved, m:]
         phi_mm = 1000 * np.linalg.norm(anchors[:, 0::2] - anchors[:, 1::2], axis=2)
@@ -384,6 +327,76 @@ def log_reconstruction(rec: rr.RecordingStream, kin: Kinematics, geometry: Model
         rec.log("plots/constraints/residual_mm", rr.SeriesLines(names=labels), static=True)
         rec.send_columns("plots/constraints/residual_mm", indexes=at_solved,
                          columns=rr.Scalars.columns(scalars=phi_mm))
+
+
+def _log_model(rec: rr.RecordingStream, model: pin.Model, geometry: ModelGeometry,
+               links: list[str], frame_ids: list[int], poses: np.ndarray,
+               at_solved: list[rr.TimeColumn]) -> None:
+    """Link poses (solved frames, L, 7) with their static meshes, and the bones."""
+    for i, link in enumerate(links):
+        path = f"world/model/{_escape(link)}"
+        meshes = [mesh for mesh in geometry.meshes if mesh.link == link]
+        if not meshes:
+            continue
+        if model.frames[frame_ids[i]].parentJoint == 0:  # welded to the world
+            rec.log(path, rr.Transform3D(translation=poses[0, i, :3], quaternion=poses[0, i, 3:]),
+                    static=True)
+        else:
+            rec.send_columns(path, indexes=at_solved, columns=rr.Transform3D.columns(
+                translation=poses[:, i, :3], quaternion=poses[:, i, 3:]))
+        for j, mesh in enumerate(meshes):
+            rec.log(f"{path}/visual_{j}", rr.Mesh3D(
+                vertex_positions=mesh.vertices, triangle_indices=mesh.faces,
+                vertex_normals=mesh.normals, albedo_factor=mesh.color), static=True)
+    pairs = np.array([[links.index(a), links.index(b)] for a, b in geometry.bones], dtype=int)
+    ends = poses[:, :, :3][:, pairs.reshape(-1, 2)]  # (solved frames, bones, 2, 3)
+    ends = ends[:, np.linalg.norm(ends[:, :, 1] - ends[:, :, 0], axis=2).max(axis=0) > 1e-6]
+    if ends.size:
+        rec.log("world/model/bones", rr.LineStrips3D.from_fields(**_BONE_STYLE), static=True)
+        rec.send_columns("world/model/bones", indexes=at_solved, columns=rr.LineStrips3D.columns(
+            strips=ends.reshape(-1, 2, 3)).partition(lengths=[ends.shape[1]] * len(ends)))
+
+
+def _log_markers(rec: rr.RecordingStream, names: list[str], time: np.ndarray,
+                 measured: np.ndarray, model_markers: np.ndarray, solved: np.ndarray) -> np.ndarray:
+    """Measured markers (visible ones only), model markers (solved frames only) and the residual
+    segments between them; returns the residual lengths [m] (n, m), NaN where not both exist."""
+    at_all = _times(time, np.arange(len(time)))
+    visible = np.all(np.isfinite(measured), axis=2)
+    rec.log("world/markers/measured", rr.Points3D.from_fields(**_MEASURED_STYLE), static=True)
+    rec.send_columns("world/markers/measured", indexes=at_all, columns=rr.Points3D.columns(
+        positions=measured[visible], labels=np.array(names)[np.nonzero(visible)[1]]).partition(
+        lengths=visible.sum(axis=1)))
+    rec.log("world/markers/model", rr.Points3D.from_fields(**_MODEL_STYLE), static=True)
+    rec.send_columns("world/markers/model", indexes=at_all, columns=rr.Points3D.columns(
+        positions=model_markers[solved].reshape(-1, 3)).partition(
+        lengths=len(names) * solved))
+    pair = visible & solved[:, None]
+    residual = np.where(pair, np.linalg.norm(measured - model_markers, axis=2), np.nan)
+    rec.log("world/markers/residuals", rr.LineStrips3D.from_fields(radii=_RESIDUAL_RADIUS),
+            static=True)
+    rec.send_columns("world/markers/residuals", indexes=at_all, columns=rr.LineStrips3D.columns(
+        strips=np.stack([measured[pair], model_markers[pair]], axis=1),
+        colors=_residual_colors(residual[pair])).partition(lengths=pair.sum(axis=1)))
+    return residual
+
+
+def _log_residual_plots(rec: rr.RecordingStream, names: list[str], time: np.ndarray,
+                        residual: np.ndarray) -> None:
+    """Per-frame marker RMS and per-marker residual series [mm], only where they exist."""
+    frames = np.arange(len(time))
+    seen = np.isfinite(residual)
+    rows = seen.any(axis=1)
+    rms_mm = 1000 * np.sqrt(np.nanmean(residual[rows] ** 2, axis=1))
+    rec.log("plots/markers/rms_mm", rr.SeriesLines(names=["marker RMS [mm]"], widths=2.0),
+            static=True)
+    rec.send_columns("plots/markers/rms_mm", indexes=_times(time, frames[rows]),
+                     columns=rr.Scalars.columns(scalars=rms_mm))
+    for j, name in enumerate(names):
+        path = f"plots/markers/residual_mm/{_escape(name)}"
+        rec.log(path, rr.SeriesPoints(names=[f"{name} [mm]"], marker_sizes=1.5), static=True)
+        rec.send_columns(path, indexes=_times(time, frames[seen[:, j]]),
+                         columns=rr.Scalars.columns(scalars=1000 * residual[seen[:, j], j]))
 
 
 def require_display() -> None:

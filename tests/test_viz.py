@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -29,6 +31,7 @@ class Recording:
     """The chunks of a .rrd's recording store, grouped by entity path (without the leading '/')."""
 
     def __init__(self, path: Path) -> None:
+        self.path = path
         reader = RrdReader(path)
         self.chunks = defaultdict(list)
         for chunk in reader.stream(store=reader.recordings()[0]).to_chunks():
@@ -105,6 +108,16 @@ def test_entities_and_one_row_per_frame(leg_fit, leg_recording) -> None:
         frames, times, _ = rec.temporal(entity, component)
         assert frames.tolist() == list(range(n)), entity
         np.testing.assert_allclose(times, leg_fit.trial.time, atol=1e-9)
+
+
+def test_rerun_verifies_the_files(leg_recording, tmp_path) -> None:
+    """rerun's own ``rrd verify`` accepts the leg and the bare-URDF recordings (schemas, footer)."""
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    paths = [leg_recording.path, _bare_recording(bare)]
+    done = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", *map(str, paths)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "2 files verified without error" in done.stdout + done.stderr
 
 
 def test_measured_markers_are_the_trial_and_missing_ones_absent(leg_fit, leg_recording) -> None:
@@ -248,11 +261,18 @@ BARE_URDF = """<?xml version="1.0"?>
 """
 
 
-def test_missing_meshes_warn_and_fall_back_to_bones(tmp_path, capsys) -> None:
-    """Meshes that cannot be found: one warning line naming them; bones between joint centres."""
-    urdf = tmp_path / "bare.urdf"
+def _bare_configurations(skeleton) -> np.ndarray:
+    q = np.tile(pin.neutral(skeleton.model), (4, 1))
+    q[:, 0] = np.arange(4) * 0.1
+    q[:, skeleton.q_names.index("knee")] = np.linspace(0.0, 1.5, 4)
+    return q
+
+
+def _bare_recording(folder: Path) -> Path:
+    """bare.urdf (both meshes missing) with a 5-marker map, 4 frames recorded to bare.rrd."""
+    urdf = folder / "bare.urdf"
     urdf.write_text(BARE_URDF)
-    (tmp_path / "bare.yaml").write_text(
+    (folder / "bare.yaml").write_text(
         "markers:\n"
         "  B1: {frame: base, position: [0.1, 0.0, 0.0]}\n"
         "  B2: {frame: base, position: [0.0, 0.1, 0.0]}\n"
@@ -260,14 +280,20 @@ def test_missing_meshes_warn_and_fall_back_to_bones(tmp_path, capsys) -> None:
         "  U1: {frame: upper, position: [0.05, 0.0, -0.2]}\n"
         "  L1: {frame: lower, position: [0.05, 0.0, -0.2]}\n")
     skeleton = load_skeleton(urdf)
+    kin = Kinematics(skeleton, load_marker_map(folder / "bare.yaml"))
+    q = _bare_configurations(skeleton)
+    record(kin, np.arange(4) / RATE, kin.marker_trajectory(q), q, rrd=folder / "bare.rrd")
+    return folder / "bare.rrd"
+
+
+def test_missing_meshes_warn_and_fall_back_to_bones(tmp_path, capsys) -> None:
+    """Meshes that cannot be found: one warning line naming them; bones between joint centres."""
+    path = _bare_recording(tmp_path)
+    urdf = tmp_path / "bare.urdf"
     assert load_geometry(urdf).missing == ("package://nowhere/meshes/base.stl",
                                            "missing_upper.stl")
-    kin = Kinematics(skeleton, load_marker_map(tmp_path / "bare.yaml"))
-    q = np.tile(pin.neutral(skeleton.model), (4, 1))
-    q[:, 0] = np.arange(4) * 0.1
-    q[:, skeleton.q_names.index("knee")] = np.linspace(0.0, 1.5, 4)
-    path = tmp_path / "bare.rrd"
-    record(kin, np.arange(4) / RATE, kin.marker_trajectory(q), q, rrd=path)
+    skeleton = load_skeleton(urdf)
+    q = _bare_configurations(skeleton)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("warning: ")
     assert "package://nowhere/meshes/base.stl" in err[0] and "missing_upper.stl" in err[0]

@@ -48,6 +48,11 @@ from .smoother import ForwardTrack, smooth_track, tangent_std
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
 # (q, ν, α) at frame k of the parabola through frames k, k+1, k+2, as a map of their three values.
 PARABOLA = np.array([[1.0, 0.0, 0.0], [-1.5, 2.0, -0.5], [1.0, -2.0, 1.0]])
+# Sigma points at ± SPREAD columns of the Cholesky factor, each of weight POINT_WEIGHT; the central
+# point has 1 − n/3 (Julier's κ = 3 − n: the Gaussian's fourth moments along every axis, and points
+# as close to the mean in 42 dimensions as in 3).
+SPREAD = math.sqrt(3.0)
+POINT_WEIGHT = 1.0 / 6.0
 # An innovation less likely than this under the filter restarts it from the Gauss–Newton fit.
 RESTART_PROBABILITY = 1e-6
 MEAN_TOLERANCE = 1e-6  # iterated mean: stop when the step is this fraction of the points' spread
@@ -189,18 +194,31 @@ def _cholesky(P: np.ndarray) -> np.ndarray:
 
 
 def _manifold_mean(model: pin.Model, points: list[np.ndarray],
-                   guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Equal-weight mean of configurations, iterated q̄ ← q̄ ⊕ mean_i(q_i ⊖ q̄); returns it and the
-    points' tangent deviations from it (p, nv)."""
-    mean = guess
+                   weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean of configurations, iterated from the first point: q̄ ← q̄ ⊕ Σ w_i (q_i ⊖ q̄).
+    Returns it and the points' tangent deviations from it (p, nv)."""
+    mean = points[0]
     for _ in range(MEAN_ITERATIONS):
         dev = np.array([pin.difference(model, mean, p) for p in points])
-        step = dev.mean(axis=0)
+        step = weights @ dev
         mean = pin.integrate(model, mean, step)
         dev -= step
         if np.max(np.abs(step)) <= MEAN_TOLERANCE * np.max(np.abs(dev)):
             break
     return mean, dev
+
+
+def _kalman(cov: np.ndarray, cross: np.ndarray, innovation: np.ndarray,
+            S: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Kalman correction of local coordinates with covariance ``cov``: state–measurement cross
+    covariance ``cross``, innovation and its covariance ``S``. Returns the correction, the corrected
+    covariance, the normalised innovation squared and log det S."""
+    chol = np.linalg.cholesky(S)
+    W = solve_triangular(chol, np.column_stack([cross.T, innovation]), lower=True,
+                         check_finite=False)
+    half_gain, white = W[:, :-1].T, W[:, -1]
+    return (half_gain @ white, cov - half_gain @ half_gain.T, float(white @ white),
+            2.0 * float(np.log(np.diag(chol)).sum()))
 
 
 class ManifoldUKF:
@@ -218,10 +236,10 @@ class ManifoldUKF:
         self.visible = np.all(np.isfinite(positions), axis=2) & (self.weights > 0)[None, :]
         self.sigma = marker_noise
         self.gn = gn
-        solved = np.array([s == CONVERGED for s in gn.status] + [False, False])
-        self.can_start = solved[:-2] & solved[1:-1] & solved[2:]
-        m = kin.n_markers
-        self.gate = chi2.isf(RESTART_PROBABILITY, np.maximum(3 * np.arange(m + 1), 1))
+        self.solved = np.array([s == CONVERGED for s in gn.status])
+        padded = np.r_[self.solved, False, False]
+        self.can_start = padded[:-2] & padded[1:-1] & padded[2:]
+        self.gate = chi2.isf(RESTART_PROBABILITY, np.maximum(3 * np.arange(kin.n_markers + 1), 1))
         self._variance = marker_noise**2 / np.where(self.weights > 0, self.weights, 1.0)
         self._covariances: dict[int, np.ndarray] = {}
 
@@ -250,65 +268,95 @@ class ManifoldUKF:
         this frame's and the next frame's local coordinates."""
         d, space = self.d, self.space
         chol = _cholesky(est.cov)
-        X = math.sqrt(3 * d) * np.hstack([chol, -chol])  # (3d, 6d) local deviations
-        dq, dnu, dalpha = est.basis @ X.reshape(3, d, -1)  # tangent deviations, each (nv, 6d)
+        X = SPREAD * np.hstack([chol, -chol])  # (3d, 6d) local deviations of the outer points
+        dq, dnu, dalpha = est.basis @ X.reshape(3, d, -1)  # their tangent deviations, (nv, 6d) each
         nu, alpha = est.rates
-        steps = (nu + 0.5 * alpha)[:, None] + dnu + 0.5 * dalpha
+        drift = nu + 0.5 * alpha
+        steps = drift[:, None] + dnu + 0.5 * dalpha
         # Only the first d columns of L and of −L move q (the Cholesky factor is lower triangular).
         moves_q = np.zeros(6 * d, dtype=bool)
         moves_q[:d] = moves_q[3 * d : 4 * d] = True
-        points = [space.retract(space.retract(est.q, dq[:, i])[0] if moves_q[i] else est.q,
-                                steps[:, i])[0] for i in range(6 * d)]
-        guess = space.retract(est.q, nu + 0.5 * alpha)[0]
-        mean, dev = _manifold_mean(self.model, points, guess)
+        points = [space.retract(est.q, drift)[0]]
+        points += [space.retract(space.retract(est.q, dq[:, i])[0] if moves_q[i] else est.q,
+                                 steps[:, i])[0] for i in range(6 * d)]
+        weights = np.full(6 * d + 1, POINT_WEIGHT)
+        weights[0] = 1.0 - d
+        mean, dev = _manifold_mean(self.model, points, weights)
         mean, ev = space.project(mean)
         basis = space.basis(ev, est.basis)
         rates = np.array([nu + alpha, alpha])
+        rate_dev = np.vstack([X[d : 2 * d] + X[2 * d :], X[2 * d :]])
         if space.loops:
             dev = np.array([pin.difference(self.model, mean, p) for p in points])
-            to_new = basis.T @ est.basis
-            D = np.vstack([basis.T @ dev.T, to_new @ (X[d : 2 * d] + X[2 * d :]),
-                           to_new @ X[2 * d :]])
+            local = basis.T @ dev.T
+            rate_dev = np.kron(np.eye(2), basis.T @ est.basis) @ rate_dev
             rates = rates @ basis @ basis.T
         else:
-            D = np.vstack([dev.T, X[d : 2 * d] + X[2 * d :], X[2 * d :]])
-        n_points = 6 * d
-        cov = D @ D.T / n_points + process
-        return Estimate(mean, rates, basis, cov), X @ D.T / n_points
+            local = dev.T
+        # Deviations about the central point keep the covariance positive (its weight is < 0).
+        D = np.vstack([local[:, 1:] - local[:, :1], rate_dev])
+        cov = POINT_WEIGHT * D @ D.T + process
+        return Estimate(mean, rates, basis, cov), POINT_WEIGHT * X @ D.T
 
-    def update(self, pred: Estimate, chol: np.ndarray,
-               k: int) -> tuple[Estimate, float, int, float]:
-        """Unscented update with the markers visible in frame k; ``chol`` is the Cholesky factor of
-        the prediction's covariance. Returns the estimate, NIS, its degrees of freedom and the
-        innovation log-likelihood."""
+    def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
+        """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
         d, space = self.d, self.space
-        vis = self.visible[k]
-        c = math.sqrt(d)
-        dq = c * pred.basis @ chol[:d, :d]
-        sigma_points = [space.retract(pred.q, sign * dq[:, j]) for sign in (1.0, -1.0)
-                        for j in range(d)]
-        Z = np.array([space.markers(q, ev)[vis].ravel() for q, ev in sigma_points])
-        z_mean = Z.mean(axis=0)
-        Z -= z_mean
-        S = Z.T @ Z / (2 * d)
-        S[np.diag_indices_from(S)] += np.repeat(self._variance[vis], 3)
-        cross = chol[:, :d] @ ((c / (2 * d)) * (Z[:d] - Z[d:]))  # (3d, 3m_v)
-        innovation = self.positions[k][vis].ravel() - z_mean
-        chol_s = np.linalg.cholesky(S)
-        W = solve_triangular(chol_s, np.column_stack([cross.T, innovation]), lower=True,
-                             check_finite=False)
-        gain_half, white = W[:, :-1].T, W[:, -1]
-        correction = gain_half @ white
-        cov = pred.cov - gain_half @ gain_half.T
         q, ev = space.retract(pred.q, pred.basis @ correction[:d])
         basis = space.basis(ev, pred.basis)
         rates = pred.rates + correction[d:].reshape(2, d) @ pred.basis.T
         if space.loops:
             rates = rates @ basis @ basis.T
-        nis = float(white @ white)
+        return Estimate(q, rates, basis, 0.5 * (cov + cov.T))
+
+    def update(self, pred: Estimate, chol: np.ndarray,
+               k: int) -> tuple[Estimate, float, int, float]:
+        """Unscented update with the markers visible in frame k; ``chol`` is the Cholesky factor of
+        the prediction's covariance. Returns the estimate, NIS, its degrees of freedom (measurement
+        rows) and the innovation log-likelihood.
+
+        Where the markers' second-order term across the sigma points exceeds their noise (a
+        prediction too wide for one linearisation, as right after a start), frame k's Gauss–Newton
+        solution is the measurement instead (``gn_update``)."""
+        d, space = self.d, self.space
+        vis = self.visible[k]
+        dq = SPREAD * pred.basis @ chol[:d, :d]
+        configurations = [space.project(pred.q)]
+        configurations += [space.retract(pred.q, sign * dq[:, j]) for sign in (1.0, -1.0)
+                           for j in range(d)]
+        Z = np.array([space.markers(q, ev)[vis].ravel() for q, ev in configurations])
+        dZ = Z[1:] - Z[0]
+        variance = np.repeat(self._variance[vis], 3)
+        curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # |½(z₊ + z₋) − z₀|² / σ² per axis
+        if self.solved[k] and curvature.max() > 1.0:
+            return self.gn_update(pred, k)
+        z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
+        S = POINT_WEIGHT * dZ.T @ dZ
+        S[np.diag_indices_from(S)] += variance
+        cross = (POINT_WEIGHT * SPREAD) * chol[:, :d] @ (dZ[:d] - dZ[d:])  # (3d, rows)
+        innovation = self.positions[k][vis].ravel() - z_mean
+        correction, cov, nis, log_det = _kalman(pred.cov, cross, innovation, S)
         rows = len(innovation)
-        log_likelihood = -0.5 * (nis + 2.0 * np.log(np.diag(chol_s)).sum() + rows * math.log(2 * math.pi))
-        return Estimate(q, rates, basis, 0.5 * (cov + cov.T)), nis, rows, log_likelihood
+        log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
+        return self._corrected(pred, correction, cov), nis, rows, log_likelihood
+
+    def gn_update(self, pred: Estimate, k: int) -> tuple[Estimate, float, int, float]:
+        """Update with frame k's Gauss–Newton solution as a measurement of q with covariance
+        σ²(JᵀWJ)⁻¹: to first order the same information as its markers (their likelihood factors
+        into this one and the fit's residuals, which the NIS and the log-likelihood include), but
+        linearised where the frame's markers put q rather than across a wide prediction."""
+        d = self.d
+        gn_cov = self._frame_covariance(k, pred.basis)
+        innovation = pin.difference(self.model, pred.q, self.gn.q[k]) @ pred.basis
+        correction, cov, nis, log_det = _kalman(pred.cov, pred.cov[:, :d], innovation,
+                                                pred.cov[:d, :d] + gn_cov)
+        vis = self.visible[k]
+        variance = self._variance[vis]
+        residual_chi2 = float(np.sum(self.gn.residuals[k][vis] ** 2 / variance))
+        rows = 3 * int(vis.sum())
+        log_det_gn = float(np.linalg.slogdet(gn_cov)[1])
+        log_likelihood = -0.5 * (nis + log_det + residual_chi2 + 3.0 * np.log(variance).sum()
+                                 - log_det_gn + rows * math.log(2 * math.pi))
+        return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
     def run(self, frames: range, jerk_density: float, keep_track: bool = False) -> ForwardPass:
         """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
