@@ -35,13 +35,23 @@ class JointLimits:
         for joint, name in zip(list(model.joints)[1:], list(model.names)[1:], strict=True):
             if joint.nq == 1 and joint.nv == 1:
                 i = joint.idx_q
-                if np.isfinite(lo[i]) and np.isfinite(hi[i]) and hi[i] - lo[i] < 1e10 and hi[i] > lo[i]:
+                if (
+                    np.isfinite(lo[i])
+                    and np.isfinite(hi[i])
+                    and hi[i] - lo[i] < 1e10
+                    and hi[i] > lo[i]
+                ):
                     names.append(name)
                     qi.append(i)
                     vi.append(joint.idx_v)
         qi_arr = np.array(qi, dtype=int)
-        return cls(tuple(names), _compact(qi_arr), _compact(np.array(vi, dtype=int)),
-                   lo[qi_arr].copy(), hi[qi_arr].copy())
+        return cls(
+            tuple(names),
+            _compact(qi_arr),
+            _compact(np.array(vi, dtype=int)),
+            lo[qi_arr].copy(),
+            hi[qi_arr].copy(),
+        )
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         """``q`` with the limited entries clipped into their range (a copy)."""

@@ -89,7 +89,9 @@ def _marker(source: str, name: object, entry: object) -> MarkerSpec:
     unknown = set(entry) - {"frame", "position", "weight"}
     if unknown:
         key = sorted(unknown)[0]
-        raise Recon3dError(f"{where}: unknown key {key!r}{suggest(key, ['frame', 'position', 'weight'])}")
+        raise Recon3dError(
+            f"{where}: unknown key {key!r}{suggest(key, ['frame', 'position', 'weight'])}"
+        )
     for key in ("frame", "position"):
         if key not in entry:
             raise Recon3dError(f"{where}: missing {key!r}")
@@ -98,8 +100,12 @@ def _marker(source: str, name: object, entry: object) -> MarkerSpec:
         raise Recon3dError(f"{where}: weight must be a number, got {weight!r}")
     if weight < 0:
         raise Recon3dError(f"{where}: negative weight {weight}")
-    return MarkerSpec(str(name), str(entry["frame"]), _vector3(entry["position"], f"{where}: position"),
-                      float(weight))
+    return MarkerSpec(
+        str(name),
+        str(entry["frame"]),
+        _vector3(entry["position"], f"{where}: position"),
+        float(weight),
+    )
 
 
 def _constraint(source: str, k: int, entry: object) -> PointConstraint:
@@ -116,8 +122,12 @@ def _constraint(source: str, k: int, entry: object) -> PointConstraint:
     unknown = set(entry) - {"type", *keys}
     if unknown:
         raise Recon3dError(f"{where}: unknown key {sorted(unknown)[0]!r}")
-    return PointConstraint(str(entry["frame_a"]), _vector3(entry["point_a"], f"{where}: point_a"),
-                           str(entry["frame_b"]), _vector3(entry["point_b"], f"{where}: point_b"))
+    return PointConstraint(
+        str(entry["frame_a"]),
+        _vector3(entry["point_a"], f"{where}: point_a"),
+        str(entry["frame_b"]),
+        _vector3(entry["point_b"], f"{where}: point_b"),
+    )
 
 
 def load_marker_map(path: str | Path) -> MarkerMap:
@@ -130,7 +140,9 @@ def load_marker_map(path: str | Path) -> MarkerMap:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f" at line {mark.line + 1}" if mark is not None else ""
-        raise Recon3dError(f"{path}: malformed YAML{line}: {getattr(exc, 'problem', exc)}") from None
+        raise Recon3dError(
+            f"{path}: malformed YAML{line}: {getattr(exc, 'problem', exc)}"
+        ) from None
     except UnicodeDecodeError:
         raise Recon3dError(f"{path}: not a text file") from None
     if not isinstance(doc, dict) or "markers" not in doc:
@@ -138,14 +150,17 @@ def load_marker_map(path: str | Path) -> MarkerMap:
     unknown = set(doc) - {"markers", "constraints"}
     if unknown:
         key = sorted(map(str, unknown))[0]
-        raise Recon3dError(f"{path}: unknown top-level key {key!r}{suggest(key, ['markers', 'constraints'])}")
+        raise Recon3dError(
+            f"{path}: unknown top-level key {key!r}{suggest(key, ['markers', 'constraints'])}"
+        )
     entries = doc["markers"]
     if not isinstance(entries, dict) or not entries:
-        raise Recon3dError(f"{path}: 'markers' must be a non-empty mapping of name → {{frame, position}}")
+        raise Recon3dError(
+            f"{path}: 'markers' must be a non-empty mapping of name → {{frame, position}}"
+        )
     markers = tuple(_marker(str(path), name, entry) for name, entry in entries.items())
     raw = doc.get("constraints") or []
     if not isinstance(raw, list):
         raise Recon3dError(f"{path}: 'constraints' must be a list")
     constraints = tuple(_constraint(str(path), k, c) for k, c in enumerate(raw))
     return MarkerMap(markers, constraints, str(path))
-

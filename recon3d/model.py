@@ -48,7 +48,9 @@ def share_dir() -> Path:
     try:
         files = importlib.metadata.files("example-robot-data") or []
     except importlib.metadata.PackageNotFoundError as exc:
-        raise Recon3dError("example-robot-data is not installed (pip install example-robot-data)") from exc
+        raise Recon3dError(
+            "example-robot-data is not installed (pip install example-robot-data)"
+        ) from exc
     for f in files:
         if str(f).endswith(suffix):
             return Path(str(f.locate())).resolve().parents[4]
@@ -121,7 +123,11 @@ class Skeleton:
         """True for the q entries that are angles of 1-dof revolute joints [rad] (degrees in .mot)."""
         mask = np.zeros(self.model.nq, dtype=bool)
         for joint in list(self.model.joints)[1:]:
-            if joint.nq == 1 and "JointModelR" in joint.shortname() and "P" not in joint.shortname():
+            if (
+                joint.nq == 1
+                and "JointModelR" in joint.shortname()
+                and "P" not in joint.shortname()
+            ):
                 mask[joint.idx_q] = True
         return mask
 

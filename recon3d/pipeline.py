@@ -75,10 +75,17 @@ def marker_residuals(kin: Kinematics, q: np.ndarray, measured: np.ndarray) -> np
     return np.linalg.norm(measured - kin.marker_trajectory(q), axis=2)
 
 
-def run_fit(skeleton: Skeleton, marker_map: MarkerMap, trial: Trial, *, method: str = "gn",
-            marker_noise: float | None = None, process_noise: float | None = None,
-            settings: GNSettings | None = None,
-            progress: Callable[[int], None] | None = None) -> FitResult:
+def run_fit(
+    skeleton: Skeleton,
+    marker_map: MarkerMap,
+    trial: Trial,
+    *,
+    method: str = "gn",
+    marker_noise: float | None = None,
+    process_noise: float | None = None,
+    settings: GNSettings | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> FitResult:
     """Reconstruct ``trial`` with ``method``.
 
     Args:
@@ -107,16 +114,36 @@ def run_fit(skeleton: Skeleton, marker_map: MarkerMap, trial: Trial, *, method: 
         reasons = sorted(set(gn.status))
         raise Recon3dError(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})")
     if method == "gn":
-        return FitResult(method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn,
-                         gn.solve_seconds)
+        return FitResult(
+            method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn, gn.solve_seconds
+        )
     from .solvers.ukf import run_filter
 
     rate = trial.rate
     if rate <= 0:
         raise Recon3dError(f"{trial.source}: the filters need at least two frames")
-    fr = run_filter(kin, measured, weights, rate, gn, smooth=method == "smooth",
-                    marker_noise=marker_noise, process_noise=process_noise)
+    fr = run_filter(
+        kin,
+        measured,
+        weights,
+        rate,
+        gn,
+        smooth=method == "smooth",
+        marker_noise=marker_noise,
+        process_noise=process_noise,
+    )
     status = [CONVERGED] * trial.n_frames
-    return FitResult(method, kin, trial, match, measured, fr.q, status,
-                     marker_residuals(kin, fr.q, measured), gn, gn.solve_seconds + fr.solve_seconds,
-                     std=fr.std, filter=fr)
+    return FitResult(
+        method,
+        kin,
+        trial,
+        match,
+        measured,
+        fr.q,
+        status,
+        marker_residuals(kin, fr.q, measured),
+        gn,
+        gn.solve_seconds + fr.solve_seconds,
+        std=fr.std,
+        filter=fr,
+    )

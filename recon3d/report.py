@@ -41,8 +41,9 @@ def build_report(result: FitResult) -> dict:
     n = result.trial.n_frames
     time = result.trial.time
     v_names = result.skeleton.v_names
-    failures = [{"frame": int(k), "time": float(time[k]), "reason": result.status[k]}
-                for k in result.failed]
+    failures = [
+        {"frame": int(k), "time": float(time[k]), "reason": result.status[k]} for k in result.failed
+    ]
     report = {
         "method": result.method,
         "trial": result.trial.source,
@@ -53,14 +54,21 @@ def build_report(result: FitResult) -> dict:
         "failures": failures,
         "marker_rms_mm": _mm(res),
         "markers": {
-            name: {"rms_mm": _mm(res[:, j]), "max_mm": _max_mm(res[:, j]),
-                   "missing_frames": int(np.sum(~np.isfinite(result.measured[:, j]).any(axis=1)))}
+            name: {
+                "rms_mm": _mm(res[:, j]),
+                "max_mm": _max_mm(res[:, j]),
+                "missing_frames": int(np.sum(~np.isfinite(result.measured[:, j]).any(axis=1))),
+            }
             for j, name in enumerate(names)
         },
-        "preflight": {"matched": list(result.match.matched), "missing": list(result.match.missing),
-                      "unused": list(result.match.unused)},
+        "preflight": {
+            "matched": list(result.match.matched),
+            "missing": list(result.match.missing),
+            "unused": list(result.match.unused),
+        },
         "iterations_per_frame": float(np.mean(result.gn.iterations[result.gn.iterations > 0]))
-        if np.any(result.gn.iterations > 0) else 0.0,
+        if np.any(result.gn.iterations > 0)
+        else 0.0,
         "solve_seconds": result.solve_seconds,
         "frames_per_second": n / result.solve_seconds if result.solve_seconds > 0 else None,
         "jumps": [dict(j, coordinate=v_names[j["coordinate"]]) for j in result.gn.jumps],
@@ -77,13 +85,15 @@ def build_report(result: FitResult) -> dict:
         nis = np.asarray(fr.nis)
         dof = np.asarray(fr.nis_dof)
         ok = np.isfinite(nis)
-        report.update({
-            "marker_noise_m": fr.marker_noise_m,
-            "process_noise": fr.process_noise,
-            "noise_estimated": fr.noise_estimated,
-            "nis_mean": float(np.mean(nis[ok])) if ok.any() else None,
-            "nis_expected": float(np.mean(dof[ok])) if ok.any() else None,
-        })
+        report.update(
+            {
+                "marker_noise_m": fr.marker_noise_m,
+                "process_noise": fr.process_noise,
+                "noise_estimated": fr.noise_estimated,
+                "nis_mean": float(np.mean(nis[ok])) if ok.any() else None,
+                "nis_expected": float(np.mean(dof[ok])) if ok.any() else None,
+            }
+        )
         report["per_frame"]["nis"] = nis.tolist()
     return _clean(report)
 
@@ -112,7 +122,8 @@ def summary(result: FitResult) -> str:
     ]
     if result.gn.jumps:
         fixed = sum(j["resolved"] for j in result.gn.jumps)
-        rows.insert(3, ("jumps", f"{len(result.gn.jumps)} detected, {fixed} re-solved (see report)"))
+        rows.insert(
+            3, ("jumps", f"{len(result.gn.jumps)} detected, {fixed} re-solved (see report)")
+        )
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
-

@@ -26,8 +26,16 @@ class SyntheticTrial:
     noise_m: float
 
 
-def walking_motion(skeleton: Skeleton, seconds: float, rate: float, *, speed: float = 1.2,
-                   turn_radius: float = 2.0, cadence_hz: float = 0.9, seed: int = 0) -> np.ndarray:
+def walking_motion(
+    skeleton: Skeleton,
+    seconds: float,
+    rate: float,
+    *,
+    speed: float = 1.2,
+    turn_radius: float = 2.0,
+    cadence_hz: float = 0.9,
+    seed: int = 0,
+) -> np.ndarray:
     """A walking-like trajectory (n, nq): the root walks a circle (so its yaw passes through ±π many
     times), bobs and sways; every limited 1-dof joint oscillates at the gait frequency around the
     middle of its range, with seeded phases, within its limits. Returns configurations on the
@@ -39,12 +47,15 @@ def walking_motion(skeleton: Skeleton, seconds: float, rate: float, *, speed: fl
     rng = np.random.default_rng(seed)
     Q = np.tile(pin.neutral(model), (n, 1))
     limits = JointLimits.from_model(model)
-    for i, lo, hi in zip(np.arange(model.nq)[limits.q_index], limits.lower, limits.upper, strict=True):
+    for i, lo, hi in zip(
+        np.arange(model.nq)[limits.q_index], limits.lower, limits.upper, strict=True
+    ):
         centre = np.clip(0.0, lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo))
         amplitude = min(0.45, 0.25 * (hi - lo))
         phase, harmonic = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.3)
-        Q[:, i] = centre + amplitude * (np.sin(w * t + phase) + harmonic * np.sin(2 * w * t + 2 * phase)) \
-            / (1 + harmonic)
+        Q[:, i] = centre + amplitude * (
+            np.sin(w * t + phase) + harmonic * np.sin(2 * w * t + 2 * phase)
+        ) / (1 + harmonic)
     if skeleton.root == "free":
         upright, height = _standing(skeleton)
         heading = speed * t / turn_radius
@@ -73,9 +84,17 @@ def _standing(skeleton: Skeleton) -> tuple[np.ndarray, float]:
     return upright, float(0.05 - (points @ upright.T)[:, 2].min())
 
 
-def simulate(kin: Kinematics, truth: np.ndarray, rate: float, *, noise_m: float = 0.0,
-             gaps: bool = False, dropout: float = 0.0, placement_error_m: float = 0.0,
-             seed: int = 0) -> SyntheticTrial:
+def simulate(
+    kin: Kinematics,
+    truth: np.ndarray,
+    rate: float,
+    *,
+    noise_m: float = 0.0,
+    gaps: bool = False,
+    dropout: float = 0.0,
+    placement_error_m: float = 0.0,
+    seed: int = 0,
+) -> SyntheticTrial:
     """Markers of ``kin`` along ``truth`` plus isotropic Gaussian noise ``noise_m`` [m].
 
     Args:
@@ -116,13 +135,24 @@ def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
     specs = []
     for spec, d in zip(kin.marker_map.markers, offsets_joint_frame, strict=True):
         frame = kin.model.frames[kin.model.getFrameId(spec.frame)]
-        specs.append(MarkerSpec(spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d,
-                                spec.weight))
-    return Kinematics(kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced"))
+        specs.append(
+            MarkerSpec(
+                spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d, spec.weight
+            )
+        )
+    return Kinematics(
+        kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced")
+    )
 
 
-def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
-                        turns_per_second: float = 1.0, phase: float = 0.0) -> np.ndarray:
+def crank_slider_motion(
+    kin: Kinematics,
+    seconds: float,
+    rate: float,
+    *,
+    turns_per_second: float = 1.0,
+    phase: float = 0.0,
+) -> np.ndarray:
     """The crank-slider of ``models/crank_slider.urdf`` driven by its crank angle
     φ₂(t) = ``phase`` + 2π ``turns_per_second`` t [rad], configurations (n, nq).
 
@@ -136,8 +166,9 @@ def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
         Recon3dError: the coupler cannot reach the slider line at some crank angle.
     """
     model = kin.model
-    crank, coupler, slider = (model.getJointId(name)
-                              for name in ("crank_angle", "coupler_angle", "slider_position"))
+    crank, coupler, slider = (
+        model.getJointId(name) for name in ("crank_angle", "coupler_angle", "slider_position")
+    )
     closure = kin.marker_map.constraints[0]
 
     def in_joint_frame(frame: str, point: np.ndarray) -> np.ndarray:
@@ -146,8 +177,9 @@ def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
     pivot = model.jointPlacements[crank].translation
     tip = model.jointPlacements[coupler].translation
     end = in_joint_frame(closure.frame_a, closure.point_a)
-    pin_at_zero = model.jointPlacements[slider].translation + in_joint_frame(closure.frame_b,
-                                                                             closure.point_b)
+    pin_at_zero = model.jointPlacements[slider].translation + in_joint_frame(
+        closure.frame_b, closure.point_b
+    )
     t = np.arange(max(int(round(seconds * rate)), 1)) / rate
     phi2 = phase + 2 * np.pi * turns_per_second * t
     tip_x = pivot[0] + tip[0] * np.cos(phi2) - tip[1] * np.sin(phi2)
@@ -155,12 +187,15 @@ def crank_slider_motion(kin: Kinematics, seconds: float, rate: float, *,
     length, offset = np.hypot(end[0], end[1]), np.arctan2(end[1], end[0])
     reach = (pin_at_zero[1] - tip_y) / length
     if np.any(np.abs(reach) > 1):
-        raise Recon3dError(f"{kin.marker_map.source}: the coupler ({length:g} m) cannot reach the "
-                           "slider line at every crank angle")
+        raise Recon3dError(
+            f"{kin.marker_map.source}: the coupler ({length:g} m) cannot reach the "
+            "slider line at every crank angle"
+        )
     phi3 = np.arcsin(reach) - offset
     Q = np.tile(pin.neutral(model), (len(t), 1))
     Q[:, model.idx_qs[crank] : model.idx_qs[crank] + 2] = np.c_[np.cos(phi2), np.sin(phi2)]
-    Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[np.cos(phi3 - phi2),
-                                                                    np.sin(phi3 - phi2)]
+    Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[
+        np.cos(phi3 - phi2), np.sin(phi3 - phi2)
+    ]
     Q[:, model.idx_qs[slider]] = tip_x + length * np.cos(phi3 + offset) - pin_at_zero[0]
     return Q

@@ -92,6 +92,22 @@ def estimate_marker_noise(gn: TrajectoryFit, weights: np.ndarray, nv: int,
     return float(np.sqrt(squares[usable].sum() / dof[usable].sum()))
 
 
+def configuration_std(kin: Kinematics, Q: np.ndarray, visible: np.ndarray, weights: np.ndarray,
+                      sigma: float, dimension: int | None = None) -> np.ndarray:
+    """Standard deviations (n, nv) [rad or m] per tangent coordinate of σ² N (Nᵀ JᵀWJ N)⁻¹ Nᵀ at
+    each configuration of ``Q`` (n, nq) with that frame's ``visible`` (n, m) markers: at the true
+    configurations, the per-frame Cramér–Rao bound. NaN rows where ``Q`` is NaN or the information
+    matrix cannot be inverted. ``dimension``: as in ``frame_covariance`` (per frame when None)."""
+    std = np.full((len(Q), kin.nv), np.nan)
+    for k in np.flatnonzero(np.isfinite(Q).all(axis=1)):
+        try:
+            cov = frame_covariance(kin, Q[k], visible[k], weights, sigma, dimension)
+        except np.linalg.LinAlgError:
+            continue
+        std[k] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return std
+
+
 def gn_std(kin: Kinematics, gn: TrajectoryFit, weights: np.ndarray,
            sigma: float | None = None) -> np.ndarray:
     """Standard deviations (n, nv) [rad or m] of a Gauss–Newton fit per tangent coordinate, from
@@ -99,17 +115,12 @@ def gn_std(kin: Kinematics, gn: TrajectoryFit, weights: np.ndarray,
     the frames that were not solved. ``sigma`` [m] is estimated from the residuals when None."""
     weights = np.asarray(weights, dtype=float)
     solved = [k for k, s in enumerate(gn.status) if s == CONVERGED]
-    std = np.full((len(gn.status), kin.nv), np.nan)
     if not solved:
-        return std
+        return np.full((len(gn.status), kin.nv), np.nan)
+    Q = np.full_like(gn.q, np.nan)
+    Q[solved] = gn.q[solved]
     dimension = loop_dimension(kin, gn.q[solved[0]])
     if sigma is None:
         sigma = estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
     visible = np.isfinite(gn.residuals) & (weights > 0)[None, :]
-    for k in solved:
-        try:
-            cov = frame_covariance(kin, gn.q[k], visible[k], weights, sigma, dimension)
-        except np.linalg.LinAlgError:
-            continue
-        std[k] = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return std
+    return configuration_std(kin, Q, visible, weights, sigma, dimension)

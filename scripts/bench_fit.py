@@ -64,16 +64,22 @@ def main() -> None:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     ok = np.isfinite(fit.q).all(axis=1)
-    err = np.array([pin.difference(skeleton.model, a, b) for a, b in zip(truth[ok], fit.q[ok], strict=True)])
+    err = np.array(
+        [pin.difference(skeleton.model, a, b) for a, b in zip(truth[ok], fit.q[ok], strict=True)]
+    )
     rms = np.sqrt(np.mean(err**2, axis=0))
     ratio = rms / crlb(kin, truth[ok], sim.trial.positions[ok], args.noise_mm / 1000)
-    print(f"| model | nv | markers | frames | noise | frames/s (median of {args.runs}) | best | "
-          "iterations/frame | failed | RMS/CRB median | RMS/CRB max | peak memory (n, n/10) |")
+    print(
+        f"| model | nv | markers | frames | noise | frames/s (median of {args.runs}) | best | "
+        "iterations/frame | failed | RMS/CRB median | RMS/CRB max | peak memory (n, n/10) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    print(f"| {args.model} | {kin.nv} | {kin.n_markers} | {n} | {args.noise_mm} mm | "
-          f"{statistics.median(rates):,.0f} | {max(rates):,.0f} | {fit.iterations[ok].mean():.2f} | "
-          f"{len(fit.failed)} | {np.median(ratio):.3f} | {ratio.max():.3f} | "
-          f"{peak / 1e6:.1f} MB, {peak_tenth / 1e6:.1f} MB |")
+    print(
+        f"| {args.model} | {kin.nv} | {kin.n_markers} | {n} | {args.noise_mm} mm | "
+        f"{statistics.median(rates):,.0f} | {max(rates):,.0f} | {fit.iterations[ok].mean():.2f} | "
+        f"{len(fit.failed)} | {np.median(ratio):.3f} | {ratio.max():.3f} | "
+        f"{peak / 1e6:.1f} MB, {peak_tenth / 1e6:.1f} MB |"
+    )
 
 
 if __name__ == "__main__":

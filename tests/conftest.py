@@ -19,15 +19,22 @@ def leg():
     return skeleton, marker_map, Kinematics(skeleton, marker_map)
 
 
-def crlb_std(kin: Kinematics, truth: np.ndarray, positions: np.ndarray, sigma: float,
-             weights: np.ndarray | None = None) -> np.ndarray:
+def crlb_std(
+    kin: Kinematics,
+    truth: np.ndarray,
+    positions: np.ndarray,
+    sigma: float,
+    weights: np.ndarray | None = None,
+) -> np.ndarray:
     """Per-coordinate Cramér–Rao bound [rad or m]: sqrt of the frame-average of σ²(JᵀWJ)⁻¹,
     J the visible markers' Jacobian at the true configuration of each frame."""
     w = np.ones(kin.n_markers) if weights is None else weights
     variances = []
     for q, z in zip(truth, positions, strict=True):
         visible = np.all(np.isfinite(z), axis=1)
-        J = (kin.evaluate(q).marker_jacobian * (np.sqrt(w) * visible)[:, None, None]).reshape(-1, kin.nv)
+        J = (kin.evaluate(q).marker_jacobian * (np.sqrt(w) * visible)[:, None, None]).reshape(
+            -1, kin.nv
+        )
         variances.append(np.diag(np.linalg.inv(J.T @ J)))
     return sigma * np.sqrt(np.mean(variances, axis=0))
 

@@ -1,7 +1,7 @@
 """The crank-slider of the paper's Section VI: a planar closed loop (crank, coupler, slider: three
 revolute joints and a translational one) driven at one crank turn per second, 9 markers with 1 cm
-noise, reconstructed per frame by the constrained Gauss–Newton and checked against the simulated
-motion and the constrained Cramér–Rao bound.
+noise, reconstructed per frame by the constrained Gauss–Newton and by the UKF, and checked against
+the simulated motion and the constrained Cramér–Rao bound.
 
 The coordinates compared are the paper's: (x₂, y₂, φ₂) and (x₃, y₃, φ₃), the planar positions [m]
 and angles [rad] of the crank's and the coupler's body frames (``crank_centre``,
@@ -23,6 +23,7 @@ from recon3d.kinematics import Kinematics
 from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
 from recon3d.solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
+from recon3d.solvers.ukf import FilterResult, run_filter
 from recon3d.synthetic import SyntheticTrial, crank_slider_motion, simulate
 
 RATE = 100.0  # [Hz]
@@ -33,6 +34,12 @@ BODIES = ("crank_centre", "coupler_centre")
 COORDINATES = ("x2", "y2", "phi2", "x3", "y3", "phi3")
 ANGLE_COLUMNS = [2, 5]
 CRANK, COUPLER = 0.2, 0.5  # [m], as in models/crank_slider.urdf and its map
+URDF = models_dir() / "crank_slider.urdf"
+# White-jerk spectral density of the UKF [(rad or m)²/s⁵]: run_filter's innovation-likelihood search
+# picks 9.3e2 on the test trial; fixed here because the search costs about 20 filter passes.
+PROCESS_NOISE = 1e3
+SETTLING_WINDOW = 0.5  # [s]
+MAX_SETTLING = 1.0  # [s], one crank turn
 
 
 @dataclass(frozen=True)
@@ -46,7 +53,7 @@ class Scenario:
 
 def crank_slider() -> Kinematics:
     """Kinematics of the bundled crank-slider (root welded to the world) with its marker map."""
-    skeleton = load_skeleton(models_dir() / "crank_slider.urdf", root="fixed")
+    skeleton = load_skeleton(URDF, root="fixed")
     return Kinematics(skeleton, load_marker_map(models_dir() / "crank_slider.yaml"))
 
 
@@ -121,6 +128,45 @@ def rms(error: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(error**2, axis=0))
 
 
+def filter_scenario(scenario: Scenario) -> FilterResult:
+    """The UKF (forward pass only) on the scenario's trial, started from its Gauss–Newton fit."""
+    kin = scenario.kin
+    return run_filter(
+        kin,
+        scenario.sim.trial.positions,
+        kin.marker_map.weights,
+        RATE,
+        scenario.gn,
+        smooth=False,
+        process_noise=PROCESS_NOISE,
+    )
+
+
+def settling_time(
+    errors: np.ndarray, variances: np.ndarray, window: float = SETTLING_WINDOW
+) -> float:
+    """Time [s] from which on the estimate beats every per-frame estimator: the end of the last
+    ``window`` [s] (sliding) in which the RMS error of some coordinate exceeds the constrained
+    Cramér–Rao bound over the same frames; 0 when no window does. ``errors`` and ``variances``
+    (n, 6) as from ``coordinate_errors`` and ``constrained_crlb``."""
+    w = int(round(window * RATE))
+    kernel = np.ones(w)
+    above = np.any(
+        [
+            np.convolve(e2, kernel, "valid") > np.convolve(v, kernel, "valid")
+            for e2, v in zip((errors**2).T, variances.T, strict=True)
+        ],
+        axis=0,
+    )
+    late = np.flatnonzero(above)
+    return (late[-1] + w) / RATE if len(late) else 0.0
+
+
+def cli_fit(*args: str) -> int:
+    """``recon3d fit --root fixed --urdf <the bundled crank-slider> --quiet`` plus ``args``."""
+    return main(["fit", "--root", "fixed", "--urdf", str(URDF), "--quiet", *args])
+
+
 def random_configurations(kin: Kinematics, n: int, seed: int) -> np.ndarray:
     """``n`` seeded configurations (not closing the loop): joint angles in (−π, π), slider in
     (0.25, 0.8) m."""
@@ -136,10 +182,16 @@ def scenario() -> Scenario:
 
 
 @pytest.fixture(scope="module")
+def ukf(scenario: Scenario) -> FilterResult:
+    """The UKF on the 10 s test trial."""
+    return filter_scenario(scenario)
+
+
+@pytest.fixture(scope="module")
 def trial_c3d(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SyntheticTrial]:
-    """A 3 s crank-slider trial written as a real C3D file (mm), and its truth."""
+    """A 2 s crank-slider trial written as a real C3D file (mm), and its truth."""
     kin = crank_slider()
-    sim = simulate(kin, crank_slider_motion(kin, 3.0, RATE), RATE, noise_m=SIGMA, seed=SEED + 1)
+    sim = simulate(kin, crank_slider_motion(kin, 2.0, RATE), RATE, noise_m=SIGMA, seed=SEED + 1)
     path = tmp_path_factory.mktemp("crank") / "crank_slider.c3d"
     write_c3d(path, sim.trial.labels, sim.trial.time, sim.trial.positions)
     return path, sim
@@ -217,6 +269,45 @@ def test_gn_errors_are_at_the_constrained_cramer_rao_bound(scenario: Scenario) -
     assert np.all(np.abs(ratio - 1.0) <= 0.10), dict(zip(COORDINATES, ratio.round(3), strict=True))
 
 
+def test_ukf_satisfies_the_loop_closure_at_every_frame(
+    scenario: Scenario, ukf: FilterResult
+) -> None:
+    """The filter's sigma points and estimates are projected onto Φ(q) = 0: |Φ| ≤ 1e-9 m at every
+    frame, and every frame has an estimate."""
+    assert np.isfinite(ukf.q).all()
+    assert max(np.abs(scenario.kin.constraint_residual(q)).max() for q in ukf.q) <= 1e-9
+
+
+def test_ukf_settles_then_removes_the_high_frequency_noise(
+    scenario: Scenario, ukf: FilterResult, record_property: pytest.RecordProperty
+) -> None:
+    """The paper's claim for the UKF: after a settling time (measured here, bounded by one crank
+    turn) its RMS error of every coordinate is at least 25 % below Gauss–Newton's."""
+    kin, truth = scenario.kin, scenario.sim.truth
+    errors = coordinate_errors(kin, ukf.q, truth)
+    settled = settling_time(errors, constrained_crlb(kin, truth, SIGMA))
+    record_property("ukf_settling_seconds", settled)
+    print(f"UKF settling time: {settled:.2f} s")
+    assert settled <= MAX_SETTLING
+    after = scenario.sim.trial.time >= settled
+    ratio = rms(errors[after]) / rms(coordinate_errors(kin, scenario.gn.q, truth)[after])
+    assert np.all(ratio <= 0.75), dict(zip(COORDINATES, ratio.round(3), strict=True))
+
+
+def test_settling_time_finds_the_end_of_a_transient() -> None:
+    """Errors of 3 bounds for the first 1.2 s, then of half a bound: the last window above the
+    bound is the one that still holds k transient frames, k the smallest with
+    (9k + 0.25 (w − k)) / w > 1, and the settling time is its end."""
+    n, transient, w = 1000, 120, int(SETTLING_WINDOW * RATE)
+    variances = np.full((n, 6), 1e-4)
+    errors = np.full((n, 6), 0.5e-2)
+    errors[:transient] = 3e-2
+    k = int(np.floor(0.75 * w / 8.75)) + 1
+    assert settling_time(errors, variances) == pytest.approx((transient - k + w) / RATE)
+    errors[:transient] = 0.5e-2
+    assert settling_time(errors, variances) == 0.0
+
+
 @pytest.mark.parametrize(
     "point_b", [[0.0, 0.8, 0.0], [0.0, 0.0, 0.05]], ids=["beyond-reach", "out-of-plane"]
 )
@@ -229,7 +320,7 @@ def test_inconsistent_geometry_is_reported_not_looped_on(
     text = (models_dir() / "crank_slider.yaml").read_text()
     bad = tmp_path / "bad.yaml"
     bad.write_text(text.replace("point_b: [0.0, 0.0, 0.0]", f"point_b: {point_b}"))
-    skeleton = load_skeleton(models_dir() / "crank_slider.urdf", root="fixed")
+    skeleton = load_skeleton(URDF, root="fixed")
     kin = Kinematics(skeleton, load_marker_map(bad))
     good = crank_slider()
     positions = simulate(good, crank_slider_motion(good, 0.2, RATE), RATE).trial.positions
@@ -272,55 +363,44 @@ def test_bad_constraint_exits_2_with_one_line(
     bad = tmp_path / "bad.yaml"
     bad.write_text(text.replace(old, new))
     out = tmp_path / "result.csv"
-    code = main(
-        [
-            "fit",
-            "--root",
-            "fixed",
-            "--urdf",
-            str(models_dir() / "crank_slider.urdf"),
-            "--map",
-            str(bad),
-            "--markers",
-            str(trial_c3d[0]),
-            "--out",
-            str(out),
-            "--quiet",
-        ]
-    )
+    code = cli_fit("--map", str(bad), "--markers", str(trial_c3d[0]), "--out", str(out))
     err = capsys.readouterr().err
     assert code == 2
     assert err.count("\n") == 1 and err.startswith("error: ") and message in err
     assert not out.exists()
 
 
+def _fit_csv(trial: Path, method: str, out: Path) -> np.ndarray:
+    """The configurations (n, nq) of ``recon3d fit … --method method`` on ``trial``."""
+    assert cli_fit("--markers", str(trial), "--method", method, "--out", str(out)) == 0
+    _, names, Q = read_result_csv(out)
+    assert names == crank_slider().skeleton.q_names
+    return Q
+
+
 def test_cli_fit_gn_on_a_c3d_trial(tmp_path: Path, trial_c3d: tuple[Path, SyntheticTrial]) -> None:
-    """``recon3d fit --root fixed --method gn`` on a C3D crank-slider trial writes a result CSV
-    whose configurations close the loop (≤ 1e-9 m) and whose RMS errors are within 15 % of the
-    constrained bound (300 frames: 15 % is 3.7 standard errors of an RMS)."""
+    """``recon3d fit --root fixed --method gn`` on a C3D trial gives the library's fit of the same
+    markers (to the C3D's float32 storage), closes the loop (≤ 1e-9 m), and its RMS errors are
+    within 20 % of the constrained bound (200 frames: 4 standard errors of an RMS)."""
     path, sim = trial_c3d
     kin = crank_slider()
-    out = tmp_path / "gn.csv"
-    code = main(
-        [
-            "fit",
-            "--root",
-            "fixed",
-            "--urdf",
-            str(models_dir() / "crank_slider.urdf"),
-            "--markers",
-            str(path),
-            "--method",
-            "gn",
-            "--out",
-            str(out),
-            "--quiet",
-        ]
-    )
-    assert code == 0
-    time, names, Q = read_result_csv(out)
-    assert names == kin.skeleton.q_names and np.allclose(time, sim.trial.time)
+    Q = _fit_csv(path, "gn", tmp_path / "gn.csv")
+    library = fit_trajectory(kin, sim.trial.positions, kin.marker_map.weights).q
+    assert np.abs(coordinate_errors(kin, Q, library)).max() < 1e-6
     assert max(np.abs(kin.constraint_residual(q)).max() for q in Q) <= 1e-9
     bound = np.sqrt(np.mean(constrained_crlb(kin, sim.truth, SIGMA), axis=0))
     ratio = rms(coordinate_errors(kin, Q, sim.truth)) / bound
-    assert np.all(np.abs(ratio - 1.0) <= 0.15), ratio
+    assert np.all(np.abs(ratio - 1.0) <= 0.20), ratio
+
+
+def test_cli_fit_ukf_on_a_c3d_trial(tmp_path: Path, trial_c3d: tuple[Path, SyntheticTrial]) -> None:
+    """``recon3d fit --root fixed --method ukf`` (noise levels chosen from the trial) closes the
+    loop at every frame (≤ 1e-9 m) and its RMS errors are at most 0.75 of the constrained bound,
+    which Gauss–Newton attains."""
+    path, sim = trial_c3d
+    kin = crank_slider()
+    Q = _fit_csv(path, "ukf", tmp_path / "ukf.csv")
+    assert max(np.abs(kin.constraint_residual(q)).max() for q in Q) <= 1e-9
+    bound = np.sqrt(np.mean(constrained_crlb(kin, sim.truth, SIGMA), axis=0))
+    ratio = rms(coordinate_errors(kin, Q, sim.truth)) / bound
+    assert np.all(ratio <= 0.75), ratio

@@ -34,8 +34,12 @@ def test_noiseless_trial_is_recovered(leg, walk) -> None:
     sim = simulate(kin, walk[:1000], RATE, noise_m=0.0, gaps=True, dropout=0.02, seed=1)
     fit = fit_trajectory(kin, sim.trial.positions, marker_map.weights)
     visible = np.isfinite(sim.trial.positions).all(axis=2)
-    rank = [np.linalg.matrix_rank((kin.evaluate(q).marker_jacobian * v[:, None, None]).reshape(-1, kin.nv))
-            for q, v in zip(sim.truth, visible, strict=True)]
+    rank = [
+        np.linalg.matrix_rank(
+            (kin.evaluate(q).marker_jacobian * v[:, None, None]).reshape(-1, kin.nv)
+        )
+        for q, v in zip(sim.truth, visible, strict=True)
+    ]
     unobservable = np.flatnonzero(np.array(rank) < kin.nv)
     assert 0 < len(unobservable) < 10
     assert list(fit.failed) == list(unobservable)
@@ -72,7 +76,7 @@ def test_quaternion_stays_unit_and_no_wrap_jumps(leg, walk) -> None:
     steps = np.abs(tangent_errors(skeleton.model, fit.q[:-1], fit.q[1:]))
     true_steps = np.abs(tangent_errors(skeleton.model, walk[:1999], walk[1:2000]))
     assert true_steps[:, 3:6].max() < 0.02
-    assert steps[:, 3:6].max() < 0.06   # noise-level changes only; a wrap-around would be ~2π
+    assert steps[:, 3:6].max() < 0.06  # noise-level changes only; a wrap-around would be ~2π
 
 
 def test_joint_limits_are_hard(leg, walk) -> None:
@@ -82,7 +86,7 @@ def test_joint_limits_are_hard(leg, walk) -> None:
     j = model.getJointId("knee_angle_r")
     iq = model.joints[j].idx_q
     truth = walk[:300].copy()
-    truth[:, iq] = model.lowerPositionLimit[iq] - 0.1   # hyper-extended beyond the limit
+    truth[:, iq] = model.lowerPositionLimit[iq] - 0.1  # hyper-extended beyond the limit
     sim = simulate(kin, truth, RATE, noise_m=0.0)
     fit = fit_trajectory(kin, sim.trial.positions, marker_map.weights)
     assert len(fit.failed) == 0
@@ -98,8 +102,9 @@ def test_start_outside_limits_is_projected(leg, walk) -> None:
     sim = simulate(kin, walk[:1], RATE)
     start = walk[0].copy()
     start[7:] = model.upperPositionLimit[7:] + 1.0
-    sol = FrameSolver(kin, marker_map.weights).solve(start, sim.trial.positions[0],
-                                                     np.ones(kin.n_markers, bool))
+    sol = FrameSolver(kin, marker_map.weights).solve(
+        start, sim.trial.positions[0], np.ones(kin.n_markers, bool)
+    )
     assert sol.status == CONVERGED
     np.testing.assert_allclose(pin.difference(model, walk[0], sol.q), 0.0, atol=1e-7)
 
@@ -110,8 +115,8 @@ def test_too_few_markers_fail_the_frame_and_the_next_recovers(leg, walk) -> None
     skeleton, marker_map, kin = leg
     sim = simulate(kin, walk[:200], RATE, noise_m=0.0)
     positions = sim.trial.positions.copy()
-    positions[50:60, 2:] = np.nan          # only two pelvis markers left
-    positions[120] = np.nan                # nothing at all
+    positions[50:60, 2:] = np.nan  # only two pelvis markers left
+    positions[120] = np.nan  # nothing at all
     fit = fit_trajectory(kin, positions, marker_map.weights)
     assert list(fit.failed) == [*range(50, 60), 120]
     assert {fit.status[k] for k in fit.failed} == {"too few visible markers"}
@@ -129,7 +134,7 @@ def test_flipped_start_is_caught_as_a_jump(leg, walk) -> None:
     assert fit.jumps == []
     kin_truth = truth.copy()
     iq = skeleton.model.joints[skeleton.model.getJointId("knee_angle_r")].idx_q
-    kin_truth[60:, iq] += 0.8   # the knee snaps 0.8 rad between two frames
+    kin_truth[60:, iq] += 0.8  # the knee snaps 0.8 rad between two frames
     sim2 = simulate(kin, kin_truth, RATE, noise_m=0.001, seed=3)
     fit2 = fit_trajectory(kin, sim2.trial.positions, marker_map.weights)
     assert [j["frame"] for j in fit2.jumps] == [60]

@@ -17,11 +17,16 @@ def _mixed_skeleton() -> Skeleton:
     """Free flyer → spherical → continuous (unbounded revolute) → prismatic, each with a body frame."""
     model = pin.Model()
     parent = 0
-    joints = [("root_joint", pin.JointModelFreeFlyer(), pin.SE3.Identity()),
-              ("shoulder", pin.JointModelSpherical(), pin.SE3(np.eye(3), np.array([0.1, 0.2, 0.0]))),
-              ("wheel", pin.JointModelRUBZ(), pin.SE3(pin.rpy.rpyToMatrix(0.3, 0.1, 0.0),
-                                                       np.array([0.0, 0.0, -0.3]))),
-              ("slide", pin.JointModelPY(), pin.SE3(np.eye(3), np.array([0.2, 0.0, 0.0])))]
+    joints = [
+        ("root_joint", pin.JointModelFreeFlyer(), pin.SE3.Identity()),
+        ("shoulder", pin.JointModelSpherical(), pin.SE3(np.eye(3), np.array([0.1, 0.2, 0.0]))),
+        (
+            "wheel",
+            pin.JointModelRUBZ(),
+            pin.SE3(pin.rpy.rpyToMatrix(0.3, 0.1, 0.0), np.array([0.0, 0.0, -0.3])),
+        ),
+        ("slide", pin.JointModelPY(), pin.SE3(np.eye(3), np.array([0.2, 0.0, 0.0]))),
+    ]
     for name, joint, placement in joints:
         parent = model.addJoint(parent, joint, placement, name)
         model.addJointFrame(parent)
@@ -34,8 +39,11 @@ def mixed() -> Kinematics:
     links = ["root_joint_link", "shoulder_link", "wheel_link", "slide_link"]
     rng = np.random.default_rng(3)
     markers = tuple(MarkerSpec(f"M{i}", links[i % 4], rng.uniform(-0.2, 0.2, 3)) for i in range(12))
-    constraints = (PointConstraint("wheel_link", np.array([0.1, 0.0, 0.05]),
-                                   "slide_link", np.array([0.0, 0.1, 0.0])),)
+    constraints = (
+        PointConstraint(
+            "wheel_link", np.array([0.1, 0.0, 0.05]), "slide_link", np.array([0.0, 0.1, 0.0])
+        ),
+    )
     return Kinematics(_mixed_skeleton(), MarkerMap(markers, constraints, "test"))
 
 
@@ -86,5 +94,7 @@ def test_marker_at_frame_origin_follows_frame_placement(leg) -> None:
     model, data = skeleton.model, skeleton.model.createData()
     q = pin.integrate(model, pin.neutral(model), np.full(kin.nv, -0.2))
     pin.framesForwardKinematics(model, data, q)
-    expected = np.array([data.oMf[model.getFrameId(m.frame)].act(m.position) for m in marker_map.markers])
+    expected = np.array(
+        [data.oMf[model.getFrameId(m.frame)].act(m.position) for m in marker_map.markers]
+    )
     np.testing.assert_allclose(kin.marker_positions(q), expected, atol=1e-14)

@@ -21,7 +21,7 @@ import pinocchio as pin
 from proxsuite import proxqp
 
 from ..kinematics import Kinematics
-from ..limits import UNBOUNDED, JointLimits
+from ..limits import JointLimits
 
 CONVERGED = "converged"
 _REFRESH = 25  # frames between fresh measurements of the convergence rate
@@ -91,7 +91,9 @@ class TrajectoryFit:
 class FrameSolver:
     """Constrained Gauss–Newton for one frame at a time, with a persistent warm-started QP."""
 
-    def __init__(self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None) -> None:
+    def __init__(
+        self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None
+    ) -> None:
         self.kin = kin
         self.settings = settings or GNSettings()
         self.model = kin.model
@@ -110,8 +112,15 @@ class FrameSolver:
         self._carried_rate: float | None = None
         self._carried_age = 0
 
-    def _qp_step(self, H: np.ndarray, g: np.ndarray, A: np.ndarray | None, b: np.ndarray | None,
-                 lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+    def _qp_step(
+        self,
+        H: np.ndarray,
+        g: np.ndarray,
+        A: np.ndarray | None,
+        b: np.ndarray | None,
+        lo: np.ndarray,
+        hi: np.ndarray,
+    ) -> np.ndarray | None:
         if not self._initialised:
             self.qp.init(H, g, A, b, None, None, None, l_box=lo, u_box=hi)
             self._initialised = True
@@ -199,7 +208,9 @@ class FrameSolver:
             if s.hard_limits:
                 q = self.limits.clip(q)
             move = float(dq @ (H @ dq))
-            cost = max(float(e.ravel() @ e.ravel()) + 2.0 * float(g @ dq) + move, 0.0)  # after the step
+            cost = max(
+                float(e.ravel() @ e.ravel()) + 2.0 * float(g @ dq) + move, 0.0
+            )  # after the step
             relative = s.relative_tolerance**2 * cost / dof
             rate = self._rate(it, move, previous_move, carry=relative > s.step_tolerance**2)
             # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
@@ -207,8 +218,10 @@ class FrameSolver:
             previous_move = move
             # With loop closures the accepted last step must be small enough that Φ, exact to first
             # order after it, stays below the tolerance (its second-order change ~ |δ|²).
-            small_phi = not self.n_eq or (np.max(np.abs(ev.phi)) < s.constraint_tolerance
-                                          and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance)
+            small_phi = not self.n_eq or (
+                np.max(np.abs(ev.phi)) < s.constraint_tolerance
+                and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance
+            )
             if small_phi and remaining < max(relative, s.step_tolerance**2):
                 # Residuals after the last step, to first order (the step is negligibly small).
                 residuals = np.linalg.norm(zf - ev.markers - ev.marker_jacobian @ dq, axis=1)
@@ -216,7 +229,9 @@ class FrameSolver:
                 return FrameSolution(q, it, CONVERGED, residuals, cost)
             if not math.isfinite(move):
                 break
-        reason = "constraints cannot be satisfied" if self.n_eq and not small_phi else "did not converge"
+        reason = (
+            "constraints cannot be satisfied" if self.n_eq and not small_phi else "did not converge"
+        )
         return FrameSolution(q, s.max_iterations, reason, np.full(len(z), np.nan), np.inf)
 
 
@@ -246,9 +261,13 @@ def initial_configuration(kin: Kinematics, z: np.ndarray, visible: np.ndarray) -
     return q
 
 
-def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
-                   settings: GNSettings | None = None,
-                   progress: Callable[[int], None] | None = None) -> TrajectoryFit:
+def fit_trajectory(
+    kin: Kinematics,
+    positions: np.ndarray,
+    weights: np.ndarray,
+    settings: GNSettings | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> TrajectoryFit:
     """Reconstruct every frame of a trial.
 
     Args:
@@ -279,8 +298,10 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
     t0 = time.perf_counter()
     for k in range(n):
         z, vis = positions[k], visible[k]
-        if not enough[k] or (prev is None and not solver.observable(initial := initial_configuration(
-                kin, z, vis), vis)):
+        if not enough[k] or (
+            prev is None
+            and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
+        ):
             sol = FrameSolution(Q[k], 0, "too few visible markers", residuals[k], np.inf)
         elif prev is None:
             solver.reset()
@@ -309,13 +330,22 @@ def fit_trajectory(kin: Kinematics, positions: np.ndarray, weights: np.ndarray,
         if progress is not None and (k % 256 == 255 or k == n - 1):
             progress(k + 1)
     seconds = time.perf_counter() - t0
-    return TrajectoryFit(Q, status, iterations, residuals, solver.limits.at_limit_trajectory(Q), jumps,
-                         seconds)
+    return TrajectoryFit(
+        Q, status, iterations, residuals, solver.limits.at_limit_trajectory(Q), jumps, seconds
+    )
 
 
-def _resolve_jump(solver: FrameSolver, sol: FrameSolution, prev: np.ndarray, z: np.ndarray,
-                  vis: np.ndarray, step: np.ndarray, bad: np.ndarray, k: int,
-                  jumps: list[dict]) -> tuple[FrameSolution, np.ndarray]:
+def _resolve_jump(
+    solver: FrameSolver,
+    sol: FrameSolution,
+    prev: np.ndarray,
+    z: np.ndarray,
+    vis: np.ndarray,
+    step: np.ndarray,
+    bad: np.ndarray,
+    k: int,
+    jumps: list[dict],
+) -> tuple[FrameSolution, np.ndarray]:
     """Re-solve a frame whose solution jumped away from the previous one; keep the better fit."""
     retry = solver.solve(prev, z, vis)
     resolved = retry.status == CONVERGED and retry.cost < sol.cost - 1e-12
@@ -323,5 +353,7 @@ def _resolve_jump(solver: FrameSolver, sol: FrameSolution, prev: np.ndarray, z: 
         sol = retry
         step = np.abs(pin.difference(solver.model, prev, sol.q))
     worst = int(np.argmax(np.where(bad, step, 0.0)))
-    jumps.append({"frame": k, "coordinate": worst, "size": float(step[worst]), "resolved": resolved})
+    jumps.append(
+        {"frame": k, "coordinate": worst, "size": float(step[worst]), "resolved": resolved}
+    )
     return sol, step

@@ -29,6 +29,7 @@ Cholesky columns these are exactly the full state's sigma points that move q, wh
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -55,13 +56,17 @@ SPREAD = math.sqrt(3.0)
 POINT_WEIGHT = 1.0 / 6.0
 # An innovation less likely than this under the filter restarts it from the Gauss–Newton fit.
 RESTART_PROBABILITY = 1e-6
-MEAN_TOLERANCE = 1e-6  # iterated mean: stop when the step is this fraction of the points' spread
+# Iterated mean: stop when the step is below this fraction of the points' spread; what remains is of
+# the order of the step times the spread (a Lie bracket), far below the statistical error.
+MEAN_TOLERANCE = 1e-3
 MEAN_ITERATIONS = 10
 NEWTON_ITERATIONS = 10
-# Process noise search: log10 of the jerk spectral density, a grid of decades then one parabolic step.
-LOG_JERK_GRID = np.arange(-1.0, 8.0)
-TUNING_FRAMES = 1200  # frames used to choose the process noise (spread over the trial in windows)
-TUNING_WINDOWS = 4
+# Process-noise search over log10 s: uphill in steps of a decade from LOG_JERK_START within
+# LOG_JERK_RANGE, then one parabolic step through the best decade and its neighbours.
+LOG_JERK_START = 3.0
+LOG_JERK_RANGE = (-3.0, 9.0)
+TUNING_FRAMES = 500  # frames used to choose s, in TUNING_WINDOWS windows spread over the trial
+TUNING_WINDOWS = 5
 
 
 @dataclass(frozen=True)
@@ -120,6 +125,12 @@ class LoopManifold:
         self.loops = kin.n_constraints > 0
         self.tolerance = GNSettings().constraint_tolerance
         self.identity = np.eye(kin.nv)
+        if not self.loops:  # the hot path of the prediction: no Python layer around integrate
+            self.move = functools.partial(pin.integrate, self.model)
+
+    def move(self, q: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """q ⊕ δ on the loops' manifold (the configuration only)."""
+        return self.retract(q, delta)[0]
 
     def project(self, q: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
         """The configuration on Φ = 0 near ``q`` and the kinematics there (None without loops)."""
@@ -276,9 +287,11 @@ class ManifoldUKF:
         # Only the first d columns of L and of −L move q (the Cholesky factor is lower triangular).
         moves_q = np.zeros(6 * d, dtype=bool)
         moves_q[:d] = moves_q[3 * d : 4 * d] = True
-        points = [space.retract(est.q, drift)[0]]
-        points += [space.retract(space.retract(est.q, dq[:, i])[0] if moves_q[i] else est.q,
-                                 steps[:, i])[0] for i in range(6 * d)]
+        # One projection per point (after both steps) keeps it on the loops to the same order.
+        move, integrate, model = space.move, pin.integrate, self.model
+        points = [move(est.q, drift)]
+        points += [move(integrate(model, est.q, dq[:, i]) if moves_q[i] else est.q, steps[:, i])
+                   for i in range(6 * d)]
         weights = np.full(6 * d + 1, POINT_WEIGHT)
         weights[0] = 1.0 - d
         mean, dev = _manifold_mean(self.model, points, weights)
@@ -323,7 +336,7 @@ class ManifoldUKF:
         configurations = [space.project(pred.q)]
         configurations += [space.retract(pred.q, sign * dq[:, j]) for sign in (1.0, -1.0)
                            for j in range(d)]
-        Z = np.array([space.markers(q, ev)[vis].ravel() for q, ev in configurations])
+        Z = np.array([space.markers(q, ev) for q, ev in configurations])[:, vis].reshape(2 * d + 1, -1)
         dZ = Z[1:] - Z[0]
         variance = np.repeat(self._variance[vis], 3)
         curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # |½(z₊ + z₋) − z₀|² / σ² per axis
@@ -358,9 +371,12 @@ class ManifoldUKF:
                                  - log_det_gn + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
-    def run(self, frames: range, jerk_density: float, keep_track: bool = False) -> ForwardPass:
+    def run(self, frames: range, jerk_density: float, keep_track: bool = False,
+            through_gn: bool = False) -> ForwardPass:
         """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
-        ``keep_track``, store what the smoother needs."""
+        ``keep_track``, store what the smoother needs. With ``through_gn`` every measurement enters
+        through its frame's Gauss–Newton solution (``gn_update``; frames it did not solve are only
+        predicted): the same likelihood to first order, at a fraction of the cost."""
         n, nq, nv, d = len(self.positions), self.kin.nq, self.kin.nv, self.d
         out = ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
                           np.zeros(n, dtype=int))
@@ -387,8 +403,11 @@ class ManifoldUKF:
             pred, cross = self.predict(est, process)
             chol = _cholesky(pred.cov)
             new = pred
-            if k > predicted_until and self.visible[k].any():
-                new, nis, rows, log_likelihood = self.update(pred, chol, k)
+            if k > predicted_until and self.visible[k].any() and (self.solved[k] or not through_gn):
+                if through_gn:
+                    new, nis, rows, log_likelihood = self.gn_update(pred, k)
+                else:
+                    new, nis, rows, log_likelihood = self.update(pred, chol, k)
                 out.log_likelihood += log_likelihood
                 if nis > self.gate[rows // 3] and self.can_start[k]:
                     out.restarts.append(k)
@@ -409,26 +428,32 @@ class ManifoldUKF:
         return out
 
     def choose_process_noise(self) -> float:
-        """Jerk spectral density s maximising the innovation likelihood on up to ``TUNING_FRAMES``
-        frames (windows spread over the trial): a grid of decades, then one parabolic step in
-        log10 s through the best grid value and its neighbours."""
+        """Jerk spectral density s [(rad or m)²/s⁵] maximising the innovation likelihood on up to
+        ``TUNING_FRAMES`` frames: uphill over decades of s, then a parabolic step in log10 s. The
+        measurements enter through their Gauss–Newton solutions (the likelihood agrees with the
+        markers' to first order, and the part it leaves out, the fit residuals, does not depend
+        on s)."""
         windows = _tuning_windows(len(self.positions))
+        values: dict[float, float] = {}
 
         def log_likelihood(log_s: float) -> float:
-            return sum(self.run(w, 10.0**log_s).log_likelihood for w in windows)
+            if log_s not in values:
+                values[log_s] = sum(self.run(w, 10.0**log_s, through_gn=True).log_likelihood
+                                    for w in windows)
+            return values[log_s]
 
-        grid = list(LOG_JERK_GRID)
-        values = [log_likelihood(g) for g in grid]
-        best = int(np.argmax(values))
-        if 0 < best < len(grid) - 1:
-            y0, y1, y2 = values[best - 1 : best + 2]
-            curvature = y0 - 2 * y1 + y2
+        low, high = LOG_JERK_RANGE
+        best = LOG_JERK_START
+        for direction in (1.0, -1.0):
+            while low <= best + direction <= high and \
+                    log_likelihood(best + direction) > log_likelihood(best):
+                best += direction
+        if low < best < high:
+            y0, y1, y2 = (log_likelihood(best + e) for e in (-1.0, 0.0, 1.0))
+            curvature = y0 - 2.0 * y1 + y2
             if curvature < 0:
-                vertex = grid[best] + 0.5 * (y0 - y2) / curvature
-                value = log_likelihood(vertex)
-                if value > values[best]:
-                    return 10.0**vertex
-        return 10.0 ** grid[best]
+                log_likelihood(best + 0.5 * (y0 - y2) / curvature)
+        return 10.0 ** max(values, key=values.get)
 
 
 def _tuning_windows(n: int) -> list[range]:

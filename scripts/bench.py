@@ -1,0 +1,318 @@
+"""Benchmark suite: speed, iterations, memory and accuracy of every method on every bundled model.
+
+    python scripts/bench.py [--quick] [--runs 5] [--seconds 60] [--scaling 10 60 600]
+                            [--long-runs 1] [--models leg crank_slider human]
+                            [--methods gn ukf smooth] [--out BENCHMARKS.md]
+
+Synthetic trials with known truth at 100 Hz: the leg (``models/leg.urdf``) and the full body
+(``human``) walk a circle (``walking_motion``) seen with 2 mm noise, a 0.6 s occlusion of one
+marker and 0.5 % random drop-outs; the crank-slider (``--root fixed``) turns once per second seen
+with 1 cm noise and no gaps, as in the paper. Each method runs through ``run_fit``, the product's
+whole fit. Per model and method, in the same run:
+
+- frames/s: frames / ``solve_seconds`` (the solve alone), median of ``--runs`` runs;
+- GN iterations per solved frame;
+- peak memory: ``tracemalloc`` peak (Python and NumPy allocations, not Pinocchio's or ProxSuite's
+  C++ heap) of one extra, untimed run, and that peak / frames;
+- accuracy: RMS over frames of ``pin.difference(truth, estimate)`` per tangent coordinate (all of
+  them, root translation and rotation included) over the root of the frame-average per-frame
+  Cramér–Rao variance σ²(JᵀWJ)⁻¹ at the true configuration with that frame's visible markers
+  (on the loop's null space for the crank-slider); the median and the max over coordinates. The
+  frames compared are those the method estimated and Gauss–Newton solved (where the bound exists).
+
+A second table repeats the fits at the ``--scaling`` trial lengths (``--long-runs`` runs for
+trials longer than ``--seconds``): linear cost shows as constant µs/frame, flat memory as constant
+kB/frame. Gauss–Newton runs first for everything; ukf/smooth are included when importable. The
+solve is single-threaded (BLAS threads set to 1 below), so it uses one core.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import gc  # noqa: E402
+import importlib.util  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+from recon3d.kinematics import Kinematics  # noqa: E402
+from recon3d.markers import MarkerMap, load_marker_map  # noqa: E402
+from recon3d.model import Skeleton, default_map_path, load_skeleton, resolve_urdf  # noqa: E402
+from recon3d.pipeline import METHODS, FitResult, run_fit  # noqa: E402
+from recon3d.solvers.gauss_newton import CONVERGED  # noqa: E402
+from recon3d.synthetic import (  # noqa: E402
+    SyntheticTrial,
+    crank_slider_motion,
+    simulate,
+    walking_motion,
+)
+from recon3d.uncertainty import configuration_std  # noqa: E402
+
+RATE = 100.0  # [Hz]
+DROPOUT = 0.005  # probability that a marker is missing in a frame (trials with gaps)
+# Speed targets [frames/s] on one core, and the accuracy target (max RMS/CRB) that goes with them.
+SPEED_TARGETS = {("leg", "gn"): 5000, ("leg", "ukf"): 1500, ("leg", "smooth"): 800,
+                 ("human", "gn"): 2000, ("human", "smooth"): 200}
+BOUND_TARGETS = {("human", "gn"): 1.05}
+
+
+@dataclass(frozen=True)
+class Case:
+    """A bundled model and how its synthetic trials are made: noise σ [m], gaps, seed."""
+
+    name: str
+    root: str
+    noise_m: float
+    gaps: bool
+    seed: int
+
+    @property
+    def description(self) -> str:
+        """Noise and gaps in words."""
+        gaps = ", occlusion + 0.5 % drop-outs" if self.gaps else ", no gaps"
+        return f"σ {1000 * self.noise_m:g} mm{gaps}"
+
+
+CASES = {case.name: case for case in (Case("leg", "free", 0.002, True, 0),
+                                      Case("crank_slider", "fixed", 0.01, False, 3),
+                                      Case("human", "free", 0.002, True, 1))}
+
+
+@dataclass(frozen=True)
+class Model:
+    """A loaded case: skeleton, marker map and kinematics."""
+
+    case: Case
+    skeleton: Skeleton
+    marker_map: MarkerMap
+    kin: Kinematics
+
+    @classmethod
+    def load(cls, case: Case) -> Model:
+        """Load the bundled URDF and its marker map."""
+        skeleton = load_skeleton(case.name, root=case.root)
+        marker_map = load_marker_map(default_map_path(resolve_urdf(case.name), case.name))
+        return cls(case, skeleton, marker_map, Kinematics(skeleton, marker_map))
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A synthetic trial and its per-frame Cramér–Rao variances at the truth, (n, nv)."""
+
+    sim: SyntheticTrial
+    bound_variance: np.ndarray
+
+    @classmethod
+    def make(cls, model: Model, seconds: float) -> Reference:
+        """Simulate ``seconds`` of the case's motion and compute the bound frame by frame."""
+        case, kin = model.case, model.kin
+        if case.root == "fixed":
+            truth = crank_slider_motion(kin, seconds, RATE)
+        else:
+            truth = walking_motion(model.skeleton, seconds, RATE, seed=case.seed)
+        sim = simulate(kin, truth, RATE, noise_m=case.noise_m, gaps=case.gaps,
+                       dropout=DROPOUT if case.gaps else 0.0, seed=case.seed)
+        weights = model.marker_map.weights
+        visible = np.isfinite(sim.trial.positions).all(axis=2) & (weights > 0)[None, :]
+        std = configuration_std(kin, truth, visible, weights, case.noise_m)
+        return cls(sim, std**2)
+
+
+@dataclass(frozen=True)
+class Row:
+    """The measurements of one model, method and trial length."""
+
+    model: Model
+    method: str
+    seconds: float
+    frames: int
+    runs: int
+    frames_per_second: float
+    iterations: float | None
+    failed: int
+    peak_bytes: int
+    ratio_median: float
+    ratio_max: float
+
+    @property
+    def target(self) -> str:
+        """The speed (and accuracy) target of this model and method, and whether it is met."""
+        key = (self.model.case.name, self.method)
+        if key not in SPEED_TARGETS:
+            return ""
+        speed = SPEED_TARGETS[key]
+        text, met = f"≥ {speed:,} frames/s", self.frames_per_second >= speed
+        if key in BOUND_TARGETS:
+            text += f" at ≤ {BOUND_TARGETS[key]} × bound"
+            met = met and self.ratio_max <= BOUND_TARGETS[key]
+        return f"{text}: {'met' if met else 'not met'}"
+
+
+def bound_ratio(model: Model, reference: Reference, result: FitResult) -> np.ndarray:
+    """Per tangent coordinate, RMS error against the truth over the root mean Cramér–Rao variance,
+    on the frames the method estimated and Gauss–Newton solved, (nv,)."""
+    truth, variance = reference.sim.truth, reference.bound_variance
+    frames = (np.isfinite(result.q).all(axis=1) & np.isfinite(variance).all(axis=1)
+              & np.array([s == CONVERGED for s in result.gn.status]))
+    errors = np.array([pin.difference(model.skeleton.model, a, b)
+                       for a, b in zip(truth[frames], result.q[frames], strict=True)])
+    return np.sqrt(np.mean(errors**2, axis=0) / np.mean(variance[frames], axis=0))
+
+
+def fit(model: Model, reference: Reference, method: str) -> FitResult:
+    """One fit through the product path, after a garbage collection."""
+    gc.collect()
+    return run_fit(model.skeleton, model.marker_map, reference.sim.trial, method=method)
+
+
+def measure(model: Model, reference: Reference, method: str, runs: int) -> Row:
+    """Fit ``runs`` timed times and once under ``tracemalloc``; accuracy of the last timed fit."""
+    frames = reference.sim.trial.n_frames
+    rates = []
+    for _ in range(runs):
+        result = fit(model, reference, method)
+        rates.append(frames / result.solve_seconds)
+    tracemalloc.start()
+    fit(model, reference, method)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    solved = np.array([s == CONVERGED for s in result.gn.status])
+    iterations = float(result.gn.iterations[solved].mean()) if method == "gn" else None
+    ratio = bound_ratio(model, reference, result)
+    return Row(model, method, len(reference.sim.truth) / RATE, frames, runs,
+               statistics.median(rates), iterations,
+               int(np.sum(~np.isfinite(result.q).all(axis=1))), peak, float(np.median(ratio)),
+               float(ratio.max()))
+
+
+def markdown(header: list[str], lines: list[list[str]]) -> str:
+    """A markdown table."""
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(cells) + " |" for cells in lines]
+    return "\n".join(out)
+
+
+def model_cell(model: Model) -> str:
+    """Model name, size and trial noise."""
+    return (f"{model.case.name} (nv {model.kin.nv}, {model.kin.n_markers} markers, "
+            f"{model.case.description})")
+
+
+def main_table(rows: list[Row]) -> str:
+    """Speed, iterations, memory, accuracy and target per model and method."""
+    runs = rows[0].runs
+    header = ["model", "method", "frames", f"frames/s (median of {runs})", "µs/frame",
+              "GN iterations/frame", "failed frames", "peak memory", "per frame",
+              "RMS/CRB median", "RMS/CRB max", "target"]
+    lines = [[model_cell(r.model), r.method, f"{r.frames:,}", f"{r.frames_per_second:,.0f}",
+              f"{1e6 / r.frames_per_second:,.0f}",
+              "—" if r.iterations is None else f"{r.iterations:.2f}", f"{r.failed}",
+              f"{r.peak_bytes / 1e6:.1f} MB", f"{r.peak_bytes / r.frames / 1e3:.2f} kB",
+              f"{r.ratio_median:.3f}", f"{r.ratio_max:.3f}", r.target] for r in rows]
+    return markdown(header, lines)
+
+
+def scaling_table(rows: list[Row]) -> str:
+    """Cost and memory per frame against the trial length."""
+    header = ["model", "method", "trial", "frames", "runs", "frames/s (median)", "µs/frame",
+              "peak memory", "per frame", "RMS/CRB max"]
+    lines = [[r.model.case.name, r.method, f"{r.seconds:g} s", f"{r.frames:,}", f"{r.runs}",
+              f"{r.frames_per_second:,.0f}", f"{1e6 / r.frames_per_second:,.1f}",
+              f"{r.peak_bytes / 1e6:.1f} MB", f"{r.peak_bytes / r.frames / 1e3:.2f} kB",
+              f"{r.ratio_max:.3f}"] for r in rows]
+    return markdown(header, lines)
+
+
+def machine() -> str:
+    """CPU model and core count."""
+    cpuinfo = Path("/proc/cpuinfo")
+    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
+    names = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
+    return f"{names[0] if names else 'unknown CPU'}, {os.cpu_count()} cores"
+
+
+def available_methods(requested: list[str]) -> list[str]:
+    """The requested methods whose solvers can be imported (ukf/smooth need ``solvers.ukf``)."""
+    filters = importlib.util.find_spec("recon3d.solvers.ukf") is not None
+    if filters:
+        try:
+            import recon3d.solvers.ukf  # noqa: F401
+        except ImportError as error:
+            print(f"ukf/smooth left out: {error}", file=sys.stderr)
+            filters = False
+    return [m for m in requested if m == "gn" or filters]
+
+
+def parse_args() -> argparse.Namespace:
+    """Command-line options; ``--quick`` is a smoke run (5 s trials, 1 run, scaling 2, 5, 10 s)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", default=list(CASES), choices=list(CASES))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--seconds", type=float, default=60.0, help="main table trials [s]")
+    parser.add_argument("--runs", type=int, default=5, help="timed runs per row")
+    parser.add_argument("--scaling", type=float, nargs="*", default=[10.0, 60.0, 600.0],
+                        help="trial lengths of the scaling table [s] (none: no table)")
+    parser.add_argument("--scaling-methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--long-runs", type=int, default=1,
+                        help="timed runs for scaling trials longer than --seconds")
+    parser.add_argument("--quick", action="store_true", help="smoke run")
+    parser.add_argument("--out", type=Path, help="also write the tables to this markdown file")
+    args = parser.parse_args()
+    if args.quick:
+        args.seconds, args.runs, args.scaling, args.long_runs = 5.0, 1, [2.0, 5.0, 10.0], 1
+    return args
+
+
+def main() -> None:
+    """Measure every row (Gauss–Newton first), print the tables, optionally write them."""
+    args = parse_args()
+    methods = available_methods(args.methods)
+    models = {name: Model.load(CASES[name]) for name in args.models}
+    jobs = [(name, method, args.seconds, args.runs) for name in models for method in methods]
+    jobs += [(name, method, seconds, args.runs if seconds <= args.seconds else args.long_runs)
+             for name in models for method in methods if method in args.scaling_methods
+             for seconds in args.scaling if seconds != args.seconds]
+    jobs.sort(key=lambda job: job[1] != "gn")
+    references: dict[tuple[str, float], Reference] = {}
+    rows: dict[tuple[str, str, float], Row] = {}
+    load_start, start = os.getloadavg()[0], time.perf_counter()
+    for name, method, seconds, runs in jobs:
+        if (name, seconds) not in references:
+            references[(name, seconds)] = Reference.make(models[name], seconds)
+        row = measure(models[name], references[(name, seconds)], method, runs)
+        rows[(name, method, seconds)] = row
+        print(f"[{time.perf_counter() - start:7.1f} s] {name} {method} {seconds:g} s: "
+              f"{row.frames_per_second:,.0f} frames/s, RMS/CRB max {row.ratio_max:.3f}",
+              file=sys.stderr, flush=True)
+
+    main_rows = [rows[(name, m, args.seconds)] for name in models for m in methods]
+    scaling_rows = [rows[(name, m, s)] for name in models for m in methods
+                    if m in args.scaling_methods for s in sorted({*args.scaling, args.seconds})
+                    if (name, m, s) in rows and args.scaling]
+    text = [f"recon3d benchmarks, {datetime.date.today().isoformat()}: {machine()}, one core "
+            f"(single-threaded solve); load average {load_start:.2f} at the start, "
+            f"{os.getloadavg()[0]:.2f} at the end; {RATE:g} Hz synthetic trials of "
+            f"{args.seconds:g} s.", "", main_table(main_rows)]
+    if scaling_rows:
+        text += ["", f"Trial-length scaling ({args.long_runs} timed run(s) for trials longer "
+                 f"than {args.seconds:g} s):", "", scaling_table(scaling_rows)]
+    output = "\n".join(text)
+    print(output)
+    if args.out:
+        args.out.write_text(output + "\n")
+
+
+if __name__ == "__main__":
+    main()
