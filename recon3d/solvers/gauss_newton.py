@@ -24,6 +24,7 @@ from ..kinematics import Kinematics
 from ..limits import JointLimits
 
 CONVERGED = "converged"
+_UNSATISFIABLE = "constraints cannot be satisfied"
 _REFRESH = 25  # frames between fresh measurements of the convergence rate
 
 
@@ -91,9 +92,7 @@ class TrajectoryFit:
 class FrameSolver:
     """Constrained Gauss–Newton for one frame at a time, with a persistent warm-started QP."""
 
-    def __init__(
-        self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None
-    ) -> None:
+    def __init__(self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None) -> None:
         self.kin = kin
         self.settings = settings or GNSettings()
         self.model = kin.model
@@ -110,6 +109,7 @@ class FrameSolver:
         self._eye = np.eye(self.nv)
         self._observable: dict[bytes, bool] = {}
         self._carried_rate: float | None = None
+        self._elastic: proxqp.dense.QP | None = None
         self._carried_age = 0
 
     def _qp_step(
@@ -127,9 +127,29 @@ class FrameSolver:
         else:
             self.qp.update(H=H, g=g, A=A, b=b, l_box=lo, u_box=hi, update_preconditioner=False)
         self.qp.solve()
-        if self.qp.results.info.status != proxqp.PROXQP_SOLVED:
+        if self.qp.results.info.status == proxqp.PROXQP_SOLVED:
+            return self.qp.results.x
+        if A is None:
             return None
-        return self.qp.results.x
+        return self._elastic_step(H, g, A, b, lo, hi)
+
+    def _elastic_step(
+        self, H: np.ndarray, g: np.ndarray, A: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> np.ndarray | None:
+        """The step when the linearised loop closures cannot be met inside the bounds: the
+        equalities become a stiff penalty ρ‖Aδ − b‖² (always feasible), so Φ still shrinks."""
+        if self._elastic is None:
+            self._elastic = proxqp.dense.QP(self.nv, 0, 0, True)
+            self._elastic.settings.eps_abs = self.settings.qp_eps
+            self._elastic.settings.eps_rel = 0.0
+            self._elastic.settings.verbose = False
+        rho = 1e6 * max(H.trace() / self.nv, 1.0)
+        He, ge = H + rho * (A.T @ A), g - rho * (A.T @ b)
+        self._elastic.init(He, ge, None, None, None, None, None, l_box=lo, u_box=hi)
+        self._elastic.solve()
+        if self._elastic.results.info.status != proxqp.PROXQP_SOLVED:
+            return None
+        return self._elastic.results.x
 
     def _box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.settings.hard_limits:
@@ -190,6 +210,7 @@ class FrameSolver:
         A = b = None
         dof = max(3 * int(visible.sum()) - self.nv + self.n_eq, 1)
         previous_move = np.inf
+        phi_history: list[float] = []
         for it in range(1, s.max_iterations + 1):
             ev = self.kin.evaluate(q)
             e = (zf - ev.markers) * w[:, None]
@@ -202,15 +223,13 @@ class FrameSolver:
             lo, hi = self._box(q)
             dq = self._qp_step(H, g, A, b, lo, hi)
             if dq is None:
-                status = "constraints cannot be satisfied" if self.n_eq else "QP failed"
+                status = _UNSATISFIABLE if self.n_eq else "QP failed"
                 return FrameSolution(q, it, status, np.full(len(z), np.nan), np.inf)
             q = pin.integrate(self.model, q, dq)
             if s.hard_limits:
                 q = self.limits.clip(q)
             move = float(dq @ (H @ dq))
-            cost = max(
-                float(e.ravel() @ e.ravel()) + 2.0 * float(g @ dq) + move, 0.0
-            )  # after the step
+            cost = max(float(e.ravel() @ e.ravel()) + 2.0 * float(g @ dq) + move, 0.0)  # after the step
             relative = s.relative_tolerance**2 * cost / dof
             rate = self._rate(it, move, previous_move, carry=relative > s.step_tolerance**2)
             # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
@@ -218,10 +237,14 @@ class FrameSolver:
             previous_move = move
             # With loop closures the accepted last step must be small enough that Φ, exact to first
             # order after it, stays below the tolerance (its second-order change ~ |δ|²).
+            phi = float(np.max(np.abs(ev.phi))) if self.n_eq else 0.0
             small_phi = not self.n_eq or (
-                np.max(np.abs(ev.phi)) < s.constraint_tolerance
-                and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance
+                phi < s.constraint_tolerance and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance
             )
+            if self.n_eq:
+                phi_history.append(phi)
+                if _stalled(phi_history, s.constraint_tolerance):
+                    return FrameSolution(q, it, _UNSATISFIABLE, np.full(len(z), np.nan), np.inf)
             if small_phi and remaining < max(relative, s.step_tolerance**2):
                 # Residuals after the last step, to first order (the step is negligibly small).
                 residuals = np.linalg.norm(zf - ev.markers - ev.marker_jacobian @ dq, axis=1)
@@ -229,10 +252,15 @@ class FrameSolver:
                 return FrameSolution(q, it, CONVERGED, residuals, cost)
             if not math.isfinite(move):
                 break
-        reason = (
-            "constraints cannot be satisfied" if self.n_eq and not small_phi else "did not converge"
-        )
-        return FrameSolution(q, s.max_iterations, reason, np.full(len(z), np.nan), np.inf)
+        return FrameSolution(q, s.max_iterations, "did not converge", np.full(len(z), np.nan), np.inf)
+
+
+def _stalled(history: list[float], tolerance: float, window: int = 6) -> bool:
+    """Φ [m] above tolerance whose best value fell by less than 10 % in the last ``window`` iterations:
+    the loop closures cannot be met together (inconsistent geometry), so iterating is pointless."""
+    if len(history) <= window or history[-1] < max(tolerance, 1e-6):
+        return False
+    return min(history[-window:]) > 0.9 * min(history[:-window])
 
 
 def _rigid_fit(local: np.ndarray, measured: np.ndarray) -> pin.SE3:
@@ -299,8 +327,7 @@ def fit_trajectory(
     for k in range(n):
         z, vis = positions[k], visible[k]
         if not enough[k] or (
-            prev is None
-            and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
+            prev is None and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
         ):
             sol = FrameSolution(Q[k], 0, "too few visible markers", residuals[k], np.inf)
         elif prev is None:
@@ -353,7 +380,5 @@ def _resolve_jump(
         sol = retry
         step = np.abs(pin.difference(solver.model, prev, sol.q))
     worst = int(np.argmax(np.where(bad, step, 0.0)))
-    jumps.append(
-        {"frame": k, "coordinate": worst, "size": float(step[worst]), "resolved": resolved}
-    )
+    jumps.append({"frame": k, "coordinate": worst, "size": float(step[worst]), "resolved": resolved})
     return sol, step
