@@ -132,7 +132,8 @@ def run_fit(
         marker_noise=marker_noise,
         process_noise=process_noise,
     )
-    status = [CONVERGED] * trial.n_frames
+    # Frames before the filter could start (no three solved Gauss–Newton frames yet) are NaN rows.
+    status = [CONVERGED if np.isfinite(row).all() else "filter not started" for row in fr.q]
     return FitResult(
         method,
         kin,

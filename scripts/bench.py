@@ -1,8 +1,8 @@
 """Benchmark suite: speed, iterations, memory and accuracy of every method on every bundled model.
 
-    python scripts/bench.py [--quick] [--runs 5] [--seconds 60] [--scaling 10 60 600]
-                            [--long-runs 1] [--models leg crank_slider human]
-                            [--methods gn ukf smooth] [--out BENCHMARKS.md]
+    python scripts/bench.py [--quick] [--runs 5] [--seconds 60] [--models leg crank_slider human]
+                            [--methods gn ukf smooth] [--scaling 10 60 600] [--long-runs 1]
+                            [--long-cases leg:gn leg:smooth …] [--out BENCHMARKS.md]
 
 Synthetic trials with known truth at 100 Hz: the leg (``models/leg.urdf``) and the full body
 (``human``) walk a circle (``walking_motion``) seen with 2 mm noise, a 0.6 s occlusion of one
@@ -20,10 +20,11 @@ whole fit. Per model and method, in the same run:
   (on the loop's null space for the crank-slider); the median and the max over coordinates. The
   frames compared are those the method estimated and Gauss–Newton solved (where the bound exists).
 
-A second table repeats the fits at the ``--scaling`` trial lengths (``--long-runs`` runs for
-trials longer than ``--seconds``): linear cost shows as constant µs/frame, flat memory as constant
-kB/frame. Gauss–Newton runs first for everything; ukf/smooth are included when importable. The
-solve is single-threaded (BLAS threads set to 1 below), so it uses one core.
+A second table repeats the fits at the ``--scaling`` trial lengths: every model and method up to
+``--seconds``, and the ``--long-cases`` (default: all) at the longer ones, with ``--long-runs``
+timed runs. Linear cost shows as constant µs/frame, flat memory as constant kB/frame.
+Gauss–Newton runs first for everything; ukf/smooth are included when importable. The solve is
+single-threaded (BLAS threads set to 1 below), so it uses one core.
 """
 
 from __future__ import annotations
@@ -66,6 +67,14 @@ DROPOUT = 0.005  # probability that a marker is missing in a frame (trials with 
 SPEED_TARGETS = {("leg", "gn"): 5000, ("leg", "ukf"): 1500, ("leg", "smooth"): 800,
                  ("human", "gn"): 2000, ("human", "smooth"): 200}
 BOUND_TARGETS = {("human", "gn"): 1.05}
+LEGEND = ("frames/s: frames / solve time (the solve alone, no file IO), median of the timed runs; "
+          "µs/frame: its inverse. Peak memory: tracemalloc peak of one more, untimed run_fit "
+          "(Python and NumPy allocations; Pinocchio's and ProxSuite's C++ heap not counted); per "
+          "frame: peak / frames. RMS/CRB: per tangent coordinate (all nv, root included), the RMS "
+          "of pin.difference(truth, estimate) over the root of the frame-mean Cramér–Rao variance "
+          "σ²(JᵀWJ)⁻¹ at the truth with that frame's visible markers (on the loop's null space "
+          "for the crank-slider), on the frames Gauss–Newton solved; median and max over the "
+          "coordinates. GN iterations per solved frame.")
 
 
 @dataclass(frozen=True)
@@ -256,7 +265,8 @@ def available_methods(requested: list[str]) -> list[str]:
 
 
 def parse_args() -> argparse.Namespace:
-    """Command-line options; ``--quick`` is a smoke run (5 s trials, 1 run, scaling 2, 5, 10 s)."""
+    """Command-line options; ``--quick`` is a smoke run: 3 s trials, 1 run, scaling at 1, 3 and 6 s
+    (6 s for Gauss–Newton only)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", default=list(CASES), choices=list(CASES))
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
@@ -264,14 +274,21 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--runs", type=int, default=5, help="timed runs per row")
     parser.add_argument("--scaling", type=float, nargs="*", default=[10.0, 60.0, 600.0],
                         help="trial lengths of the scaling table [s] (none: no table)")
-    parser.add_argument("--scaling-methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--long-cases", nargs="+", metavar="MODEL:METHOD",
+                        help="model:method pairs run at scaling lengths above --seconds (default: "
+                        "all)")
     parser.add_argument("--long-runs", type=int, default=1,
                         help="timed runs for scaling trials longer than --seconds")
     parser.add_argument("--quick", action="store_true", help="smoke run")
     parser.add_argument("--out", type=Path, help="also write the tables to this markdown file")
     args = parser.parse_args()
     if args.quick:
-        args.seconds, args.runs, args.scaling, args.long_runs = 5.0, 1, [2.0, 5.0, 10.0], 1
+        args.seconds, args.runs, args.scaling, args.long_runs = 3.0, 1, [1.0, 3.0, 6.0], 1
+        args.long_cases = [f"{name}:gn" for name in args.models]
+    known = {f"{name}:{method}" for name in CASES for method in METHODS}
+    if args.long_cases and not set(args.long_cases) <= known:
+        parser.error(f"unknown --long-cases {sorted(set(args.long_cases) - known)} "
+                     f"(use model:method, e.g. leg:gn)")
     return args
 
 
@@ -280,10 +297,14 @@ def main() -> None:
     args = parse_args()
     methods = available_methods(args.methods)
     models = {name: Model.load(CASES[name]) for name in args.models}
-    jobs = [(name, method, args.seconds, args.runs) for name in models for method in methods]
-    jobs += [(name, method, seconds, args.runs if seconds <= args.seconds else args.long_runs)
-             for name in models for method in methods if method in args.scaling_methods
-             for seconds in args.scaling if seconds != args.seconds]
+    pairs = [(name, method) for name in models for method in methods]
+    long = [p for p in pairs if args.long_cases is None or ":".join(p) in args.long_cases]
+    lengths = sorted({*args.scaling, args.seconds}) if args.scaling else []
+    scaling = [(name, method, s) for name, method in pairs for s in lengths
+               if s <= args.seconds or (name, method) in long]
+    jobs = [(name, method, args.seconds, args.runs) for name, method in pairs]
+    jobs += [(name, method, s, args.runs if s <= args.seconds else args.long_runs)
+             for name, method, s in scaling if s != args.seconds]
     jobs.sort(key=lambda job: job[1] != "gn")
     references: dict[tuple[str, float], Reference] = {}
     rows: dict[tuple[str, str, float], Row] = {}
@@ -297,17 +318,16 @@ def main() -> None:
               f"{row.frames_per_second:,.0f} frames/s, RMS/CRB max {row.ratio_max:.3f}",
               file=sys.stderr, flush=True)
 
-    main_rows = [rows[(name, m, args.seconds)] for name in models for m in methods]
-    scaling_rows = [rows[(name, m, s)] for name in models for m in methods
-                    if m in args.scaling_methods for s in sorted({*args.scaling, args.seconds})
-                    if (name, m, s) in rows and args.scaling]
+    main_rows = [rows[(name, method, args.seconds)] for name, method in pairs]
+    scaling_rows = [rows[key] for key in scaling]
     text = [f"recon3d benchmarks, {datetime.date.today().isoformat()}: {machine()}, one core "
             f"(single-threaded solve); load average {load_start:.2f} at the start, "
             f"{os.getloadavg()[0]:.2f} at the end; {RATE:g} Hz synthetic trials of "
             f"{args.seconds:g} s.", "", main_table(main_rows)]
     if scaling_rows:
-        text += ["", f"Trial-length scaling ({args.long_runs} timed run(s) for trials longer "
-                 f"than {args.seconds:g} s):", "", scaling_table(scaling_rows)]
+        text += ["", "Trial-length scaling (runs: timed runs of the row):", "",
+                 scaling_table(scaling_rows)]
+    text += ["", LEGEND]
     output = "\n".join(text)
     print(output)
     if args.out:

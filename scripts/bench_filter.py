@@ -42,11 +42,13 @@ NOISE = 0.01  # [m]
 
 
 def cramer_rao_std(kin: Kinematics, truth: np.ndarray, visible: np.ndarray) -> np.ndarray:
-    """Per-coordinate bound [rad or m]: sqrt of the frame mean of σ² diag (JᵀJ)⁻¹ at the truth."""
+    """Per-coordinate bound [rad or m]: sqrt of the frame mean of σ² diag (JᵀJ)⁻¹ at the truth,
+    over the frames whose visible markers determine the configuration."""
     variances = []
     for q, vis in zip(truth, visible, strict=True):
         J = (kin.evaluate(q).marker_jacobian * vis[:, None, None]).reshape(-1, kin.nv)
-        variances.append(np.diag(np.linalg.inv(J.T @ J)))
+        if np.linalg.cond(J.T @ J) < 1e12:
+            variances.append(np.diag(np.linalg.inv(J.T @ J)))
     return NOISE * np.sqrt(np.mean(variances, axis=0))
 
 
@@ -62,14 +64,14 @@ def timed(kin: Kinematics, positions: np.ndarray, gn, smooth: bool, given: Filte
 
 def accuracy(kin: Kinematics, truth: np.ndarray, result: FilterResult, bound: np.ndarray,
              joints: np.ndarray) -> str:
-    """Joint-angle RMS over the bound (after 0.5 s), calibration, unit quaternions, largest jump."""
+    """Joint-angle RMS over the bound (after 0.5 s), calibration, unit quaternions, largest step
+    over the median step in any coordinate of q."""
     err = np.array([pin.difference(kin.model, a, b) for a, b in zip(truth, result.q, strict=True)])
     after = slice(int(0.5 * RATE), None)
     ratio = np.sqrt(np.mean(err[after][:, joints] ** 2)) / np.sqrt(np.mean(bound[joints] ** 2))
     worst = np.max(np.sqrt(np.mean(err[after][:, joints] ** 2, axis=0)) / bound[joints])
     inside = np.mean(np.abs(err) <= 2 * result.std)
-    step = np.abs(np.array([pin.difference(kin.model, a, b)
-                            for a, b in zip(result.q[:-1], result.q[1:], strict=True)]))
+    step = np.abs(np.diff(result.q, axis=0))  # in the coordinates of q (the result CSV's)
     jump = np.max(step.max(axis=0) / np.median(step, axis=0))
     quat = np.max(np.abs(np.linalg.norm(result.q[:, 3:7], axis=1) - 1.0))
     return (f"joint RMS/bound {ratio:.3f} (worst joint {worst:.3f}), within ±2σ {100 * inside:.1f} %, "

@@ -66,9 +66,7 @@ def test_fit_writes_every_output(leg, trial, tmp_path: Path, capsys) -> None:
     )
     assert rc == 0
     time, names, q = read_result_csv(out)
-    assert names == skeleton.q_names and names[:7] == [
-        f"root_joint:{c}" for c in "x y z qx qy qz qw".split()
-    ]
+    assert names == skeleton.q_names and names[:7] == [f"root_joint:{c}" for c in "x y z qx qy qz qw".split()]
     np.testing.assert_allclose(time, np.arange(300) / 100.0)
     assert np.isnan(q[40]).all() and np.isfinite(np.delete(q, 40, axis=0)).all()
     assert out.read_text().splitlines()[41] == "0.4" + "," * len(names)
@@ -82,10 +80,7 @@ def test_fit_writes_every_output(leg, trial, tmp_path: Path, capsys) -> None:
     assert report["markers"]["LASI"]["missing_frames"] == 60  # the 0.6 s gap
     assert report["markers"]["RPSI"]["missing_frames"] == 1  # frame 40
     assert report["frames_per_second"] > 0 and report["solve_seconds"] > 0
-    assert (
-        len(report["per_frame"]["status"]) == 300
-        and report["per_frame"]["marker_rms_mm"][40] is None
-    )
+    assert len(report["per_frame"]["status"]) == 300 and report["per_frame"]["marker_rms_mm"][40] is None
 
     mot = (tmp_path / "r.mot").read_text().splitlines()
     assert "inDegrees=yes" in mot and mot[mot.index("endheader") + 1].split("\t")[0] == "time"
@@ -135,17 +130,7 @@ def test_summary_and_preflight_are_printed(trial, tmp_path: Path, capsys) -> Non
     """Without --quiet: the pre-flight marker check, then a summary with the worst markers."""
     folder, _ = trial
     assert (
-        main(
-            [
-                "fit",
-                "--urdf",
-                LEG,
-                "--markers",
-                str(folder / "walk.c3d"),
-                "--out",
-                str(tmp_path / "r.csv"),
-            ]
-        )
+        main(["fit", "--urdf", LEG, "--markers", str(folder / "walk.c3d"), "--out", str(tmp_path / "r.csv")])
         == 0
     )
     out = capsys.readouterr().out
@@ -237,6 +222,4 @@ def test_console_command_reports_bad_input_without_traceback(tmp_path: Path) -> 
         text=True,
     )
     assert proc.returncode == 2
-    assert (
-        proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: ") and "URDF" in proc.stderr
-    )
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: ") and "URDF" in proc.stderr

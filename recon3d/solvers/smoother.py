@@ -76,8 +76,11 @@ class ForwardTrack:
         return np.eye(self.rates.shape[2]) if bases is None else bases[k]
 
 
-def tangent_std(basis: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Standard deviations (nv,) of δq = B η for η ~ N(0, cov[:d, :d]) [rad or m]."""
+def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
+    """Standard deviations (nv,) of δq = B η for η ~ N(0, cov[:d, :d]) [rad or m]; ``basis``
+    None is the identity (no loops)."""
+    if basis is None:
+        return np.sqrt(np.maximum(np.diag(cov)[: len(cov) // 3], 0.0))
     d = basis.shape[1]
     return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov[:d, :d], basis), 0.0))
 
@@ -108,6 +111,6 @@ def smooth_track(track: ForwardTrack, space: Retraction) -> tuple[np.ndarray, np
             cov += gain @ cov_next @ gain.T
         else:
             q[k], rates = track.q[k], track.rates[k]
-        std[k] = tangent_std(basis, cov)
+        std[k] = tangent_std(None if track.basis is None else basis, cov)
         later = (q[k], rates, cov)
     return q, std

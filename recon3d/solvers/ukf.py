@@ -17,14 +17,20 @@ Motion, u̇ = K and K̇ = 0 driven by a white jerk of spectral density s [(rad o
     q⁺ = q ⊕ (ν + ½α),   ν⁺ = ν + α,   α⁺ = α + w,   Cov(w) = s Δt⁵ JERK_COVARIANCE ⊗ I_d.
 
 Measurement: the visible markers' positions [m], marker j with standard deviation σ/√w_j per
-coordinate (w_j its map weight); missing markers drop their rows.
+coordinate (w_j its map weight); missing markers drop their rows, so a gap only widens the
+covariance.
 
-Sigma points are the symmetric cubature set (2n points at ±√n columns of the Cholesky factor, equal
-weights): 6d points for the prediction, mapped with ``pin.integrate`` and averaged with the iterated
-mean through ``pin.difference``. The markers depend on q only, so the measurement update draws 2d
-points from the configuration block alone (one kinematics evaluation each); along the first d
-Cholesky columns these are exactly the full state's sigma points that move q, which gives the state
--measurement cross-covariance without evaluating the others.
+Sigma points: a central point and ±√3 times each column of a Cholesky factor, covariances taken
+about the central point. The prediction draws them for the part of the state the next configuration
+depends on (4d + 1 points), maps them with ``pin.integrate`` and averages them with the iterated
+mean through ``pin.difference``. The markers depend on q only, so the update draws 2d + 1
+configurations from the q block alone, one kinematics evaluation each; they are the full state's
+sigma points along the first d Cholesky columns, which gives the state–measurement cross-covariance.
+
+No settling period: the filter starts from the parabola through three consecutive Gauss–Newton
+frames, with its covariance from their σ²(JᵀWJ)⁻¹, and while a prediction is too wide for one
+linearisation the frame's Gauss–Newton solution is the measurement. No hand tuning: σ comes from
+the Gauss–Newton residuals, s maximises the innovation likelihood.
 """
 
 from __future__ import annotations
@@ -32,12 +38,15 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import cho_solve, solve_triangular
+from scipy.linalg import cho_solve
+from scipy.linalg.lapack import dpotrf, dtrtrs
 from scipy.stats import chi2
+from threadpoolctl import threadpool_limits
 
 from ..exceptions import Recon3dError
 from ..kinematics import Evaluation, Kinematics
@@ -56,6 +65,9 @@ SPREAD = math.sqrt(3.0)
 POINT_WEIGHT = 1.0 / 6.0
 # An innovation less likely than this under the filter restarts it from the Gauss–Newton fit.
 RESTART_PROBABILITY = 1e-6
+# Largest second-order term of the markers across the update's sigma points, |½(z₊ + z₋) − z₀|² in
+# units of their noise variance, for which one unscented linearisation is trusted.
+CURVATURE_LIMIT = 1.0
 # Iterated mean: stop when the step is below this fraction of the points' spread; what remains is of
 # the order of the step times the spread (a Lie bracket), far below the statistical error.
 MEAN_TOLERANCE = 1e-3
@@ -125,11 +137,11 @@ class LoopManifold:
         self.loops = kin.n_constraints > 0
         self.tolerance = GNSettings().constraint_tolerance
         self.identity = np.eye(kin.nv)
-        if not self.loops:  # the hot path of the prediction: no Python layer around integrate
-            self.move = functools.partial(pin.integrate, self.model)
+        # move(q, δ) → q ⊕ δ alone, the prediction's hot path: plain integrate without loops.
+        self.move: Callable[[np.ndarray, np.ndarray], np.ndarray] = (
+            self._move_on_loops if self.loops else functools.partial(pin.integrate, self.model))
 
-    def move(self, q: np.ndarray, delta: np.ndarray) -> np.ndarray:
-        """q ⊕ δ on the loops' manifold (the configuration only)."""
+    def _move_on_loops(self, q: np.ndarray, delta: np.ndarray) -> np.ndarray:
         return self.retract(q, delta)[0]
 
     def project(self, q: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
@@ -149,9 +161,16 @@ class LoopManifold:
         """q ⊕ δ on the loops' manifold and the kinematics there (None without loops)."""
         return self.project(pin.integrate(self.model, q, delta))
 
-    def markers(self, q: np.ndarray, ev: Evaluation | None) -> np.ndarray:
-        """Model marker positions [m] (m, 3) at ``q`` (reusing the projection's evaluation)."""
-        return self.kin.marker_positions(q) if ev is None else ev.markers
+    def markers_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] at q and at q ⊕ δ for every column δ of ``deltas``: one
+        kinematics evaluation per configuration (the projection's last one with loops),
+        shape (1 + p, m, 3)."""
+        if not self.loops:
+            integrate, markers, model = pin.integrate, self.kin.marker_positions, self.model
+            return np.array([markers(q)] + [markers(integrate(model, q, delta))
+                                            for delta in deltas.T])
+        evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas.T]
+        return np.array([ev.markers for ev in evaluations])
 
     def basis(self, ev: Evaluation | None, reference: np.ndarray | None = None) -> np.ndarray:
         """Local basis (nv, d) at the configuration of ``ev``, rotated to be closest to
@@ -190,18 +209,17 @@ class ForwardPass:
 
 
 def _cholesky(P: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factor of the symmetric part of P, with a growing diagonal jitter if needed."""
+    """Lower Cholesky factor of the symmetric part of P, with a growing diagonal jitter if needed.
+    (LAPACK is called directly: the matrices are small and the call overhead is the cost.)"""
     P = 0.5 * (P + P.T)
-    try:
-        return np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        jitter = 1e-12 * max(float(np.trace(P)) / len(P), 1e-300)
-        for _ in range(20):
-            try:
-                return np.linalg.cholesky(P + jitter * np.eye(len(P)))
-            except np.linalg.LinAlgError:
-                jitter *= 10.0
-        raise
+    chol, info = dpotrf(P, lower=1)
+    jitter = 1e-12 * max(float(np.trace(P)) / len(P), 1e-300)
+    for _ in range(20):
+        if info == 0:
+            return chol
+        chol, info = dpotrf(P + jitter * np.eye(len(P)), lower=1)
+        jitter *= 10.0
+    raise np.linalg.LinAlgError("covariance is not positive definite")
 
 
 def _manifold_mean(model: pin.Model, points: list[np.ndarray],
@@ -219,14 +237,26 @@ def _manifold_mean(model: pin.Model, points: list[np.ndarray],
     return mean, dev
 
 
+def _step_rows(M: np.ndarray) -> np.ndarray:
+    """T M with T = [[I, 0, 0], [0, I, ½I]]: local coordinates (η, η_ν, η_α) → the frame's step
+    (η, η_ν + ½η_α), applied to the three row blocks of M."""
+    d = len(M) // 3
+    return np.vstack([M[:d], M[d : 2 * d] + 0.5 * M[2 * d :]])
+
+
+def _rate_rows(M: np.ndarray) -> np.ndarray:
+    """A M with A = [[0, I, I], [0, 0, I]]: local coordinates → the next frame's rates (ν + α, α)."""
+    d = len(M) // 3
+    return np.vstack([M[d : 2 * d] + M[2 * d :], M[2 * d :]])
+
+
 def _kalman(cov: np.ndarray, cross: np.ndarray, innovation: np.ndarray,
             S: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Kalman correction of local coordinates with covariance ``cov``: state–measurement cross
     covariance ``cross``, innovation and its covariance ``S``. Returns the correction, the corrected
     covariance, the normalised innovation squared and log det S."""
-    chol = np.linalg.cholesky(S)
-    W = solve_triangular(chol, np.column_stack([cross.T, innovation]), lower=True,
-                         check_finite=False)
+    chol = _cholesky(S)
+    W = dtrtrs(chol, np.column_stack([cross.T, innovation]), lower=1)[0]
     half_gain, white = W[:, :-1].T, W[:, -1]
     return (half_gain @ white, cov - half_gain @ half_gain.T, float(white @ white),
             2.0 * float(np.log(np.diag(chol)).sum()))
@@ -276,40 +306,55 @@ class ManifoldUKF:
 
     def predict(self, est: Estimate, process: np.ndarray) -> tuple[Estimate, np.ndarray]:
         """Unscented prediction of the next frame; returns it and the cross-covariance (3d, 3d) of
-        this frame's and the next frame's local coordinates."""
-        d, space = self.d, self.space
-        chol = _cholesky(est.cov)
-        X = SPREAD * np.hstack([chol, -chol])  # (3d, 6d) local deviations of the outer points
-        dq, dnu, dalpha = est.basis @ X.reshape(3, d, -1)  # their tangent deviations, (nv, 6d) each
+        this frame's and the next frame's local coordinates.
+
+        The frame moves q by ν + ½α, so the next configuration depends on the local coordinates x
+        only through y = (η, η_ν + ½η_α): the sigma points are drawn for y (4d + 1 of them, not
+        6d + 1), each carried to the whole state by its conditional mean x = P Tᵀ (T P Tᵀ)⁻¹ y,
+        mapped with ``pin.integrate`` and averaged on the manifold. The new rates (ν + α, α) are
+        linear in x and get exact moments; their covariance with q comes through the points."""
+        d, space, P = self.d, self.space, est.cov
+        TP = _step_rows(P)
+        chol = _cholesky(_step_rows(TP.T))
+        G = dtrtrs(chol, TP, lower=1)[0].T  # P Tᵀ L⁻ᵀ: the state per unit of whitened y
+        X = SPREAD * np.hstack([G, -G])  # (3d, 4d) local deviations of the outer points
+        dq = est.basis @ X[:d]
+        dstep = est.basis @ _step_rows(X)[d:]
         nu, alpha = est.rates
         drift = nu + 0.5 * alpha
-        steps = drift[:, None] + dnu + 0.5 * dalpha
-        # Only the first d columns of L and of −L move q (the Cholesky factor is lower triangular).
-        moves_q = np.zeros(6 * d, dtype=bool)
-        moves_q[:d] = moves_q[3 * d : 4 * d] = True
-        # One projection per point (after both steps) keeps it on the loops to the same order.
+        # X[:d] = SPREAD [L, −L][:d] with L the lower-triangular factor: only the first d columns of
+        # each half move q. One projection per point (after both steps) keeps it on the loops.
+        moves_q = np.zeros(4 * d, dtype=bool)
+        moves_q[:d] = moves_q[2 * d : 3 * d] = True
         move, integrate, model = space.move, pin.integrate, self.model
         points = [move(est.q, drift)]
-        points += [move(integrate(model, est.q, dq[:, i]) if moves_q[i] else est.q, steps[:, i])
-                   for i in range(6 * d)]
-        weights = np.full(6 * d + 1, POINT_WEIGHT)
-        weights[0] = 1.0 - d
+        points += [move(integrate(model, est.q, dq[:, i]) if moves_q[i] else est.q,
+                        drift + dstep[:, i]) for i in range(4 * d)]
+        weights = np.full(4 * d + 1, POINT_WEIGHT)
+        weights[0] = 1.0 - 2.0 * d / 3.0
         mean, dev = _manifold_mean(self.model, points, weights)
         mean, ev = space.project(mean)
         basis = space.basis(ev, est.basis)
         rates = np.array([nu + alpha, alpha])
-        rate_dev = np.vstack([X[d : 2 * d] + X[2 * d :], X[2 * d :]])
         if space.loops:
             dev = np.array([pin.difference(self.model, mean, p) for p in points])
             local = basis.T @ dev.T
-            rate_dev = np.kron(np.eye(2), basis.T @ est.basis) @ rate_dev
+            to_new = basis.T @ est.basis  # the old local rate coordinates in the new basis
+
+            def next_rates(M: np.ndarray) -> np.ndarray:
+                return (to_new @ _rate_rows(M).reshape(2, d, -1)).reshape(2 * d, -1)
+
             rates = rates @ basis @ basis.T
         else:
             local = dev.T
+            next_rates = _rate_rows
         # Deviations about the central point keep the covariance positive (its weight is < 0).
-        D = np.vstack([local[:, 1:] - local[:, :1], rate_dev])
-        cov = POINT_WEIGHT * D @ D.T + process
-        return Estimate(mean, rates, basis, cov), POINT_WEIGHT * X @ D.T
+        Dq = local[:, 1:] - local[:, :1]
+        AP = next_rates(P)
+        q_rates = POINT_WEIGHT * Dq @ next_rates(X).T
+        cov = np.block([[POINT_WEIGHT * Dq @ Dq.T, q_rates], [q_rates.T, next_rates(AP.T)]])
+        cross = np.hstack([POINT_WEIGHT * X @ Dq.T, AP.T])
+        return Estimate(mean, rates, basis, cov + process), cross
 
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
         """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
@@ -333,14 +378,11 @@ class ManifoldUKF:
         d, space = self.d, self.space
         vis = self.visible[k]
         dq = SPREAD * pred.basis @ chol[:d, :d]
-        configurations = [space.project(pred.q)]
-        configurations += [space.retract(pred.q, sign * dq[:, j]) for sign in (1.0, -1.0)
-                           for j in range(d)]
-        Z = np.array([space.markers(q, ev) for q, ev in configurations])[:, vis].reshape(2 * d + 1, -1)
+        Z = space.markers_around(pred.q, np.hstack([dq, -dq]))[:, vis].reshape(2 * d + 1, -1)
         dZ = Z[1:] - Z[0]
         variance = np.repeat(self._variance[vis], 3)
-        curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # |½(z₊ + z₋) − z₀|² / σ² per axis
-        if self.solved[k] and curvature.max() > 1.0:
+        curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # per sigma axis
+        if self.solved[k] and curvature.max() > CURVATURE_LIMIT:
             return self.gn_update(pred, k)
         z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
         S = POINT_WEIGHT * dZ.T @ dZ
@@ -388,7 +430,7 @@ class ManifoldUKF:
 
         def record(k: int, e: Estimate) -> None:
             out.q[k] = e.q
-            out.std[k] = tangent_std(e.basis, e.cov)
+            out.std[k] = tangent_std(e.basis if self.space.loops else None, e.cov)
             if track is not None:
                 track.q[k], track.rates[k], track.conditional[k] = e.q, e.rates, e.cov
                 if track.basis is not None:
@@ -427,19 +469,23 @@ class ManifoldUKF:
             record(k, est)
         return out
 
+    def tuning_log_likelihood(self, jerk_density: float) -> float:
+        """Innovation log-likelihood of s = ``jerk_density`` on up to ``TUNING_FRAMES`` frames
+        (windows spread over the trial), the measurements entering through their Gauss–Newton
+        solutions: it agrees with the markers' to first order, and the part it leaves out (the
+        fits' residuals) does not depend on s."""
+        return sum(self.run(w, jerk_density, through_gn=True).log_likelihood
+                   for w in _tuning_windows(len(self.positions)))
+
     def choose_process_noise(self) -> float:
-        """Jerk spectral density s [(rad or m)²/s⁵] maximising the innovation likelihood on up to
-        ``TUNING_FRAMES`` frames: uphill over decades of s, then a parabolic step in log10 s. The
-        measurements enter through their Gauss–Newton solutions (the likelihood agrees with the
-        markers' to first order, and the part it leaves out, the fit residuals, does not depend
-        on s)."""
-        windows = _tuning_windows(len(self.positions))
+        """Jerk spectral density s [(rad or m)²/s⁵] maximising ``tuning_log_likelihood``: uphill
+        over decades of s, then a parabolic step in log10 s through the best decade and its
+        neighbours."""
         values: dict[float, float] = {}
 
         def log_likelihood(log_s: float) -> float:
             if log_s not in values:
-                values[log_s] = sum(self.run(w, 10.0**log_s, through_gn=True).log_likelihood
-                                    for w in windows)
+                values[log_s] = self.tuning_log_likelihood(10.0**log_s)
             return values[log_s]
 
         low, high = LOG_JERK_RANGE
@@ -484,6 +530,16 @@ def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate
     Raises:
         Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
     """
+    # Every matrix here is small: BLAS threads only add synchronisation (tens of times slower on a
+    # busy machine), so the filter runs its linear algebra on one thread.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _filter_trial(kin, positions, weights, rate, gn, smooth, marker_noise, process_noise)
+
+
+def _filter_trial(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
+                  gn: TrajectoryFit, smooth: bool, marker_noise: float | None,
+                  process_noise: float | None) -> FilterResult:
+    """``run_filter``'s work."""
     t0 = time.perf_counter()
     positions = np.asarray(positions, dtype=float)
     weights = np.asarray(weights, dtype=float)

@@ -1,0 +1,151 @@
+"""The unscented RTS smoother (``--method smooth``): exact on a linear-Gaussian model (against the
+batch least-squares posterior), and on synthetic walking and crank-slider trials below 0.35 × the
+per-frame Cramér–Rao bound, calibrated and free of jumps."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from conftest import crlb_std, tangent_errors
+from test_ukf import (
+    RATE,
+    SECONDS,
+    constrained_bound,
+    crank_slider_trial,  # noqa: F401 (a fixture)
+    one_dof_columns,
+    rms_over_bound,
+)
+
+from recon3d.kinematics import Kinematics
+from recon3d.markers import MarkerMap, MarkerSpec
+from recon3d.model import load_skeleton
+from recon3d.solvers.gauss_newton import TrajectoryFit, fit_trajectory
+from recon3d.solvers.ukf import FilterResult, run_filter
+from recon3d.synthetic import simulate, walking_motion
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """A walking trial, its Gauss–Newton fit, the bound, the smoother's and the filter's result."""
+
+    kin: Kinematics
+    truth: np.ndarray
+    gn: TrajectoryFit
+    bound: np.ndarray
+    result: FilterResult
+    forward: FilterResult
+
+
+@pytest.fixture(scope="module", params=[0.01, 0.002], ids=["10mm", "2mm"])
+def walk(request, leg) -> Smoothed:
+    """The leg walking for 6 s (a 0.6 s gap on one marker, 2 % drop-outs), noise σ = 10 mm and
+    2 mm, smoothed with both noise levels estimated; the forward filter with the same levels."""
+    kin, sigma = leg[2], request.param
+    truth = walking_motion(kin.skeleton, SECONDS, RATE)
+    positions = simulate(kin, truth, RATE, noise_m=sigma, gaps=True, dropout=0.02,
+                         seed=21).trial.positions
+    gn = fit_trajectory(kin, positions, kin.marker_map.weights)
+    result = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True)
+    forward = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=False,
+                         marker_noise=result.marker_noise_m, process_noise=result.process_noise)
+    return Smoothed(kin, truth, gn, crlb_std(kin, truth, positions, sigma), result, forward)
+
+
+def test_accuracy_against_the_bound(walk) -> None:
+    """Every joint angle's RMS error over the whole trial (its first frame included) is at most
+    0.35 × its per-frame Cramér–Rao bound, and below the forward filter's in every coordinate."""
+    err = tangent_errors(walk.kin.model, walk.truth, walk.result.q)
+    rms = np.sqrt(np.mean(err**2, axis=0))
+    joints = one_dof_columns(walk.kin)
+    assert np.all(rms[joints] <= 0.35 * walk.bound[joints])
+    forward = tangent_errors(walk.kin.model, walk.truth, walk.forward.q)
+    assert np.all(rms < np.sqrt(np.mean(forward**2, axis=0)))
+
+
+def test_standard_deviations_are_calibrated(walk) -> None:
+    """The truth lies within ±2 smoothed standard deviations for 85–99 % of coordinate-frames,
+    which are smaller than the filter's."""
+    err = tangent_errors(walk.kin.model, walk.truth, walk.result.q)
+    assert 0.85 <= np.mean(np.abs(err) <= 2 * walk.result.std) <= 0.99
+    assert np.all(walk.result.std <= walk.forward.std * (1 + 1e-6))
+
+
+def test_no_jumps_and_unit_quaternions(walk) -> None:
+    """No frame-to-frame change larger than 5× the median change in any coordinate of q, and unit
+    quaternions (1 ± 1e-9)."""
+    step = np.abs(np.diff(walk.result.q, axis=0))
+    assert np.all(step.max(axis=0) <= 5 * np.median(step, axis=0))
+    assert np.abs(np.linalg.norm(walk.result.q[:, 3:7], axis=1) - 1).max() <= 1e-9
+
+
+def test_linear_gaussian_model_gives_the_batch_posterior(tmp_path) -> None:
+    """A plate on two prismatic joints: markers are linear in q, so the filter and smoother must
+    give exactly the posterior mean and standard deviation of the batch least-squares problem
+    (prior from the first three Gauss–Newton frames, white-jerk motion, marker likelihoods)."""
+    urdf = tmp_path / "xy.urdf"
+    urdf.write_text("""<robot name="xy"><link name="base"/><link name="carriage"/><link name="plate"/>
+      <joint name="x" type="prismatic"><parent link="base"/><child link="carriage"/>
+        <axis xyz="1 0 0"/><limit lower="-5" upper="5" effort="1" velocity="1"/></joint>
+      <joint name="y" type="prismatic"><parent link="carriage"/><child link="plate"/>
+        <axis xyz="0 1 0"/><limit lower="-5" upper="5" effort="1" velocity="1"/></joint></robot>""")
+    offsets = np.array([[0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [-0.1, -0.1, 0.05]])
+    kin = Kinematics(load_skeleton(urdf, root="fixed"),
+                     MarkerMap(tuple(MarkerSpec(f"P{i}", "plate", o) for i, o in enumerate(offsets))))
+    n, dt, sigma, s = 80, 1 / RATE, 0.005, 50.0
+    t = np.arange(n) * dt
+    truth = np.c_[0.3 * np.sin(2 * t), 0.2 * np.cos(3 * t)]
+    rng = np.random.default_rng(22)
+    positions = kin.marker_trajectory(truth) + sigma * rng.standard_normal((n, 3, 3))
+    positions[[10, 11, 40], 0] = np.nan
+    positions[55, :2] = np.nan
+    gn = fit_trajectory(kin, positions, np.ones(3))
+    result = run_filter(kin, positions, np.ones(3), RATE, gn, smooth=True, marker_noise=sigma,
+                        process_noise=s)
+
+    # Batch posterior of x_k = (q, v, a)_k ∈ R⁶: prior on x_0, motion x_k = F x_{k-1} + w, and the
+    # visible markers' (x, y) = offset + q from frame 3 on (frames 0-2 made the prior).
+    I2 = np.eye(2)
+    F = np.kron([[1, dt, dt**2 / 2], [0, 1, dt], [0, 0, 1]], I2)
+    Q = s * np.kron([[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                     [dt**3 / 6, dt**2 / 2, dt]], I2)
+    g = gn.q[:3]
+    counts = np.all(np.isfinite(positions[:3]), axis=2).sum(axis=1)
+    A = np.kron([[1, 0, 0], [-1.5 / dt, 2 / dt, -0.5 / dt], [1 / dt**2, -2 / dt**2, 1 / dt**2]], I2)
+    mean0 = A @ g.ravel()
+    P0 = A @ np.kron(np.diag(sigma**2 / counts), I2) @ A.T
+    info = np.zeros((6 * n, 6 * n))
+    rhs = np.zeros(6 * n)
+    info[:6, :6] += np.linalg.inv(P0)
+    rhs[:6] += np.linalg.solve(P0, mean0)
+    Qi = np.linalg.inv(Q)
+    for k in range(1, n):
+        block = np.hstack([-F, np.eye(6)])  # x_k − F x_{k−1}
+        rows = slice(6 * (k - 1), 6 * (k + 1))
+        info[rows, rows] += block.T @ Qi @ block
+    H = np.kron([1, 0, 0], I2)
+    for k in range(3, n):
+        for j in np.flatnonzero(np.all(np.isfinite(positions[k]), axis=1)):
+            z = positions[k, j, :2] - offsets[j, :2]
+            info[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += H.T @ H / sigma**2
+            rhs[6 * k : 6 * k + 6] += H.T @ z / sigma**2
+    cov = np.linalg.inv(info)
+    mean = (cov @ rhs).reshape(n, 6)
+    std = np.sqrt(np.diag(cov)).reshape(n, 6)
+    np.testing.assert_allclose(result.q, mean[:, :2], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(result.std, std[:, :2], rtol=1e-4)
+    assert np.abs(result.q - truth).max() > 100 * 1e-7  # the comparison is far below the noise
+
+
+def test_closed_loop(crank_slider_trial) -> None:  # noqa: F811
+    """Smoothed crank-slider: the loop closes at every frame and the error is at most 0.35 × the
+    constrained Cramér–Rao bound in every coordinate, with calibrated standard deviations."""
+    kin, truth, positions, gn = crank_slider_trial
+    r = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True)
+    assert max(np.abs(kin.constraint_residual(q)).max() for q in r.q) <= 1e-9
+    err = tangent_errors(kin.model, truth, r.q)
+    bound = constrained_bound(kin, truth, positions, 0.01)
+    assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= 0.35 * bound)
+    assert rms_over_bound(err, bound, np.arange(kin.nv)) <= 0.35
+    assert 0.85 <= np.mean(np.abs(err) <= 2 * r.std) <= 0.99
