@@ -21,10 +21,10 @@ whole fit. Per model and method, in the same run:
   frames compared are those the method estimated and Gauss–Newton solved (where the bound exists).
 
 A second table repeats the fits at the ``--scaling`` trial lengths: every model and method up to
-``--seconds``, and the ``--long-cases`` (default: all) at the longer ones, with ``--long-runs``
-timed runs. Linear cost shows as constant µs/frame, flat memory as constant kB/frame.
-Gauss–Newton runs first for everything; ukf/smooth are included when importable. The solve is
-single-threaded (BLAS threads set to 1 below), so it uses one core.
+``--seconds``, and the ``--long-cases`` (default: Gauss–Newton and the leg's filters) at the longer
+ones, with ``--long-runs`` timed runs. Linear cost shows as constant µs/frame, flat memory as
+constant kB/frame. Gauss–Newton runs first for everything; ukf/smooth are included when
+importable. The solve is single-threaded (BLAS threads set to 1 below), so it uses one core.
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import gc  # noqa: E402
-import importlib.util  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -47,6 +46,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, installed or not
 
 from recon3d.kinematics import Kinematics  # noqa: E402
 from recon3d.markers import MarkerMap, load_marker_map  # noqa: E402
@@ -67,6 +68,9 @@ DROPOUT = 0.005  # probability that a marker is missing in a frame (trials with 
 SPEED_TARGETS = {("leg", "gn"): 5000, ("leg", "ukf"): 1500, ("leg", "smooth"): 800,
                  ("human", "gn"): 2000, ("human", "smooth"): 200}
 BOUND_TARGETS = {("human", "gn"): 1.05}
+# Run at the trial lengths above --seconds by default: Gauss–Newton everywhere and the leg's filters
+# (the other filters take tens of minutes per 600 s trial).
+LONG_CASES = ("leg:gn", "leg:ukf", "leg:smooth", "crank_slider:gn", "human:gn")
 LEGEND = ("frames/s: frames / solve time (the solve alone, no file IO), median of the timed runs; "
           "µs/frame: its inverse. Peak memory: tracemalloc peak of one more, untimed run_fit "
           "(Python and NumPy allocations; Pinocchio's and ProxSuite's C++ heap not counted); per "
@@ -254,14 +258,12 @@ def machine() -> str:
 
 def available_methods(requested: list[str]) -> list[str]:
     """The requested methods whose solvers can be imported (ukf/smooth need ``solvers.ukf``)."""
-    filters = importlib.util.find_spec("recon3d.solvers.ukf") is not None
-    if filters:
-        try:
-            import recon3d.solvers.ukf  # noqa: F401
-        except ImportError as error:
-            print(f"ukf/smooth left out: {error}", file=sys.stderr)
-            filters = False
-    return [m for m in requested if m == "gn" or filters]
+    try:
+        import recon3d.solvers.ukf  # noqa: F401
+    except ImportError as error:
+        print(f"ukf/smooth left out: {error}", file=sys.stderr)
+        return [m for m in requested if m == "gn"]
+    return requested
 
 
 def parse_args() -> argparse.Namespace:
@@ -274,9 +276,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--runs", type=int, default=5, help="timed runs per row")
     parser.add_argument("--scaling", type=float, nargs="*", default=[10.0, 60.0, 600.0],
                         help="trial lengths of the scaling table [s] (none: no table)")
-    parser.add_argument("--long-cases", nargs="+", metavar="MODEL:METHOD",
-                        help="model:method pairs run at scaling lengths above --seconds (default: "
-                        "all)")
+    parser.add_argument("--long-cases", nargs="+", metavar="MODEL:METHOD", default=list(LONG_CASES),
+                        help="model:method pairs run at the scaling lengths above --seconds")
     parser.add_argument("--long-runs", type=int, default=1,
                         help="timed runs for scaling trials longer than --seconds")
     parser.add_argument("--quick", action="store_true", help="smoke run")
@@ -286,7 +287,7 @@ def parse_args() -> argparse.Namespace:
         args.seconds, args.runs, args.scaling, args.long_runs = 3.0, 1, [1.0, 3.0, 6.0], 1
         args.long_cases = [f"{name}:gn" for name in args.models]
     known = {f"{name}:{method}" for name in CASES for method in METHODS}
-    if args.long_cases and not set(args.long_cases) <= known:
+    if not set(args.long_cases) <= known:
         parser.error(f"unknown --long-cases {sorted(set(args.long_cases) - known)} "
                      f"(use model:method, e.g. leg:gn)")
     return args
@@ -298,7 +299,7 @@ def main() -> None:
     methods = available_methods(args.methods)
     models = {name: Model.load(CASES[name]) for name in args.models}
     pairs = [(name, method) for name in models for method in methods]
-    long = [p for p in pairs if args.long_cases is None or ":".join(p) in args.long_cases]
+    long = [p for p in pairs if ":".join(p) in args.long_cases]
     lengths = sorted({*args.scaling, args.seconds}) if args.scaling else []
     scaling = [(name, method, s) for name, method in pairs for s in lengths
                if s <= args.seconds or (name, method) in long]

@@ -40,19 +40,23 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ParamSpec, TypeVar
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import cho_solve
 from scipy.linalg.lapack import dpotrf, dtrtrs
 from scipy.stats import chi2
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from ..exceptions import Recon3dError
 from ..kinematics import Evaluation, Kinematics
 from ..uncertainty import estimate_marker_noise, frame_covariance, loop_dimension, null_space
 from .gauss_newton import CONVERGED, GNSettings, TrajectoryFit
 from .smoother import ForwardTrack, smooth_track, tangent_std
+
+Params = ParamSpec("Params")
+Result = TypeVar("Result")
 
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
@@ -77,8 +81,8 @@ NEWTON_ITERATIONS = 10
 # LOG_JERK_RANGE, then one parabolic step through the best decade and its neighbours.
 LOG_JERK_START = 3.0
 LOG_JERK_RANGE = (-3.0, 9.0)
-TUNING_FRAMES = 500  # frames used to choose s, in TUNING_WINDOWS windows spread over the trial
-TUNING_WINDOWS = 5
+TUNING_FRAMES = 300  # frames used to choose s, in TUNING_WINDOWS windows spread over the trial
+TUNING_WINDOWS = 3
 
 
 @dataclass(frozen=True)
@@ -206,6 +210,24 @@ class ForwardPass:
     log_likelihood: float = 0.0
     restarts: list[int] = field(default_factory=list)
     track: ForwardTrack | None = None
+
+
+@functools.cache
+def _blas() -> ThreadpoolController:
+    """The BLAS libraries loaded (numpy's and scipy's)."""
+    return ThreadpoolController()
+
+
+def _one_blas_thread(function: Callable[Params, Result]) -> Callable[Params, Result]:
+    """Run ``function`` with one BLAS thread: every matrix here is small, so threads only add
+    synchronisation (tens of times slower on a busy machine)."""
+
+    @functools.wraps(function)
+    def wrapper(*args: Params.args, **kwargs: Params.kwargs) -> Result:
+        with _blas().limit(limits=1, user_api="blas"):
+            return function(*args, **kwargs)
+
+    return wrapper
 
 
 def _cholesky(P: np.ndarray) -> np.ndarray:
@@ -413,6 +435,7 @@ class ManifoldUKF:
                                  - log_det_gn + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
+    @_one_blas_thread
     def run(self, frames: range, jerk_density: float, keep_track: bool = False,
             through_gn: bool = False) -> ForwardPass:
         """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
@@ -511,6 +534,7 @@ def _tuning_windows(n: int) -> list[range]:
     return [range(s, s + length) for s in starts]
 
 
+@_one_blas_thread
 def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
                gn: TrajectoryFit, *, smooth: bool, marker_noise: float | None = None,
                process_noise: float | None = None) -> FilterResult:
@@ -530,16 +554,6 @@ def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate
     Raises:
         Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
     """
-    # Every matrix here is small: BLAS threads only add synchronisation (tens of times slower on a
-    # busy machine), so the filter runs its linear algebra on one thread.
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _filter_trial(kin, positions, weights, rate, gn, smooth, marker_noise, process_noise)
-
-
-def _filter_trial(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
-                  gn: TrajectoryFit, smooth: bool, marker_noise: float | None,
-                  process_noise: float | None) -> FilterResult:
-    """``run_filter``'s work."""
     t0 = time.perf_counter()
     positions = np.asarray(positions, dtype=float)
     weights = np.asarray(weights, dtype=float)
