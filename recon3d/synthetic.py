@@ -5,6 +5,7 @@ Used by the tests, the benchmarks, the demos and ``recon3d simulate``.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,9 +38,11 @@ def walking_motion(
     seed: int = 0,
 ) -> np.ndarray:
     """A walking-like trajectory (n, nq): the root walks a circle (so its yaw passes through ±π many
-    times), bobs and sways; every limited 1-dof joint oscillates at the gait frequency around the
-    middle of its range, with seeded phases, within its limits. Returns configurations on the
-    model's manifold."""
+    times), bobs and sways; the joints oscillate at the gait frequency. Joints named like those of a
+    gait model (hip, knee, ankle, shoulder, elbow, spine…, see ``_GAIT``) follow typical walking
+    ranges, left and right half a cycle apart and the arms against the legs; any other limited
+    1-dof joint swings around the middle of its range with a seeded phase. Every joint stays inside
+    its limits. Returns configurations on the model's manifold."""
     model = skeleton.model
     n = max(int(round(seconds * rate)), 1)
     t = np.arange(n) / rate
@@ -47,15 +50,12 @@ def walking_motion(
     rng = np.random.default_rng(seed)
     Q = np.tile(pin.neutral(model), (n, 1))
     limits = JointLimits.from_model(model)
-    for i, lo, hi in zip(
-        np.arange(model.nq)[limits.q_index], limits.lower, limits.upper, strict=True
-    ):
-        centre = np.clip(0.0, lo + 0.3 * (hi - lo), hi - 0.3 * (hi - lo))
-        amplitude = min(0.45, 0.25 * (hi - lo))
-        phase, harmonic = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.3)
-        Q[:, i] = centre + amplitude * (
-            np.sin(w * t + phase) + harmonic * np.sin(2 * w * t + 2 * phase)
-        ) / (1 + harmonic)
+    q_index = np.arange(model.nq)[limits.q_index]
+    for name, i, lo, hi in zip(limits.names, q_index, limits.lower, limits.upper, strict=True):
+        mean, amplitude, phase = _gait_swing(name, lo, hi, rng)
+        harmonic = rng.uniform(0.0, 0.3)
+        wave = (np.sin(w * t + phase) + harmonic * np.sin(2 * w * t + 2 * phase)) / (1 + harmonic)
+        Q[:, i] = mean + amplitude * wave
     if skeleton.root == "free":
         upright, height = _standing(skeleton)
         heading = speed * t / turn_radius
@@ -69,6 +69,37 @@ def walking_motion(
             R = pin.rpy.rpyToMatrix(roll[k], pitch[k], yaw[k]) @ upright
             Q[k, 3:7] = pin.Quaternion(R).coeffs()
     return Q
+
+
+# Walking ranges by joint-name pattern (lower case): mean [deg], amplitude [deg], phase [cycles].
+_GAIT = (
+    (r"hip.*(flex|_z$)", 10.0, 20.0, 0.0),
+    (r"hip.*(add|_x$)", 0.0, 5.0, 0.25),
+    (r"hip.*(rot|_y$)", 0.0, 5.0, 0.0),
+    (r"knee", 30.0, 27.0, -0.3),
+    (r"ankle.*(_z$|angle)", 0.0, 12.0, 0.1),
+    (r"ankle.*_x$|subtalar", 0.0, 5.0, 0.0),
+    (r"shoulder.*_z$", 0.0, 15.0, 0.5),
+    (r"shoulder", 5.0, 3.0, 0.0),
+    (r"elbow.*_z$", 30.0, 10.0, 0.5),
+    (r"elbow", 20.0, 3.0, 0.0),
+    (r"lumbar|thoracic|cervical|clavicle|wrist|neck|back", 0.0, 3.0, 0.0),
+)
+
+
+def _gait_swing(name: str, lo: float, hi: float, rng: np.random.Generator) -> tuple[float, float, float]:
+    """Mean [rad], amplitude [rad] and phase [rad] of one joint's swing, kept inside [lo, hi]."""
+    low = name.lower()
+    side = np.pi if "left" in low or low.endswith("_l") else 0.0
+    for pattern, mean, amplitude, cycles in _GAIT:
+        if re.search(pattern, low):
+            mean, amplitude, phase = np.radians(mean), np.radians(amplitude), 2 * np.pi * cycles + side
+            break
+    else:
+        mean, amplitude, phase = 0.0, 0.45, rng.uniform(0, 2 * np.pi)
+    amplitude = min(amplitude, 0.25 * (hi - lo))
+    margin = amplitude + 0.05 * (hi - lo)
+    return float(np.clip(mean, lo + margin, hi - margin)), amplitude, phase
 
 
 def _standing(skeleton: Skeleton) -> tuple[np.ndarray, float]:
@@ -136,13 +167,9 @@ def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
     for spec, d in zip(kin.marker_map.markers, offsets_joint_frame, strict=True):
         frame = kin.model.frames[kin.model.getFrameId(spec.frame)]
         specs.append(
-            MarkerSpec(
-                spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d, spec.weight
-            )
+            MarkerSpec(spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d, spec.weight)
         )
-    return Kinematics(
-        kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced")
-    )
+    return Kinematics(kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced"))
 
 
 def crank_slider_motion(
@@ -177,9 +204,7 @@ def crank_slider_motion(
     pivot = model.jointPlacements[crank].translation
     tip = model.jointPlacements[coupler].translation
     end = in_joint_frame(closure.frame_a, closure.point_a)
-    pin_at_zero = model.jointPlacements[slider].translation + in_joint_frame(
-        closure.frame_b, closure.point_b
-    )
+    pin_at_zero = model.jointPlacements[slider].translation + in_joint_frame(closure.frame_b, closure.point_b)
     t = np.arange(max(int(round(seconds * rate)), 1)) / rate
     phi2 = phase + 2 * np.pi * turns_per_second * t
     tip_x = pivot[0] + tip[0] * np.cos(phi2) - tip[1] * np.sin(phi2)
@@ -194,8 +219,6 @@ def crank_slider_motion(
     phi3 = np.arcsin(reach) - offset
     Q = np.tile(pin.neutral(model), (len(t), 1))
     Q[:, model.idx_qs[crank] : model.idx_qs[crank] + 2] = np.c_[np.cos(phi2), np.sin(phi2)]
-    Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[
-        np.cos(phi3 - phi2), np.sin(phi3 - phi2)
-    ]
+    Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[np.cos(phi3 - phi2), np.sin(phi3 - phi2)]
     Q[:, model.idx_qs[slider]] = tip_x + length * np.cos(phi3 + offset) - pin_at_zero[0]
     return Q
