@@ -95,12 +95,21 @@ class Kinematics:
         """Model marker positions [m], world frame, shape (m, 3)."""
         return self.points(q)[: self.n_markers]
 
+    def marker_positions_many(self, Q: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] at each configuration of ``Q`` (k, nq), shape (k, m, 3): one
+        forward-kinematics call per configuration, the point transforms batched."""
+        T = np.empty((len(Q), len(self._joints), 4, 4))
+        for k, q in enumerate(Q):
+            pin.forwardKinematics(self.model, self.data, q)
+            T[k] = [M.homogeneous for M in self._placements]
+        T = T[:, self._slot[: self.n_markers]]
+        return (T[..., :3, :3] @ self.marker_local[:, :, None])[..., 0] + T[..., :3, 3]
+
     def marker_trajectory(self, Q: np.ndarray) -> np.ndarray:
         """Model marker positions [m] along a trajectory ``Q`` (n, nq); NaN rows give NaN, (n, m, 3)."""
         out = np.full((len(Q), self.n_markers, 3), np.nan)
-        for k, q in enumerate(Q):
-            if np.all(np.isfinite(q)):
-                out[k] = self.marker_positions(q)
+        solved = np.isfinite(Q).all(axis=1)
+        out[solved] = self.marker_positions_many(Q[solved])
         return out
 
     def constraint_residual(self, q: np.ndarray) -> np.ndarray:

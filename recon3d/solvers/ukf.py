@@ -143,7 +143,8 @@ class LoopManifold:
         self.identity = np.eye(kin.nv)
         # move(q, δ) → q ⊕ δ alone, the prediction's hot path: plain integrate without loops.
         self.move: Callable[[np.ndarray, np.ndarray], np.ndarray] = (
-            self._move_on_loops if self.loops else functools.partial(pin.integrate, self.model))
+            self._move_on_loops if self.loops else functools.partial(pin.integrate, self.model)
+        )
 
     def _move_on_loops(self, q: np.ndarray, delta: np.ndarray) -> np.ndarray:
         return self.retract(q, delta)[0]
@@ -170,9 +171,8 @@ class LoopManifold:
         kinematics evaluation per configuration (the projection's last one with loops),
         shape (1 + p, m, 3)."""
         if not self.loops:
-            integrate, markers, model = pin.integrate, self.kin.marker_positions, self.model
-            return np.array([markers(q)] + [markers(integrate(model, q, delta))
-                                            for delta in deltas.T])
+            integrate, model = pin.integrate, self.model
+            return self.kin.marker_positions_many([q] + [integrate(model, q, delta) for delta in deltas.T])
         evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas.T]
         return np.array([ev.markers for ev in evaluations])
 
@@ -244,8 +244,9 @@ def _cholesky(P: np.ndarray) -> np.ndarray:
     raise np.linalg.LinAlgError("covariance is not positive definite")
 
 
-def _manifold_mean(model: pin.Model, points: list[np.ndarray],
-                   weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _manifold_mean(
+    model: pin.Model, points: list[np.ndarray], weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean of configurations, iterated from the first point: q̄ ← q̄ ⊕ Σ w_i (q_i ⊖ q̄).
     Returns it and the points' tangent deviations from it (p, nv)."""
     mean = points[0]
@@ -272,23 +273,36 @@ def _rate_rows(M: np.ndarray) -> np.ndarray:
     return np.vstack([M[d : 2 * d] + M[2 * d :], M[2 * d :]])
 
 
-def _kalman(cov: np.ndarray, cross: np.ndarray, innovation: np.ndarray,
-            S: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+def _kalman(
+    cov: np.ndarray, cross: np.ndarray, innovation: np.ndarray, S: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Kalman correction of local coordinates with covariance ``cov``: state–measurement cross
     covariance ``cross``, innovation and its covariance ``S``. Returns the correction, the corrected
     covariance, the normalised innovation squared and log det S."""
     chol = _cholesky(S)
     W = dtrtrs(chol, np.column_stack([cross.T, innovation]), lower=1)[0]
     half_gain, white = W[:, :-1].T, W[:, -1]
-    return (half_gain @ white, cov - half_gain @ half_gain.T, float(white @ white),
-            2.0 * float(np.log(np.diag(chol)).sum()))
+    return (
+        half_gain @ white,
+        cov - half_gain @ half_gain.T,
+        float(white @ white),
+        2.0 * float(np.log(np.diag(chol)).sum()),
+    )
 
 
 class ManifoldUKF:
     """The filter of one trial: data, noise model, Gauss–Newton starting points, forward passes."""
 
-    def __init__(self, kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
-                 gn: TrajectoryFit, marker_noise: float, dimension: int) -> None:
+    def __init__(
+        self,
+        kin: Kinematics,
+        positions: np.ndarray,
+        weights: np.ndarray,
+        rate: float,
+        gn: TrajectoryFit,
+        marker_noise: float,
+        dimension: int,
+    ) -> None:
         self.kin = kin
         self.model = kin.model
         self.space = LoopManifold(kin, dimension)
@@ -309,8 +323,9 @@ class ManifoldUKF:
     def _frame_covariance(self, k: int, basis: np.ndarray) -> np.ndarray:
         """Gauss–Newton covariance of frame k in local coordinates (d, d), cached."""
         if k not in self._covariances:
-            self._covariances[k] = frame_covariance(self.kin, self.gn.q[k], self.visible[k],
-                                                    self.weights, self.sigma, self.d)
+            self._covariances[k] = frame_covariance(
+                self.kin, self.gn.q[k], self.visible[k], self.weights, self.sigma, self.d
+            )
         return basis.T @ self._covariances[k] @ basis
 
     def start(self, k: int) -> Estimate:
@@ -322,8 +337,10 @@ class ManifoldUKF:
         d1 = pin.difference(self.model, q0, self.gn.q[k + 1])
         d2 = pin.difference(self.model, q0, self.gn.q[k + 2])
         rates = np.array([2.0 * d1 - 0.5 * d2, d2 - 2.0 * d1]) @ basis @ basis.T
-        cov = sum(np.kron(np.outer(PARABOLA[:, j], PARABOLA[:, j]),
-                          self._frame_covariance(k + j, basis)) for j in range(3))
+        cov = sum(
+            np.kron(np.outer(PARABOLA[:, j], PARABOLA[:, j]), self._frame_covariance(k + j, basis))
+            for j in range(3)
+        )
         return Estimate(q0, rates, basis, cov)
 
     def predict(self, est: Estimate, process: np.ndarray) -> tuple[Estimate, np.ndarray]:
@@ -350,8 +367,10 @@ class ManifoldUKF:
         moves_q[:d] = moves_q[2 * d : 3 * d] = True
         move, integrate, model = space.move, pin.integrate, self.model
         points = [move(est.q, drift)]
-        points += [move(integrate(model, est.q, dq[:, i]) if moves_q[i] else est.q,
-                        drift + dstep[:, i]) for i in range(4 * d)]
+        points += [
+            move(integrate(model, est.q, dq[:, i]) if moves_q[i] else est.q, drift + dstep[:, i])
+            for i in range(4 * d)
+        ]
         weights = np.full(4 * d + 1, POINT_WEIGHT)
         weights[0] = 1.0 - 2.0 * d / 3.0
         mean, dev = _manifold_mean(self.model, points, weights)
@@ -388,8 +407,7 @@ class ManifoldUKF:
             rates = rates @ basis @ basis.T
         return Estimate(q, rates, basis, 0.5 * (cov + cov.T))
 
-    def update(self, pred: Estimate, chol: np.ndarray,
-               k: int) -> tuple[Estimate, float, int, float]:
+    def update(self, pred: Estimate, chol: np.ndarray, k: int) -> tuple[Estimate, float, int, float]:
         """Unscented update with the markers visible in frame k; ``chol`` is the Cholesky factor of
         the prediction's covariance. Returns the estimate, NIS, its degrees of freedom (measurement
         rows) and the innovation log-likelihood.
@@ -424,27 +442,36 @@ class ManifoldUKF:
         d = self.d
         gn_cov = self._frame_covariance(k, pred.basis)
         innovation = pin.difference(self.model, pred.q, self.gn.q[k]) @ pred.basis
-        correction, cov, nis, log_det = _kalman(pred.cov, pred.cov[:, :d], innovation,
-                                                pred.cov[:d, :d] + gn_cov)
+        correction, cov, nis, log_det = _kalman(
+            pred.cov, pred.cov[:, :d], innovation, pred.cov[:d, :d] + gn_cov
+        )
         vis = self.visible[k]
         variance = self._variance[vis]
         residual_chi2 = float(np.sum(self.gn.residuals[k][vis] ** 2 / variance))
         rows = 3 * int(vis.sum())
         log_det_gn = float(np.linalg.slogdet(gn_cov)[1])
-        log_likelihood = -0.5 * (nis + log_det + residual_chi2 + 3.0 * np.log(variance).sum()
-                                 - log_det_gn + rows * math.log(2 * math.pi))
+        log_likelihood = -0.5 * (
+            nis
+            + log_det
+            + residual_chi2
+            + 3.0 * np.log(variance).sum()
+            - log_det_gn
+            + rows * math.log(2 * math.pi)
+        )
         return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
     @_one_blas_thread
-    def run(self, frames: range, jerk_density: float, keep_track: bool = False,
-            through_gn: bool = False) -> ForwardPass:
+    def run(
+        self, frames: range, jerk_density: float, keep_track: bool = False, through_gn: bool = False
+    ) -> ForwardPass:
         """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
         ``keep_track``, store what the smoother needs. With ``through_gn`` every measurement enters
         through its frame's Gauss–Newton solution (``gn_update``; frames it did not solve are only
         predicted): the same likelihood to first order, at a fraction of the cost."""
         n, nq, nv, d = len(self.positions), self.kin.nq, self.kin.nv, self.d
-        out = ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
-                          np.zeros(n, dtype=int))
+        out = ForwardPass(
+            np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan), np.zeros(n, dtype=int)
+        )
         track = ForwardTrack.empty(n, nq, nv, d, self.space.loops) if keep_track else None
         out.track = track
         process = jerk_density * self.dt**5 * np.kron(JERK_COVARIANCE, np.eye(d))
@@ -497,8 +524,10 @@ class ManifoldUKF:
         (windows spread over the trial), the measurements entering through their Gauss–Newton
         solutions: it agrees with the markers' to first order, and the part it leaves out (the
         fits' residuals) does not depend on s."""
-        return sum(self.run(w, jerk_density, through_gn=True).log_likelihood
-                   for w in _tuning_windows(len(self.positions)))
+        return sum(
+            self.run(w, jerk_density, through_gn=True).log_likelihood
+            for w in _tuning_windows(len(self.positions))
+        )
 
     def choose_process_noise(self) -> float:
         """Jerk spectral density s [(rad or m)²/s⁵] maximising ``tuning_log_likelihood``: uphill
@@ -514,8 +543,7 @@ class ManifoldUKF:
         low, high = LOG_JERK_RANGE
         best = LOG_JERK_START
         for direction in (1.0, -1.0):
-            while low <= best + direction <= high and \
-                    log_likelihood(best + direction) > log_likelihood(best):
+            while low <= best + direction <= high and log_likelihood(best + direction) > log_likelihood(best):
                 best += direction
         if low < best < high:
             y0, y1, y2 = (log_likelihood(best + e) for e in (-1.0, 0.0, 1.0))
@@ -535,9 +563,17 @@ def _tuning_windows(n: int) -> list[range]:
 
 
 @_one_blas_thread
-def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
-               gn: TrajectoryFit, *, smooth: bool, marker_noise: float | None = None,
-               process_noise: float | None = None) -> FilterResult:
+def run_filter(
+    kin: Kinematics,
+    positions: np.ndarray,
+    weights: np.ndarray,
+    rate: float,
+    gn: TrajectoryFit,
+    *,
+    smooth: bool,
+    marker_noise: float | None = None,
+    process_noise: float | None = None,
+) -> FilterResult:
     """Filter (``smooth=False``: ``--method ukf``) or smooth (``--method smooth``) a trial.
 
     Args:
@@ -559,9 +595,11 @@ def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate
     weights = np.asarray(weights, dtype=float)
     n = len(positions)
     if positions.shape != (n, kin.n_markers, 3) or len(gn.status) != n:
-        raise Recon3dError(f"the filter needs positions of shape (n, {kin.n_markers}, 3) and a "
-                           f"Gauss–Newton fit of the same n frames, got {positions.shape} and "
-                           f"{len(gn.status)} frames")
+        raise Recon3dError(
+            f"the filter needs positions of shape (n, {kin.n_markers}, 3) and a "
+            f"Gauss–Newton fit of the same n frames, got {positions.shape} and "
+            f"{len(gn.status)} frames"
+        )
     if not (math.isfinite(rate) and rate > 0):
         raise Recon3dError(f"the filter needs a positive sampling rate, got {rate}")
     for name, value in (("marker noise", marker_noise), ("process noise", process_noise)):
@@ -571,18 +609,33 @@ def run_filter(kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate
     if not solved:
         raise Recon3dError("the filter starts from Gauss–Newton, which solved no frame")
     dimension = loop_dimension(kin, gn.q[solved[0]])
-    sigma = marker_noise if marker_noise is not None else estimate_marker_noise(
-        gn, weights, kin.nv, kin.nv - dimension)
+    sigma = (
+        marker_noise
+        if marker_noise is not None
+        else estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
+    )
     filt = ManifoldUKF(kin, positions, weights, rate, gn, sigma, dimension)
     if not filt.can_start.any():
-        raise Recon3dError("the filter needs three consecutive frames solved by Gauss–Newton to "
-                           "start; there are none")
+        raise Recon3dError(
+            "the filter needs three consecutive frames solved by Gauss–Newton to start; there are none"
+        )
     t_tune = time.perf_counter()
     jerk = process_noise if process_noise is not None else filt.choose_process_noise()
     tuning_seconds = time.perf_counter() - t_tune
     forward = filt.run(range(n), jerk, keep_track=smooth)
     q, std = smooth_track(forward.track, filt.space) if smooth else (forward.q, forward.std)
     estimated = (marker_noise is None, process_noise is None)
-    return FilterResult(q, std, sigma, jerk, any(estimated), forward.nis, forward.nis_dof,
-                        time.perf_counter() - t0, estimated[0], estimated[1],
-                        tuple(forward.restarts), tuning_seconds)
+    return FilterResult(
+        q,
+        std,
+        sigma,
+        jerk,
+        any(estimated),
+        forward.nis,
+        forward.nis_dof,
+        time.perf_counter() - t0,
+        estimated[0],
+        estimated[1],
+        tuple(forward.restarts),
+        tuning_seconds,
+    )
