@@ -8,7 +8,7 @@ increment δ of ``pin.integrate(q, δ)`` (``S_j`` masks the columns that do not 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -17,8 +17,7 @@ from .markers import MarkerMap
 from .model import Skeleton
 
 
-@dataclass(frozen=True)
-class Evaluation:
+class Evaluation(NamedTuple):
     """Kinematics at one configuration.
 
     Attributes:
@@ -69,6 +68,7 @@ class Kinematics:
         self._placements = [self.data.oMi[j] for j in self._joints]
         # −[r]_× as a linear map of r: (r @ _NEG_SKEW).reshape(3, 3) == −skew(r).
         self._neg_skew = -np.stack([pin.skew(e).ravel() for e in np.eye(3)])
+        self._no_phi, self._no_phi_jacobian = np.zeros(0), np.zeros((0, self.model.nv))
         self.marker_joints = np.array(joints[: self.n_markers], dtype=int)
         self.marker_local = self._local[: self.n_markers]
 
@@ -126,6 +126,8 @@ class Kinematics:
         jac += J[:3]
         jac *= self._support3
         m = self.n_markers
+        if not self.n_constraints:
+            return Evaluation(r, jac, self._no_phi, self._no_phi_jacobian)
         phi = (r[m::2] - r[m + 1 :: 2]).ravel()
         phi_jac = (jac[m::2] - jac[m + 1 :: 2]).reshape(-1, self.nv)
         return Evaluation(r[:m], jac[:m], phi, phi_jac)

@@ -64,8 +64,8 @@ class JointLimits:
         lo = np.full(nv, -max_step)
         hi = np.full(nv, max_step)
         values = q[self.q_index]
-        lo[self.v_index] = np.maximum(self.lower - values, -max_step)
-        hi[self.v_index] = np.minimum(self.upper - values, max_step)
+        np.maximum(self.lower - values, -max_step, out=lo[self.v_index])
+        np.minimum(self.upper - values, max_step, out=hi[self.v_index])
         return lo, hi
 
     def at_limit_trajectory(self, Q: np.ndarray, tolerance: float = 1e-6) -> list[list[str]]:

@@ -22,6 +22,7 @@ from proxsuite import proxqp
 
 from ..kinematics import Kinematics
 from ..limits import JointLimits
+from .blas import one_blas_thread
 
 CONVERGED = "converged"
 _UNSATISFIABLE = "constraints cannot be satisfied"
@@ -106,7 +107,7 @@ class FrameSolver:
         self.qp.settings.verbose = False
         self.qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         self._initialised = False
-        self._eye = np.eye(self.nv)
+        self._diagonal = np.diag_indices(self.nv)
         self._observable: dict[bytes, bool] = {}
         self._carried_rate: float | None = None
         self._elastic: proxqp.dense.QP | None = None
@@ -216,7 +217,7 @@ class FrameSolver:
             e = (zf - ev.markers) * w[:, None]
             Jw = (ev.marker_jacobian * w3).reshape(-1, self.nv)
             H = Jw.T @ Jw
-            H += (s.damping * H.trace() / self.nv + 1e-12) * self._eye
+            H[self._diagonal] += s.damping * H.trace() / self.nv + 1e-12
             g = -(Jw.T @ e.ravel())
             if self.n_eq:
                 A, b = ev.phi_jacobian, -ev.phi
@@ -247,7 +248,8 @@ class FrameSolver:
                     return FrameSolution(q, it, _UNSATISFIABLE, np.full(len(z), np.nan), np.inf)
             if small_phi and remaining < max(relative, s.step_tolerance**2):
                 # Residuals after the last step, to first order (the step is negligibly small).
-                residuals = np.linalg.norm(zf - ev.markers - ev.marker_jacobian @ dq, axis=1)
+                r = zf - ev.markers - (ev.marker_jacobian.reshape(-1, self.nv) @ dq).reshape(-1, 3)
+                residuals = np.sqrt(np.einsum("ij,ij->i", r, r))
                 residuals[~visible] = np.nan
                 return FrameSolution(q, it, CONVERGED, residuals, cost)
             if not math.isfinite(move):
@@ -289,6 +291,7 @@ def initial_configuration(kin: Kinematics, z: np.ndarray, visible: np.ndarray) -
     return q
 
 
+@one_blas_thread
 def fit_trajectory(
     kin: Kinematics,
     positions: np.ndarray,

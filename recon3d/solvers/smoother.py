@@ -65,10 +65,17 @@ class ForwardTrack:
         """Storage for ``n`` frames; bases are kept only with ``loops``."""
         s = 3 * dimension
         nan = np.full((n, nq), np.nan)
-        return cls(nan, np.zeros((n, 2, nv)), nan.copy(), np.zeros((n, 2, nv)),
-                   np.zeros((n, s, s), np.float32), np.zeros((n, s, s), np.float32),
-                   np.zeros(n, bool), np.zeros((n, nv, dimension)) if loops else None,
-                   np.zeros((n, nv, dimension)) if loops else None)
+        return cls(
+            nan,
+            np.zeros((n, 2, nv)),
+            nan.copy(),
+            np.zeros((n, 2, nv)),
+            np.zeros((n, s, s), np.float32),
+            np.zeros((n, s, s), np.float32),
+            np.zeros(n, bool),
+            np.zeros((n, nv, dimension)) if loops else None,
+            np.zeros((n, nv, dimension)) if loops else None,
+        )
 
     def basis_at(self, k: int, predicted: bool = False) -> np.ndarray:
         """Local basis (nv, d) of frame k's estimate (or prediction)."""
@@ -101,9 +108,12 @@ def smooth_track(track: ForwardTrack, space: Retraction) -> tuple[np.ndarray, np
         if track.linked[k] and later is not None:
             q_next, rates_next, cov_next = later
             basis_pred = track.basis_at(k + 1, predicted=True)
-            innovation = np.concatenate([
-                pin.difference(space.model, track.q_pred[k + 1], q_next) @ basis_pred,
-                ((rates_next - track.rates_pred[k + 1]) @ basis_pred).ravel()])
+            innovation = np.concatenate(
+                [
+                    pin.difference(space.model, track.q_pred[k + 1], q_next) @ basis_pred,
+                    ((rates_next - track.rates_pred[k + 1]) @ basis_pred).ravel(),
+                ]
+            )
             gain = track.gain[k].astype(float)
             correction = gain @ innovation
             q[k] = space.retract(track.q[k], basis @ correction[:d])[0]

@@ -40,23 +40,19 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ParamSpec, TypeVar
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import cho_solve
 from scipy.linalg.lapack import dpotrf, dtrtrs
 from scipy.stats import chi2
-from threadpoolctl import ThreadpoolController
 
 from ..exceptions import Recon3dError
 from ..kinematics import Evaluation, Kinematics
 from ..uncertainty import estimate_marker_noise, frame_covariance, loop_dimension, null_space
+from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, GNSettings, TrajectoryFit
 from .smoother import ForwardTrack, smooth_track, tangent_std
-
-Params = ParamSpec("Params")
-Result = TypeVar("Result")
 
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
@@ -210,24 +206,6 @@ class ForwardPass:
     log_likelihood: float = 0.0
     restarts: list[int] = field(default_factory=list)
     track: ForwardTrack | None = None
-
-
-@functools.cache
-def _blas() -> ThreadpoolController:
-    """The BLAS libraries loaded (numpy's and scipy's)."""
-    return ThreadpoolController()
-
-
-def _one_blas_thread(function: Callable[Params, Result]) -> Callable[Params, Result]:
-    """Run ``function`` with one BLAS thread: every matrix here is small, so threads only add
-    synchronisation (tens of times slower on a busy machine)."""
-
-    @functools.wraps(function)
-    def wrapper(*args: Params.args, **kwargs: Params.kwargs) -> Result:
-        with _blas().limit(limits=1, user_api="blas"):
-            return function(*args, **kwargs)
-
-    return wrapper
 
 
 def _cholesky(P: np.ndarray) -> np.ndarray:
@@ -460,7 +438,7 @@ class ManifoldUKF:
         )
         return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
-    @_one_blas_thread
+    @one_blas_thread
     def run(
         self, frames: range, jerk_density: float, keep_track: bool = False, through_gn: bool = False
     ) -> ForwardPass:
@@ -562,7 +540,7 @@ def _tuning_windows(n: int) -> list[range]:
     return [range(s, s + length) for s in starts]
 
 
-@_one_blas_thread
+@one_blas_thread
 def run_filter(
     kin: Kinematics,
     positions: np.ndarray,
