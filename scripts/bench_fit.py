@@ -22,16 +22,7 @@ from recon3d.markers import load_marker_map
 from recon3d.model import default_map_path, load_skeleton, resolve_urdf
 from recon3d.solvers.gauss_newton import fit_trajectory
 from recon3d.synthetic import simulate, walking_motion
-
-
-def crlb(kin: Kinematics, truth: np.ndarray, positions: np.ndarray, sigma: float) -> np.ndarray:
-    """Per-coordinate Cramér–Rao bound: sqrt(mean over frames of σ² diag (JᵀJ)⁻¹)."""
-    var = []
-    for q, z in zip(truth, positions, strict=True):
-        vis = np.isfinite(z).all(axis=1)
-        J = (kin.evaluate(q).marker_jacobian * vis[:, None, None]).reshape(-1, kin.nv)
-        var.append(np.diag(np.linalg.pinv(J.T @ J)))
-    return sigma * np.sqrt(np.mean(var, axis=0))
+from recon3d.uncertainty import configuration_std
 
 
 def main() -> None:
@@ -64,11 +55,11 @@ def main() -> None:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     ok = np.isfinite(fit.q).all(axis=1)
-    err = np.array(
-        [pin.difference(skeleton.model, a, b) for a, b in zip(truth[ok], fit.q[ok], strict=True)]
-    )
+    err = np.array([pin.difference(skeleton.model, a, b) for a, b in zip(truth[ok], fit.q[ok], strict=True)])
     rms = np.sqrt(np.mean(err**2, axis=0))
-    ratio = rms / crlb(kin, truth[ok], sim.trial.positions[ok], args.noise_mm / 1000)
+    visible = np.isfinite(sim.trial.positions[ok]).all(axis=2)
+    bound_std = configuration_std(kin, truth[ok], visible, marker_map.weights, args.noise_mm / 1000)
+    ratio = rms / np.sqrt(np.nanmean(bound_std**2, axis=0))
     print(
         f"| model | nv | markers | frames | noise | frames/s (median of {args.runs}) | best | "
         "iterations/frame | failed | RMS/CRB median | RMS/CRB max | peak memory (n, n/10) |"
