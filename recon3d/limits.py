@@ -7,8 +7,6 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-UNBOUNDED = 1e20
-
 
 def _compact(index: np.ndarray) -> np.ndarray | slice:
     """A run of consecutive indices as a slice (much cheaper to apply than fancy indexing)."""
@@ -35,12 +33,7 @@ class JointLimits:
         for joint, name in zip(list(model.joints)[1:], list(model.names)[1:], strict=True):
             if joint.nq == 1 and joint.nv == 1:
                 i = joint.idx_q
-                if (
-                    np.isfinite(lo[i])
-                    and np.isfinite(hi[i])
-                    and hi[i] - lo[i] < 1e10
-                    and hi[i] > lo[i]
-                ):
+                if np.isfinite(lo[i]) and np.isfinite(hi[i]) and hi[i] - lo[i] < 1e10 and hi[i] > lo[i]:
                     names.append(name)
                     qi.append(i)
                     vi.append(joint.idx_v)
