@@ -109,11 +109,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
                for k in ("report", "mot", "markers_out", "std_out", "rrd")}
     from .preflight import match_markers
 
-    _say(args, match_markers(marker_map.names, trial).format())
+    match = match_markers(marker_map.names, trial)
+    _say(args, match.format())
     progress = Progress(trial.n_frames, "fit", not args.quiet)
     result = run_fit(skeleton, marker_map, trial, method=args.method,
                      marker_noise=args.marker_noise, process_noise=args.process_noise,
-                     progress=progress)
+                     progress=progress, match=match)
     std = result.std
     if outputs["std_out"] is not None and std is None:
         from .uncertainty import gn_std

@@ -85,6 +85,7 @@ def run_fit(
     process_noise: float | None = None,
     settings: GNSettings | None = None,
     progress: Callable[[int], None] | None = None,
+    match: MarkerMatch | None = None,
 ) -> FitResult:
     """Reconstruct ``trial`` with ``method``.
 
@@ -97,6 +98,7 @@ def run_fit(
         process_noise: acceleration random-walk intensity for the filters (chosen when None).
         settings: Gauss–Newton options.
         progress: called with the number of Gauss–Newton frames done.
+        match: the map's markers matched to the trial, when already computed (pre-flight report).
 
     Raises:
         Recon3dError: unknown method, no usable marker in common, or no frame could be solved.
@@ -106,7 +108,7 @@ def run_fit(
     if trial.n_frames == 0:
         raise Recon3dError(f"{trial.source}: the trial has no frames")
     kin = Kinematics(skeleton, marker_map)
-    match = require_markers(match_markers(marker_map.names, trial), marker_map.source)
+    match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
     measured = measured_in_map_order(trial, match)
     weights = marker_map.weights
     gn = fit_trajectory(kin, measured, weights, settings, progress)
