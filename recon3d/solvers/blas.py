@@ -4,6 +4,7 @@ synchronisation (several times slower on a busy machine) and compete for the cal
 from __future__ import annotations
 
 import functools
+import sys
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar
 
@@ -14,9 +15,15 @@ Result = TypeVar("Result")
 
 
 @functools.cache
-def _controller() -> ThreadpoolController:
-    """The BLAS libraries loaded (numpy's and scipy's)."""
+def _controller_for(loaded: frozenset[str]) -> ThreadpoolController:
+    """The BLAS libraries loaded while the modules ``loaded`` are imported."""
     return ThreadpoolController()
+
+
+def _controller() -> ThreadpoolController:
+    """The BLAS libraries loaded now: numpy's, and scipy's own OpenBLAS once scipy is imported (a
+    controller made before that import would not limit it)."""
+    return _controller_for(frozenset(m for m in ("scipy.linalg", "sklearn") if m in sys.modules))
 
 
 def one_blas_thread(function: Callable[Params, Result]) -> Callable[Params, Result]:
