@@ -1,4 +1,8 @@
-"""Marker positions, their Jacobian and the loop-closure residual Φ(q), Φ_q in one Pinocchio pass.
+"""Marker positions, their Jacobian and the constraint residual Φ(q), Φ_q in one Pinocchio pass.
+
+Φ stacks the point loop closures (3 rows each, metres) and the couplings q_joint − f(q_of)
+(1 row each, radians or metres); ``n_phi`` is its length. Coordinate tasks are soft residual rows
+√w (q − value), given by ``task_rows``.
 
 All points (markers and constraint anchors) are expressed in their parent *joint* frame once, so a
 single ``computeJointJacobians`` call gives everything: world positions ``r = R_j s + p_j`` and the
@@ -23,8 +27,8 @@ class Evaluation(NamedTuple):
     Attributes:
         markers: model marker positions [m], world frame, shape (m, 3).
         marker_jacobian: d markers / dδ, shape (m, 3, nv) [m per tangent unit].
-        phi: loop-closure residual Φ(q) [m], shape (3c,).
-        phi_jacobian: Φ_q, shape (3c, nv).
+        phi: constraint residual Φ(q), shape (n_phi,): loop closures [m] then couplings.
+        phi_jacobian: Φ_q, shape (n_phi, nv).
     """
 
     markers: np.ndarray
@@ -71,6 +75,26 @@ class Kinematics:
         self._no_phi, self._no_phi_jacobian = np.zeros(0), np.zeros((0, self.model.nv))
         self.marker_joints = np.array(joints[: self.n_markers], dtype=int)
         self.marker_local = self._local[: self.n_markers]
+        self._init_couplings_and_tasks(marker_map)
+
+    def _init_couplings_and_tasks(self, marker_map: MarkerMap) -> None:
+        names = list(self.model.names)
+
+        def index(joint: str) -> tuple[int, int]:
+            jm = self.model.joints[names.index(joint)]
+            return int(jm.idx_q), int(jm.idx_v)
+
+        self.n_couplings = len(marker_map.couplings)
+        self._couplings = [(*index(c.joint), *index(c.of), c.function) for c in marker_map.couplings]
+        self.n_phi = 3 * self.n_constraints + self.n_couplings
+        tasks = marker_map.coordinates
+        self.n_tasks = len(tasks)
+        self._task_q = np.array([index(t.joint)[0] for t in tasks], dtype=int)
+        self._task_value = np.array([t.value for t in tasks], dtype=float)
+        self._task_sqrt_w = np.sqrt(np.array([t.weight for t in tasks], dtype=float))
+        self._task_jacobian = np.zeros((self.n_tasks, self.model.nv))
+        for k, t in enumerate(tasks):
+            self._task_jacobian[k, index(t.joint)[1]] = self._task_sqrt_w[k]
 
     @property
     def nq(self) -> int:
@@ -113,9 +137,23 @@ class Kinematics:
         return out
 
     def constraint_residual(self, q: np.ndarray) -> np.ndarray:
-        """Φ(q) = p_a − p_b [m] for every loop closure, shape (3c,)."""
+        """Φ(q): p_a − p_b [m] for every loop closure, then q_joint − f(q_of) per coupling, (n_phi,)."""
         anchors = self.points(q)[self.n_markers :]
-        return (anchors[0::2] - anchors[1::2]).ravel()
+        return np.concatenate([(anchors[0::2] - anchors[1::2]).ravel(), self._coupling_rows(q)[0]])
+
+    def _coupling_rows(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Coupling residuals q_joint − f(q_of) and their Jacobian rows (c, nv)."""
+        phi = np.empty(self.n_couplings)
+        jac = np.zeros((self.n_couplings, self.nv))
+        for k, (iq, iv, oq, ov, f) in enumerate(self._couplings):
+            phi[k] = q[iq] - f.value(q[oq])
+            jac[k, iv] = 1.0
+            jac[k, ov] -= f.derivative(q[oq])
+        return phi, jac
+
+    def task_rows(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Coordinate-task residuals √w (q − value) (t,) and their constant Jacobian (t, nv)."""
+        return self._task_sqrt_w * (q[self._task_q] - self._task_value), self._task_jacobian
 
     def evaluate(self, q: np.ndarray) -> Evaluation:
         """Positions, Jacobians and Φ, Φ_q at ``q`` (one ``computeJointJacobians`` call)."""
@@ -126,8 +164,11 @@ class Kinematics:
         jac += J[:3]
         jac *= self._support3
         m = self.n_markers
-        if not self.n_constraints:
+        if not self.n_phi:
             return Evaluation(r, jac, self._no_phi, self._no_phi_jacobian)
         phi = (r[m::2] - r[m + 1 :: 2]).ravel()
         phi_jac = (jac[m::2] - jac[m + 1 :: 2]).reshape(-1, self.nv)
+        if self.n_couplings:
+            c_phi, c_jac = self._coupling_rows(q)
+            phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)

@@ -10,8 +10,11 @@ import pinocchio as pin
 import yaml
 
 from .exceptions import Recon3dError, suggest
+from .osim.functions import Function
+from .osim.functions import from_data as function_from_data
 
-CONSTRAINT_TYPES = ("point",)
+CONSTRAINT_TYPES = ("point", "coupling")
+_TOP_LEVEL = ["markers", "constraints", "coordinates"]
 
 
 @dataclass(frozen=True)
@@ -36,12 +39,33 @@ class PointConstraint:
 
 
 @dataclass(frozen=True)
+class CouplingConstraint:
+    """Φ = q[joint] − f(q[of]) = 0 [rad or m]: the 1-dof joint ``joint`` follows ``function`` of the
+    1-dof joint ``of`` (OpenSim's CustomJoint functions and CoordinateCouplerConstraint)."""
+
+    joint: str
+    of: str
+    function: Function
+
+
+@dataclass(frozen=True)
+class CoordinateTask:
+    """A soft prior √weight · (q[joint] − value) on a 1-dof joint [rad or m] (an IK coordinate task)."""
+
+    joint: str
+    value: float
+    weight: float
+
+
+@dataclass(frozen=True)
 class MarkerMap:
     """The markers and loop constraints of one model, as read from a YAML map."""
 
     markers: tuple[MarkerSpec, ...]
     constraints: tuple[PointConstraint, ...] = ()
     source: str = ""
+    couplings: tuple[CouplingConstraint, ...] = ()
+    coordinates: tuple[CoordinateTask, ...] = ()
 
     @property
     def names(self) -> list[str]:
@@ -70,6 +94,21 @@ class MarkerMap:
                         f"{self.source}: constraint {k + 1}: unknown frame {frame!r}"
                         f"{suggest(frame, frames)}"
                     )
+        for c in self.couplings:
+            for joint in (c.joint, c.of):
+                _require_1dof(model, joint, f"{self.source}: coupling {c.joint}")
+        for t in self.coordinates:
+            _require_1dof(model, t.joint, f"{self.source}: coordinates: {t.joint}")
+
+
+def _require_1dof(model: pin.Model, joint: str, where: str) -> None:
+    """Raise unless ``joint`` is a 1-dof joint of ``model`` with one configuration entry."""
+    names = list(model.names)
+    if joint not in names:
+        raise Recon3dError(f"{where}: unknown joint {joint!r}{suggest(joint, names)}")
+    jm = model.joints[names.index(joint)]
+    if jm.nq != 1 or jm.nv != 1:
+        raise Recon3dError(f"{where}: joint {joint!r} is not a 1-dof joint")
 
 
 def _vector3(value: object, where: str) -> np.ndarray:
@@ -108,13 +147,43 @@ def _marker(source: str, name: object, entry: object) -> MarkerSpec:
     )
 
 
-def _constraint(source: str, k: int, entry: object) -> PointConstraint:
+def _coupling(where: str, entry: dict) -> CouplingConstraint:
+    for key in ("joint", "of", "function"):
+        if key not in entry:
+            raise Recon3dError(f"{where}: missing {key!r}")
+    unknown = set(entry) - {"type", "joint", "of", "function"}
+    if unknown:
+        raise Recon3dError(f"{where}: unknown key {sorted(unknown)[0]!r}")
+    return CouplingConstraint(str(entry["joint"]), str(entry["of"]),
+                              function_from_data(entry["function"], f"{where}: function"))
+
+
+def _coordinate_task(source: str, name: object, entry: object) -> CoordinateTask:
+    where = f"{source}: coordinates: {name}"
+    if not isinstance(entry, dict) or set(entry) - {"value", "weight"} or "weight" not in entry:
+        raise Recon3dError(f"{where}: expected {{value: number, weight: number}}, got {entry!r}")
+    numbers = []
+    for key, default in (("value", 0.0), ("weight", None)):
+        v = entry.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+            raise Recon3dError(f"{where}: {key} must be a number, got {v!r}")
+        numbers.append(float(v))
+    if numbers[1] < 0:
+        raise Recon3dError(f"{where}: negative weight {numbers[1]}")
+    return CoordinateTask(str(name), numbers[0], numbers[1])
+
+
+def _constraint(source: str, k: int, entry: object) -> PointConstraint | CouplingConstraint:
     where = f"{source}: constraint {k + 1}"
     if not isinstance(entry, dict):
         raise Recon3dError(f"{where}: expected a mapping, got {entry!r}")
     kind = entry.get("type")
     if kind not in CONSTRAINT_TYPES:
-        raise Recon3dError(f"{where}: unknown constraint type {kind!r} (supported: point)")
+        raise Recon3dError(
+            f"{where}: unknown constraint type {kind!r} (supported: {', '.join(CONSTRAINT_TYPES)})"
+        )
+    if kind == "coupling":
+        return _coupling(where, entry)
     keys = ("frame_a", "point_a", "frame_b", "point_b")
     for key in keys:
         if key not in entry:
@@ -147,12 +216,10 @@ def load_marker_map(path: str | Path) -> MarkerMap:
         raise Recon3dError(f"{path}: not a text file") from None
     if not isinstance(doc, dict) or "markers" not in doc:
         raise Recon3dError(f"{path}: expected a top-level 'markers:' mapping")
-    unknown = set(doc) - {"markers", "constraints"}
+    unknown = set(doc) - set(_TOP_LEVEL)
     if unknown:
         key = sorted(map(str, unknown))[0]
-        raise Recon3dError(
-            f"{path}: unknown top-level key {key!r}{suggest(key, ['markers', 'constraints'])}"
-        )
+        raise Recon3dError(f"{path}: unknown top-level key {key!r}{suggest(key, _TOP_LEVEL)}")
     entries = doc["markers"]
     if not isinstance(entries, dict) or not entries:
         raise Recon3dError(
@@ -162,5 +229,14 @@ def load_marker_map(path: str | Path) -> MarkerMap:
     raw = doc.get("constraints") or []
     if not isinstance(raw, list):
         raise Recon3dError(f"{path}: 'constraints' must be a list")
-    constraints = tuple(_constraint(str(path), k, c) for k, c in enumerate(raw))
-    return MarkerMap(markers, constraints, str(path))
+    parsed = [_constraint(str(path), k, c) for k, c in enumerate(raw)]
+    tasks = doc.get("coordinates") or {}
+    if not isinstance(tasks, dict):
+        raise Recon3dError(f"{path}: 'coordinates' must be a mapping of joint → {{value, weight}}")
+    return MarkerMap(
+        markers,
+        tuple(c for c in parsed if isinstance(c, PointConstraint)),
+        str(path),
+        couplings=tuple(c for c in parsed if isinstance(c, CouplingConstraint)),
+        coordinates=tuple(_coordinate_task(str(path), n, e) for n, e in tasks.items()),
+    )

@@ -6,7 +6,7 @@ Used by the tests, the benchmarks, the demos and ``recon3d simulate``.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pinocchio as pin
@@ -161,7 +161,7 @@ def simulate(
 
 def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
     """A copy of ``kin`` whose markers sit ``offsets`` [m] (parent-joint frame) away from the map."""
-    from .markers import MarkerMap, MarkerSpec
+    from .markers import MarkerSpec
 
     specs = []
     for spec, d in zip(kin.marker_map.markers, offsets_joint_frame, strict=True):
@@ -169,7 +169,7 @@ def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
         specs.append(
             MarkerSpec(spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d, spec.weight)
         )
-    return Kinematics(kin.skeleton, MarkerMap(tuple(specs), kin.marker_map.constraints, "displaced"))
+    return Kinematics(kin.skeleton, replace(kin.marker_map, markers=tuple(specs), source="displaced"))
 
 
 def crank_slider_motion(

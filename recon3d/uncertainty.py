@@ -39,7 +39,7 @@ def null_space(phi_jacobian: np.ndarray, dimension: int) -> np.ndarray:
 
 def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:
     """Degrees of freedom d = nv − rank Φ_q of the model at ``q`` (nv without loop closures)."""
-    if kin.n_constraints == 0:
+    if kin.n_phi == 0:
         return kin.nv
     return kin.nv - constraint_rank(kin.evaluate(q).phi_jacobian)
 
@@ -62,7 +62,7 @@ def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weight
     ev = kin.evaluate(q)
     scale = np.sqrt(np.asarray(weights, dtype=float)) * visible
     J = (ev.marker_jacobian * scale[:, None, None]).reshape(-1, kin.nv)
-    if kin.n_constraints == 0:
+    if kin.n_phi == 0:
         return sigma**2 * np.linalg.inv(J.T @ J)
     if dimension is None:
         dimension = kin.nv - constraint_rank(ev.phi_jacobian)

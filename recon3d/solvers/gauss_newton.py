@@ -100,7 +100,7 @@ class FrameSolver:
         self.nv = kin.nv
         self.limits = JointLimits.from_model(self.model)
         self.sqrt_w = np.sqrt(np.asarray(weights, dtype=float))
-        self.n_eq = 3 * kin.n_constraints
+        self.n_eq = kin.n_phi
         self.qp = proxqp.dense.QP(self.nv, self.n_eq, 0, True)
         self.qp.settings.eps_abs = self.settings.qp_eps
         self.qp.settings.eps_rel = 0.0
@@ -203,7 +203,7 @@ class FrameSolver:
             z: measured marker positions [m], world frame, (m, 3); rows of invisible markers ignored.
             visible: (m,) bool, the markers that count.
         """
-        s = self.settings
+        s, kin = self.settings, self.kin
         w = self.sqrt_w * visible
         w3 = w[:, None, None]
         zf = np.where(visible[:, None], z, 0.0)
@@ -219,6 +219,12 @@ class FrameSolver:
             H = Jw.T @ Jw
             H[self._diagonal] += s.damping * H.trace() / self.nv + 1e-12
             g = -(Jw.T @ e.ravel())
+            task_cost = 0.0
+            if kin.n_tasks:  # coordinate tasks: residual rows r + J_t δ
+                r_t, J_t = kin.task_rows(q)
+                H += J_t.T @ J_t
+                g += J_t.T @ r_t
+                task_cost = float(r_t @ r_t)
             if self.n_eq:
                 A, b = ev.phi_jacobian, -ev.phi
             lo, hi = self._box(q)
@@ -230,7 +236,7 @@ class FrameSolver:
             if s.hard_limits:
                 q = self.limits.clip(q)
             move = float(dq @ (H @ dq))
-            cost = max(float(e.ravel() @ e.ravel()) + 2.0 * float(g @ dq) + move, 0.0)  # after the step
+            cost = max(float(e.ravel() @ e.ravel()) + task_cost + 2.0 * float(g @ dq) + move, 0.0)
             relative = s.relative_tolerance**2 * cost / dof
             rate = self._rate(it, move, previous_move, carry=relative > s.step_tolerance**2)
             # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
@@ -317,7 +323,7 @@ def fit_trajectory(
     model = kin.model
     n, m = positions.shape[:2]
     visible = np.all(np.isfinite(positions), axis=2) & (np.asarray(weights) > 0)[None, :]
-    enough = 3 * visible.sum(axis=1) >= kin.nv - 3 * kin.n_constraints
+    enough = 3 * visible.sum(axis=1) >= kin.nv - kin.n_phi
     Q = np.full((n, kin.nq), np.nan)
     status: list[str] = []
     iterations = np.zeros(n, dtype=int)

@@ -134,7 +134,7 @@ class LoopManifold:
         self.kin = kin
         self.model = kin.model
         self.dimension = dimension
-        self.loops = kin.n_constraints > 0
+        self.loops = kin.n_phi > 0
         self.tolerance = GNSettings().constraint_tolerance
         self.identity = np.eye(kin.nv)
         # move(q, δ) → q ⊕ δ alone, the prediction's hot path: plain integrate without loops.
