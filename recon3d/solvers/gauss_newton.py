@@ -187,6 +187,8 @@ class FrameSolver:
         if key not in self._observable:
             ev = self.kin.evaluate(q)
             Jw = (ev.marker_jacobian * (self.sqrt_w * visible)[:, None, None]).reshape(-1, self.nv)
+            if self.kin.n_tasks:  # coordinate tasks determine their coordinates too
+                Jw = np.vstack([Jw, self.kin.task_rows(q)[1]])
             if self.n_eq:
                 _, s, vt = np.linalg.svd(ev.phi_jacobian)
                 rank = int(np.sum(s > 1e-9 * max(s.max(initial=0.0), 1.0)))
