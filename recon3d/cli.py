@@ -1,4 +1,5 @@
-"""The ``recon3d`` command line: ``fit``, ``view``, ``simulate`` and ``batch`` (see DESIGN.md)."""
+"""The ``recon3d`` command line: ``fit``, ``view``, ``simulate``, ``batch`` and ``import-osim``
+(see DESIGN.md)."""
 
 from __future__ import annotations
 
@@ -88,7 +89,7 @@ def _fit_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_fit(args: argparse.Namespace) -> int:
     """``recon3d fit``: solve, then write every requested output (all or nothing)."""
-    from .io import read_trial, write_c3d, write_mot, write_result_csv
+    from .io import read_trial, write_c3d, write_result_csv
     from .pipeline import run_fit
     from .report import build_report, summary, write_report
 
@@ -124,7 +125,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if outputs["report"]:
         write_report(outputs["report"], build_report(result))
     if outputs["mot"]:
-        write_mot(outputs["mot"], trial.time, result.q, skeleton.q_names, skeleton.rotation_q_mask)
+        _write_fit_mot(outputs["mot"], trial.time, result.q, skeleton)
     if outputs["markers_out"]:
         write_c3d(outputs["markers_out"], marker_map.names, trial.time,
                   result.kin.marker_trajectory(result.q))
@@ -137,6 +138,42 @@ def cmd_fit(args: argparse.Namespace) -> int:
     written = [out, *(p for p in outputs.values() if p is not None)]
     opened = f" (open it with: rerun {outputs['rrd']})" if outputs["rrd"] else ""
     _say(args, f"wrote {', '.join(map(str, written))}{opened}\n{summary(result)}")
+    return 0
+
+
+def _write_fit_mot(path: Path, time: np.ndarray, q: np.ndarray, skeleton) -> None:
+    """The .mot of a fit: OpenSim's coordinates for an imported model (its NAME.import.json),
+    else the configuration columns (degrees for revolute joints)."""
+    from .io import write_mot
+    from .osim.motion import import_info, opensim_coordinates
+
+    info = import_info(skeleton.urdf)
+    if info is None:
+        write_mot(path, time, q, skeleton.q_names, skeleton.rotation_q_mask)
+        return
+    names, values, rotational = opensim_coordinates(info, skeleton.q_names, q)
+    write_mot(path, time, values, names, rotational)
+
+
+def _import_osim_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("import-osim", help="convert an OpenSim model to a URDF and a marker map")
+    p.add_argument("model", help="OpenSim model (.osim, 4.x or 3.x)")
+    p.add_argument("--out-dir", required=True, help="folder for NAME.urdf, NAME.yaml, NAME.import.json")
+    p.add_argument("--ik-setup", help="IK setup: marker weights and coordinate tasks")
+    p.add_argument("--marker-set", help="a separate MarkerSet file (for a model without markers)")
+    p.add_argument("--name", help="file stem (default: the model file's stem)")
+    p.add_argument("--geometry", help="another folder to look for the model's mesh files in")
+    p.add_argument("--quiet", action="store_true", help="no summary")
+    p.set_defaults(func=cmd_import_osim)
+
+
+def cmd_import_osim(args: argparse.Namespace) -> int:
+    """``recon3d import-osim``: write the URDF, the map and the import report, print a summary."""
+    from .osim import import_osim
+
+    result = import_osim(args.model, args.out_dir, ik_setup=args.ik_setup,
+                         marker_set=args.marker_set, name=args.name, geometry=args.geometry)
+    _say(args, result.summary())
     return 0
 
 
@@ -277,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     _view_parser(sub)
     _simulate_parser(sub)
     _batch_parser(sub)
+    _import_osim_parser(sub)
     return parser
 
 

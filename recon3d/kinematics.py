@@ -87,9 +87,10 @@ class Kinematics:
         self.n_couplings = len(marker_map.couplings)
         self._couplings = [(*index(c.joint), *index(c.of), c.function) for c in marker_map.couplings]
         self.n_phi = 3 * self.n_constraints + self.n_couplings
-        tasks = marker_map.coordinates
+        tasks = [t for t in marker_map.coordinates if t.weight > 0]
         self.n_tasks = len(tasks)
         self._task_q = np.array([index(t.joint)[0] for t in tasks], dtype=int)
+        self.task_v = np.array([index(t.joint)[1] for t in tasks], dtype=int)
         self._task_value = np.array([t.value for t in tasks], dtype=float)
         self._task_sqrt_w = np.sqrt(np.array([t.weight for t in tasks], dtype=float))
         self._task_jacobian = np.zeros((self.n_tasks, self.model.nv))
@@ -150,6 +151,11 @@ class Kinematics:
             jac[k, iv] = 1.0
             jac[k, ov] -= f.derivative(q[oq])
         return phi, jac
+
+    @property
+    def task_targets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Coordinate tasks as measurements: q indices, values [rad or m] and weights (t,)."""
+        return self._task_q, self._task_value, self._task_sqrt_w**2
 
     def task_rows(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Coordinate-task residuals √w (q − value) (t,) and their constant Jacobian (t, nv)."""

@@ -80,6 +80,7 @@ def build_report(result: FitResult) -> dict:
             "at_limit": result.gn.at_limit,
         },
     }
+    report["per_frame"].update(opensim_marker_errors(result))
     fr = result.filter
     if fr is not None:
         nis = np.asarray(fr.nis)
@@ -96,6 +97,24 @@ def build_report(result: FitResult) -> dict:
         )
         report["per_frame"]["nis"] = nis.tolist()
     return _clean(report)
+
+
+def opensim_marker_errors(result: FitResult) -> dict[str, list]:
+    """OpenSim IK's per-frame marker errors over the weighted markers seen in the frame:
+    ``total_squared_error_m2`` (unweighted sum of squared distances), ``marker_error_rms_m`` and
+    ``marker_error_max_m`` (None for a frame without a solution)."""
+    res = result.residuals[:, result.kin.marker_map.weights > 0]
+    seen = np.isfinite(res)
+    count = seen.sum(axis=1)
+    total = np.where(seen, res, 0.0) ** 2
+    total = total.sum(axis=1)
+    worst = np.max(np.where(seen, res, -np.inf), axis=1, initial=-np.inf)
+    ok = count > 0
+    return {
+        "total_squared_error_m2": np.where(ok, total, np.nan).tolist(),
+        "marker_error_rms_m": np.where(ok, np.sqrt(total / np.maximum(count, 1)), np.nan).tolist(),
+        "marker_error_max_m": np.where(ok, worst, np.nan).tolist(),
+    }
 
 
 def write_report(path: str | Path, report: dict) -> None:

@@ -62,6 +62,8 @@ def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weight
     ev = kin.evaluate(q)
     scale = np.sqrt(np.asarray(weights, dtype=float)) * visible
     J = (ev.marker_jacobian * scale[:, None, None]).reshape(-1, kin.nv)
+    if kin.n_tasks:  # coordinate tasks: rows √w (q − value) in the same units as the markers
+        J = np.vstack([J, kin.task_rows(q)[1]])
     if kin.n_phi == 0:
         return sigma**2 * np.linalg.inv(J.T @ J)
     if dimension is None:

@@ -397,8 +397,15 @@ class ManifoldUKF:
         vis = self.visible[k]
         dq = SPREAD * pred.basis @ chol[:d, :d]
         Z = space.markers_around(pred.q, np.hstack([dq, -dq]))[:, vis].reshape(2 * d + 1, -1)
-        dZ = Z[1:] - Z[0]
         variance = np.repeat(self._variance[vis], 3)
+        measured = self.positions[k][vis].ravel()
+        if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
+            q_index, values, weights = self.kin.task_targets
+            steps = np.vstack([np.zeros(len(values)), dq[self.kin.task_v].T, -dq[self.kin.task_v].T])
+            Z = np.hstack([Z, pred.q[q_index] + steps])
+            variance = np.r_[variance, self.sigma**2 / weights]
+            measured = np.r_[measured, values]
+        dZ = Z[1:] - Z[0]
         curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # per sigma axis
         if self.solved[k] and curvature.max() > CURVATURE_LIMIT:
             return self.gn_update(pred, k)
@@ -406,7 +413,7 @@ class ManifoldUKF:
         S = POINT_WEIGHT * dZ.T @ dZ
         S[np.diag_indices_from(S)] += variance
         cross = (POINT_WEIGHT * SPREAD) * chol[:, :d] @ (dZ[:d] - dZ[d:])  # (3d, rows)
-        innovation = self.positions[k][vis].ravel() - z_mean
+        innovation = measured - z_mean
         correction, cov, nis, log_det = _kalman(pred.cov, cross, innovation, S)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
