@@ -70,6 +70,40 @@ def _build(urdf: str, root: str) -> pin.Model | None:
         return None
 
 
+HOLD_WEIGHT = 1e-6  # coordinate task on a coordinate that no marker sees (OpenSim leaves it as is)
+
+
+def _hold_unseen_coordinates(model: pin.Model, conv: Converted, markers: list[dict],
+                             coordinates: dict[str, dict]) -> list[str]:
+    """Add a weak task at the default value for each free coordinate that moves no weighted marker
+    (directly or through a coupled joint): the markers alone cannot determine it."""
+    names = list(model.names)
+    parent_joint = {f.name: int(f.parentJoint) for f in model.frames}
+    moves: set[int] = set()
+    for m in markers:
+        if m["weight"] > 0:
+            j = parent_joint[m["frame"]]
+            while j > 0:
+                moves.add(j)
+                j = model.parents[j]
+    followers = {c["joint"]: c["of"] for c in conv.couplings}
+    changed = True
+    while changed:
+        changed = False
+        for follower, leader in followers.items():
+            if names.index(follower) in moves and names.index(leader) not in moves:
+                moves.add(names.index(leader))
+                changed = True
+    held = []
+    for c in conv.coordinates:
+        joint = c["urdf_joint"]
+        if (joint in names and joint not in followers and joint not in coordinates
+                and names.index(joint) not in moves):
+            coordinates[joint] = {"value": float(c["default"]), "weight": HOLD_WEIGHT}
+            held.append(c["name"])
+    return held
+
+
 def import_osim(
     model_path: str | Path,
     out_dir: str | Path,
@@ -125,6 +159,7 @@ def import_osim(
                                         "weight": float(weight)}
     urdf_probe = urdf_text(conv, name, {})
     pin_model = _check_model(urdf_probe, conv.root)
+    held = _hold_unseen_coordinates(pin_model, conv, entries, coordinates)
     folders = [model_path.parent, model_path.parent / "Geometry"]
     if geometry:
         folders.insert(0, Path(geometry))
@@ -163,7 +198,8 @@ def import_osim(
         "coordinate_tasks": coordinates,
         "geometry": {"converted": sorted(meshes), "missing": missing + unreadable},
         "not_converted": model.skipped + left_out,
-        "notes": conv.notes,
+        "notes": conv.notes + [f"coordinate {n} moves no weighted marker: held at its default "
+                               f"value by a coordinate task of weight {HOLD_WEIGHT:g}" for n in held],
         "seconds": 0.0,
     }
     info["seconds"] = time.perf_counter() - t0
