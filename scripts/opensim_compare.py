@@ -35,17 +35,27 @@ from recon3d.osim.motion import opensim_coordinates  # noqa: E402
 from recon3d.pipeline import run_fit  # noqa: E402
 
 CASES = {
-    "gait2354": ("gait2354/OutputReference/subject01_simbody.osim", "gait2354/subject01_Setup_IK.xml",
-                 "gait2354/subject01_walk1.trc", "gait2354/OutputReference/subject01_walk1_ik.mot",
-                 "regenerated_opensim46/gait2354"),
-    "gait2392": ("gait2392/OutputReference/subject01_simbody.osim", "gait2392/subject01_Setup_IK.xml",
-                 "gait2354/subject01_walk1.trc", "gait2392/OutputReference/subject01_walk1_ik.mot",
-                 "regenerated_opensim46/gait2392"),
-    "core synthetic": ("opensim_core_ik_test/subject01_simbody.osim",
-                       "opensim_core_ik_test/subject01_Setup_InverseKinematics.xml",
-                       "opensim_core_ik_test/subject01_synthetic_marker_data.trc",
-                       "opensim_core_ik_test/std_subject01_walk1_ik.mot",
-                       "regenerated_opensim46/core_synthetic"),
+    "gait2354": (
+        "gait2354/OutputReference/subject01_simbody.osim",
+        "gait2354/subject01_Setup_IK.xml",
+        "gait2354/subject01_walk1.trc",
+        "gait2354/OutputReference/subject01_walk1_ik.mot",
+        "regenerated_opensim46/gait2354",
+    ),
+    "gait2392": (
+        "gait2392/OutputReference/subject01_simbody.osim",
+        "gait2392/subject01_Setup_IK.xml",
+        "gait2354/subject01_walk1.trc",
+        "gait2392/OutputReference/subject01_walk1_ik.mot",
+        "regenerated_opensim46/gait2392",
+    ),
+    "core synthetic": (
+        "opensim_core_ik_test/subject01_simbody.osim",
+        "opensim_core_ik_test/subject01_Setup_InverseKinematics.xml",
+        "opensim_core_ik_test/subject01_synthetic_marker_data.trc",
+        "opensim_core_ik_test/std_subject01_walk1_ik.mot",
+        "regenerated_opensim46/core_synthetic",
+    ),
 }
 OPENSIM_TIMING = """
 import sys, time, opensim
@@ -60,7 +70,7 @@ def read_table(path: Path) -> tuple[list[str], np.ndarray]:
     lines = path.read_text().splitlines()
     start = next(k for k, line in enumerate(lines) if line.strip().lower() == "endheader")
     names = lines[start + 1].strip().split("\t")
-    rows = [[float(v) for v in line.split()] for line in lines[start + 2:] if line.strip()]
+    rows = [[float(v) for v in line.split()] for line in lines[start + 2 :] if line.strip()]
     return names, np.array([row[: len(names)] for row in rows])
 
 
@@ -94,8 +104,11 @@ def compare(name: str, data: Path, out: Path, opensim_python: str | None) -> dic
         mine = np.degrees(values[:, i]) if rotational[i] else 1000 * values[:, i]
         theirs = ref[:, ref_names.index(coord)] * (1.0 if rotational[i] else 1000.0)
         diff = mine - theirs
-        coordinates[coord] = {"rms": float(np.sqrt(np.mean(diff**2))), "max": float(np.abs(diff).max()),
-                              "unit": "deg" if rotational[i] else "mm"}
+        coordinates[coord] = {
+            "rms": float(np.sqrt(np.mean(diff**2))),
+            "max": float(np.abs(diff).max()),
+            "unit": "deg" if rotational[i] else "mm",
+        }
     weighted = fit.residuals[:, marker_map.weights > 0]
     ours = 1000 * np.sqrt(np.nanmean(weighted**2, axis=1))
     err_names, errors = read_table(rerun / "subject01_ik_marker_errors.sto")
@@ -127,8 +140,13 @@ def time_opensim(python: str, osim: Path, setup: Path, trc: Path) -> float | Non
             shutil.copy(setup.parent / tasks.strip(), tmp)
         times = []
         for _ in range(3):
-            run = subprocess.run([python, "-c", OPENSIM_TIMING, setup.name, trc.name], cwd=tmp,
-                                 capture_output=True, text=True, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+            run = subprocess.run(
+                [python, "-c", OPENSIM_TIMING, setup.name, trc.name],
+                cwd=tmp,
+                capture_output=True,
+                text=True,
+                env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
+            )
             if run.returncode != 0:
                 return None
             times.append(float(run.stdout.strip().splitlines()[-1]))
@@ -137,8 +155,10 @@ def time_opensim(python: str, osim: Path, setup: Path, trc: Path) -> float | Non
 
 def markdown(results: dict) -> str:
     names = list(results)
-    lines = ["| coordinate | " + " | ".join(f"{n} RMS (max)" for n in names) + " |",
-             "|---|" + "---|" * len(names)]
+    lines = [
+        "| coordinate | " + " | ".join(f"{n} RMS (max)" for n in names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     coords = list(dict.fromkeys(c for r in results.values() for c in r["coordinates"]))
     for c in coords:
         cells = []
@@ -146,18 +166,34 @@ def markdown(results: dict) -> str:
             e = results[n]["coordinates"].get(c)
             cells.append("–" if e is None else f"{e['rms']:.3f} ({e['max']:.3f}) {e['unit']}")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
-    lines.append("| **marker RMS per frame, mean: recon3d / OpenSim 4.6** | " + " | ".join(
-        f"{r['marker_rms_mm']:.3f} / {r['opensim_marker_rms_mm']:.3f} mm" for r in results.values()) + " |")
-    lines.append("| **frames/s: recon3d GN / OpenSim IK** | " + " | ".join(
-        f"{r['frames_per_second']:.0f} / "
-        + (f"{r['opensim_frames_per_second']:.0f}" if r.get("opensim_frames_per_second") else "not measured")
-        for r in results.values()) + " |")
+    lines.append(
+        "| **marker RMS per frame, mean: recon3d / OpenSim 4.6** | "
+        + " | ".join(
+            f"{r['marker_rms_mm']:.3f} / {r['opensim_marker_rms_mm']:.3f} mm" for r in results.values()
+        )
+        + " |"
+    )
+    lines.append(
+        "| **frames/s: recon3d GN / OpenSim IK** | "
+        + " | ".join(
+            f"{r['frames_per_second']:.0f} / "
+            + (
+                f"{r['opensim_frames_per_second']:.0f}"
+                if r.get("opensim_frames_per_second")
+                else "not measured"
+            )
+            for r in results.values()
+        )
+        + " |"
+    )
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", default=str(Path(__file__).resolve().parents[3] / "shared/data/opensim_gait"))
+    parser.add_argument(
+        "--data", default=str(Path(__file__).resolve().parents[3] / "shared/data/opensim_gait")
+    )
     parser.add_argument("--json", help="write the numbers here")
     parser.add_argument("--opensim-python", help="a Python with the opensim package, to time its IK")
     args = parser.parse_args()

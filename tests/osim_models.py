@@ -28,13 +28,17 @@ def poly(c, name="function") -> str:
 
 
 def multiplier(scale, inner) -> str:
-    return (f'<MultiplierFunction name="function"><function>{inner}</function>'
-            f"<scale>{scale!r}</scale></MultiplierFunction>")
+    return (
+        f'<MultiplierFunction name="function"><function>{inner}</function>'
+        f"<scale>{scale!r}</scale></MultiplierFunction>"
+    )
 
 
 def coordinate(name, default=0.0, rng=(-3.0, 3.0), locked=False) -> str:
-    return (f'<Coordinate name="{name}"><default_value>{default!r}</default_value>'
-            f"<range>{vec(rng)}</range><locked>{str(locked).lower()}</locked></Coordinate>")
+    return (
+        f'<Coordinate name="{name}"><default_value>{default!r}</default_value>'
+        f"<range>{vec(rng)}</range><locked>{str(locked).lower()}</locked></Coordinate>"
+    )
 
 
 def frames(joint, parent, child, pt, po, ct, co) -> str:
@@ -57,23 +61,31 @@ def custom_joint(name, parent, child, offsets, coords, axes) -> str:
         f"</TransformAxis>"
         for a, (c, v, f) in axes.items()
     )
-    return (f'<CustomJoint name="{name}">{frames(name, parent, child, *offsets)}<coordinates>'
-            f'{"".join(coords)}</coordinates><SpatialTransform>{body}</SpatialTransform></CustomJoint>')
+    return (
+        f'<CustomJoint name="{name}">{frames(name, parent, child, *offsets)}<coordinates>'
+        f"{''.join(coords)}</coordinates><SpatialTransform>{body}</SpatialTransform></CustomJoint>"
+    )
 
 
 def joint(kind, name, parent, child, offsets, coords) -> str:
-    return (f'<{kind} name="{name}">{frames(name, parent, child, *offsets)}<coordinates>'
-            f'{"".join(coords)}</coordinates></{kind}>')
+    return (
+        f'<{kind} name="{name}">{frames(name, parent, child, *offsets)}<coordinates>'
+        f"{''.join(coords)}</coordinates></{kind}>"
+    )
 
 
 def body(name, mass=1.0) -> str:
-    return (f'<Body name="{name}"><mass>{mass!r}</mass><mass_center>0.01 -0.1 0.02</mass_center>'
-            f"<inertia>0.1 0.2 0.3 0.01 0.02 0.03</inertia></Body>")
+    return (
+        f'<Body name="{name}"><mass>{mass!r}</mass><mass_center>0.01 -0.1 0.02</mass_center>'
+        f"<inertia>0.1 0.2 0.3 0.01 0.02 0.03</inertia></Body>"
+    )
 
 
 def marker(name, body_name, loc) -> str:
-    return (f'<Marker name="{name}"><socket_parent_frame>/bodyset/{body_name}</socket_parent_frame>'
-            f"<location>{vec(loc)}</location><fixed>false</fixed></Marker>")
+    return (
+        f'<Marker name="{name}"><socket_parent_frame>/bodyset/{body_name}</socket_parent_frame>'
+        f"<location>{vec(loc)}</location><fixed>false</fixed></Marker>"
+    )
 
 
 def document(bodies, joints, markers, constraints="") -> str:
@@ -107,51 +119,114 @@ MTP_LOCKED = 0.3
 
 
 def leg_model() -> str:
-    bodies = [body("pelvis", 10.0), body("femur_r", 8.0), body("tibia_r", 3.5), body("foot_r", 1.2),
-              body("toes_r", 0.2), body("patella_r", 0.1)]
+    bodies = [
+        body("pelvis", 10.0),
+        body("femur_r", 8.0),
+        body("tibia_r", 3.5),
+        body("foot_r", 1.2),
+        body("toes_r", 0.2),
+        body("patella_r", 0.1),
+    ]
     joints = [
-        custom_joint("ground_pelvis", "ground", "pelvis", OFFSETS["ground_pelvis"],
-                     [coordinate(n) for n in ("pelvis_tilt", "pelvis_list", "pelvis_rotation",
-                                              "pelvis_tx", "pelvis_ty", "pelvis_tz")],
-                     {"rotation1": (["pelvis_tilt"], [0, 0, 1], LIN),
-                      "rotation2": (["pelvis_list"], [1, 0, 0], LIN),
-                      "rotation3": (["pelvis_rotation"], [0, 1, 0], LIN),
-                      "translation1": (["pelvis_tx"], [1, 0, 0], LIN),
-                      "translation2": (["pelvis_ty"], [0, 1, 0], LIN),
-                      "translation3": (["pelvis_tz"], [0, 0, 1], LIN)}),
-        custom_joint("hip_r", "pelvis", "femur_r", OFFSETS["hip_r"],
-                     [coordinate(n, rng=(-2, 2)) for n in ("hip_flexion_r", "hip_adduction_r",
-                                                           "hip_rotation_r")],
-                     {"rotation1": (["hip_flexion_r"], HIP_AXES[0], LIN),
-                      "rotation2": (["hip_adduction_r"], HIP_AXES[1], LIN),
-                      "rotation3": (["hip_rotation_r"], HIP_AXES[2], LIN),
-                      "translation1": (["hip_flexion_r"], [1, 0, 0],
-                                       '<LinearFunction name="function"><coefficients>0.01 0.002'
-                                       "</coefficients></LinearFunction>"),
-                      "translation2": ([], [0, 1, 0], '<Constant name="function"><value>0</value></Constant>'),
-                      "translation3": ([], [0, 0, 1], '<Constant name="function"><value>0.004</value></Constant>')}),
-        custom_joint("knee_r", "femur_r", "tibia_r", OFFSETS["knee_r"],
-                     [coordinate("knee_angle_r", rng=(-2.0944, 0.17))],
-                     {"rotation1": (["knee_angle_r"], [0, 0, 1], LIN),
-                      "rotation2": (["knee_angle_r"], [1, 0, 0], spline(KNOTS_X, KNOTS_Y)),
-                      "rotation3": (["knee_angle_r"], [0, 1, 0], poly(POLY)),
-                      "translation1": (["knee_angle_r"], [1, 0, 0], multiplier(1.1, spline(KNOTS_X, KNOTS_Y, "f"))),
-                      "translation2": (["knee_angle_r"], [0, 1, 0],
-                                       multiplier(1.05, multiplier(0.9, poly(POLY_Y, "f")))),
-                      "translation3": ([], [0, 0, 1], '<Constant name="function"><value>0.003</value></Constant>')}),
-        joint("PinJoint", "ankle_r", "tibia_r", "foot_r", OFFSETS["ankle_r"],
-              [coordinate("ankle_angle_r", rng=(-1, 1))]),
-        joint("PinJoint", "mtp_r", "foot_r", "toes_r", OFFSETS["mtp_r"],
-              [coordinate("mtp_angle_r", default=MTP_LOCKED, rng=(-1, 1), locked=True)]),
-        custom_joint("patellofemoral_r", "femur_r", "patella_r", OFFSETS["patellofemoral_r"],
-                     [coordinate("patella_angle_r")],
-                     {"rotation1": (["patella_angle_r"], [0, 0, 1], LIN),
-                      "rotation2": ([], [1, 0, 0], ZERO), "rotation3": ([], [0, 1, 0], ZERO)}),
+        custom_joint(
+            "ground_pelvis",
+            "ground",
+            "pelvis",
+            OFFSETS["ground_pelvis"],
+            [
+                coordinate(n)
+                for n in (
+                    "pelvis_tilt",
+                    "pelvis_list",
+                    "pelvis_rotation",
+                    "pelvis_tx",
+                    "pelvis_ty",
+                    "pelvis_tz",
+                )
+            ],
+            {
+                "rotation1": (["pelvis_tilt"], [0, 0, 1], LIN),
+                "rotation2": (["pelvis_list"], [1, 0, 0], LIN),
+                "rotation3": (["pelvis_rotation"], [0, 1, 0], LIN),
+                "translation1": (["pelvis_tx"], [1, 0, 0], LIN),
+                "translation2": (["pelvis_ty"], [0, 1, 0], LIN),
+                "translation3": (["pelvis_tz"], [0, 0, 1], LIN),
+            },
+        ),
+        custom_joint(
+            "hip_r",
+            "pelvis",
+            "femur_r",
+            OFFSETS["hip_r"],
+            [coordinate(n, rng=(-2, 2)) for n in ("hip_flexion_r", "hip_adduction_r", "hip_rotation_r")],
+            {
+                "rotation1": (["hip_flexion_r"], HIP_AXES[0], LIN),
+                "rotation2": (["hip_adduction_r"], HIP_AXES[1], LIN),
+                "rotation3": (["hip_rotation_r"], HIP_AXES[2], LIN),
+                "translation1": (
+                    ["hip_flexion_r"],
+                    [1, 0, 0],
+                    '<LinearFunction name="function"><coefficients>0.01 0.002'
+                    "</coefficients></LinearFunction>",
+                ),
+                "translation2": ([], [0, 1, 0], '<Constant name="function"><value>0</value></Constant>'),
+                "translation3": ([], [0, 0, 1], '<Constant name="function"><value>0.004</value></Constant>'),
+            },
+        ),
+        custom_joint(
+            "knee_r",
+            "femur_r",
+            "tibia_r",
+            OFFSETS["knee_r"],
+            [coordinate("knee_angle_r", rng=(-2.0944, 0.17))],
+            {
+                "rotation1": (["knee_angle_r"], [0, 0, 1], LIN),
+                "rotation2": (["knee_angle_r"], [1, 0, 0], spline(KNOTS_X, KNOTS_Y)),
+                "rotation3": (["knee_angle_r"], [0, 1, 0], poly(POLY)),
+                "translation1": (["knee_angle_r"], [1, 0, 0], multiplier(1.1, spline(KNOTS_X, KNOTS_Y, "f"))),
+                "translation2": (
+                    ["knee_angle_r"],
+                    [0, 1, 0],
+                    multiplier(1.05, multiplier(0.9, poly(POLY_Y, "f"))),
+                ),
+                "translation3": ([], [0, 0, 1], '<Constant name="function"><value>0.003</value></Constant>'),
+            },
+        ),
+        joint(
+            "PinJoint",
+            "ankle_r",
+            "tibia_r",
+            "foot_r",
+            OFFSETS["ankle_r"],
+            [coordinate("ankle_angle_r", rng=(-1, 1))],
+        ),
+        joint(
+            "PinJoint",
+            "mtp_r",
+            "foot_r",
+            "toes_r",
+            OFFSETS["mtp_r"],
+            [coordinate("mtp_angle_r", default=MTP_LOCKED, rng=(-1, 1), locked=True)],
+        ),
+        custom_joint(
+            "patellofemoral_r",
+            "femur_r",
+            "patella_r",
+            OFFSETS["patellofemoral_r"],
+            [coordinate("patella_angle_r")],
+            {
+                "rotation1": (["patella_angle_r"], [0, 0, 1], LIN),
+                "rotation2": ([], [1, 0, 0], ZERO),
+                "rotation3": ([], [0, 1, 0], ZERO),
+            },
+        ),
     ]
     rng = np.random.default_rng(3)
-    markers = [marker(f"{b}_{k}", b, rng.uniform(-0.1, 0.1, 3))
-               for b in ("pelvis", "femur_r", "tibia_r", "foot_r", "toes_r", "patella_r")
-               for k in range(3)]
+    markers = [
+        marker(f"{b}_{k}", b, rng.uniform(-0.1, 0.1, 3))
+        for b in ("pelvis", "femur_r", "tibia_r", "foot_r", "toes_r", "patella_r")
+        for k in range(3)
+    ]
     coupler = (
         '<CoordinateCouplerConstraint name="patella_coupler"><coupled_coordinates_function>'
         f"{spline(KNOTS_X, PATELLA_Y, 'f')}</coupled_coordinates_function>"
@@ -196,21 +271,32 @@ def leg_poses(c: dict[str, float], simm) -> dict[str, np.ndarray]:
     X = {
         "ground_pelvis": joint_pose(
             [([1, 0, 0], c["pelvis_tx"]), ([0, 1, 0], c["pelvis_ty"]), ([0, 0, 1], c["pelvis_tz"])],
-            [([0, 0, 1], c["pelvis_tilt"]), ([1, 0, 0], c["pelvis_list"]), ([0, 1, 0], c["pelvis_rotation"])]),
-        "hip_r": joint_pose([([1, 0, 0], 0.01 * c["hip_flexion_r"] + 0.002), ([0, 0, 1], 0.004)],
-                            list(zip(HIP_AXES, [c["hip_flexion_r"], c["hip_adduction_r"], c["hip_rotation_r"]],
-                                     strict=True))),
-        "knee_r": joint_pose([([1, 0, 0], 1.1 * simm(KNOTS_X, KNOTS_Y, k)),
-                              ([0, 1, 0], 1.05 * 0.9 * np.polyval(POLY_Y, k)), ([0, 0, 1], 0.003)],
-                             [([0, 0, 1], k), ([1, 0, 0], simm(KNOTS_X, KNOTS_Y, k)),
-                              ([0, 1, 0], np.polyval(POLY, k))]),
+            [([0, 0, 1], c["pelvis_tilt"]), ([1, 0, 0], c["pelvis_list"]), ([0, 1, 0], c["pelvis_rotation"])],
+        ),
+        "hip_r": joint_pose(
+            [([1, 0, 0], 0.01 * c["hip_flexion_r"] + 0.002), ([0, 0, 1], 0.004)],
+            list(zip(HIP_AXES, [c["hip_flexion_r"], c["hip_adduction_r"], c["hip_rotation_r"]], strict=True)),
+        ),
+        "knee_r": joint_pose(
+            [
+                ([1, 0, 0], 1.1 * simm(KNOTS_X, KNOTS_Y, k)),
+                ([0, 1, 0], 1.05 * 0.9 * np.polyval(POLY_Y, k)),
+                ([0, 0, 1], 0.003),
+            ],
+            [([0, 0, 1], k), ([1, 0, 0], simm(KNOTS_X, KNOTS_Y, k)), ([0, 1, 0], np.polyval(POLY, k))],
+        ),
         "ankle_r": joint_pose([], [([0, 0, 1], c["ankle_angle_r"])]),
         "mtp_r": joint_pose([], [([0, 0, 1], MTP_LOCKED)]),
         "patellofemoral_r": joint_pose([], [([0, 0, 1], simm(KNOTS_X, PATELLA_Y, k))]),
     }
-    tree = [("ground_pelvis", "ground", "pelvis"), ("hip_r", "pelvis", "femur_r"),
-            ("knee_r", "femur_r", "tibia_r"), ("ankle_r", "tibia_r", "foot_r"),
-            ("mtp_r", "foot_r", "toes_r"), ("patellofemoral_r", "femur_r", "patella_r")]
+    tree = [
+        ("ground_pelvis", "ground", "pelvis"),
+        ("hip_r", "pelvis", "femur_r"),
+        ("knee_r", "femur_r", "tibia_r"),
+        ("ankle_r", "tibia_r", "foot_r"),
+        ("mtp_r", "foot_r", "toes_r"),
+        ("patellofemoral_r", "femur_r", "patella_r"),
+    ]
     poses = {"ground": np.eye(4)}
     for name, parent, child in tree:
         pt, po, ct, co = OFFSETS[name]

@@ -7,7 +7,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pinocchio as pin
 
 from .. import __version__
@@ -44,8 +43,10 @@ class ImportResult:
         if i["root"] == "fixed":
             lines.append("  the model is fixed to the ground: fit it with --root fixed")
         if i["geometry"]["missing"]:
-            lines.append(f"  warning: mesh files not found (bones are drawn instead): "
-                         f"{', '.join(i['geometry']['missing'])}")
+            lines.append(
+                f"  warning: mesh files not found (bones are drawn instead): "
+                f"{', '.join(i['geometry']['missing'])}"
+            )
         lines += [f"  not converted: {n}" for n in i["not_converted"]]
         lines += [f"  note: {n}" for n in i["notes"]]
         lines.append(f"wrote {', '.join(map(str, self.paths))}")
@@ -73,8 +74,9 @@ def _build(urdf: str, root: str) -> pin.Model | None:
 HOLD_WEIGHT = 1e-6  # coordinate task on a coordinate that no marker sees (OpenSim leaves it as is)
 
 
-def _hold_unseen_coordinates(model: pin.Model, conv: Converted, markers: list[dict],
-                             coordinates: dict[str, dict]) -> list[str]:
+def _hold_unseen_coordinates(
+    model: pin.Model, conv: Converted, markers: list[dict], coordinates: dict[str, dict]
+) -> list[str]:
     """Add a weak task at the default value for each free coordinate that moves no weighted marker
     (directly or through a coupled joint): the markers alone cannot determine it."""
     names = list(model.names)
@@ -97,8 +99,12 @@ def _hold_unseen_coordinates(model: pin.Model, conv: Converted, markers: list[di
     held = []
     for c in conv.coordinates:
         joint = c["urdf_joint"]
-        if (joint in names and joint not in followers and joint not in coordinates
-                and names.index(joint) not in moves):
+        if (
+            joint in names
+            and joint not in followers
+            and joint not in coordinates
+            and names.index(joint) not in moves
+        ):
             coordinates[joint] = {"value": float(c["default"]), "weight": HOLD_WEIGHT}
             held.append(c["name"])
     return held
@@ -143,11 +149,18 @@ def import_osim(
             left_out.append(f"marker {m.name} (on {m.body!r})")
             continue
         weight = setup.marker_weights.get(m.name, 0.0) if setup else 1.0
-        entries.append({"name": m.name, "frame": m.body,
-                        "position": [float(v) for v in m.location], "weight": float(weight)})
+        entries.append(
+            {
+                "name": m.name,
+                "frame": m.body,
+                "position": [float(v) for v in m.location],
+                "weight": float(weight),
+            }
+        )
     if not entries:
-        raise Recon3dError(f"{marker_set or model_path}: no marker on a converted body "
-                           "(give the markers with --marker-set)")
+        raise Recon3dError(
+            f"{marker_set or model_path}: no marker on a converted body (give the markers with --marker-set)"
+        )
     coordinates = {}
     known = {c["name"]: c for c in conv.coordinates}
     for cname, (value, weight) in (setup.coordinate_tasks if setup else {}).items():
@@ -155,8 +168,10 @@ def import_osim(
         if c is None or c["locked"] or c["urdf_joint"] in (None, "root_joint"):
             left_out.append(f"coordinate task {cname} (not a free 1-dof coordinate of the model)")
             continue
-        coordinates[c["urdf_joint"]] = {"value": float(c["default"] if value is None else value),
-                                        "weight": float(weight)}
+        coordinates[c["urdf_joint"]] = {
+            "value": float(c["default"] if value is None else value),
+            "weight": float(weight),
+        }
     urdf_probe = urdf_text(conv, name, {})
     pin_model = _check_model(urdf_probe, conv.root)
     held = _hold_unseen_coordinates(pin_model, conv, entries, coordinates)
@@ -192,18 +207,25 @@ def import_osim(
         "coordinates": conv.coordinates,
         "couplings": [c["joint"] for c in conv.couplings],
         "largest_approximation_error_mm": 0.0,
-        "markers": {"count": len(entries), "weighted": sum(e["weight"] > 0 for e in entries),
-                    "weights_from": str(ik_setup) if ik_setup else None,
-                    "left_out_tasks": list(setup.left_out) if setup else []},
+        "markers": {
+            "count": len(entries),
+            "weighted": sum(e["weight"] > 0 for e in entries),
+            "weights_from": str(ik_setup) if ik_setup else None,
+            "left_out_tasks": list(setup.left_out) if setup else [],
+        },
         "coordinate_tasks": coordinates,
         "geometry": {"converted": sorted(meshes), "missing": missing + unreadable},
         "not_converted": model.skipped + left_out,
-        "notes": conv.notes + [f"coordinate {n} moves no weighted marker: held at its default "
-                               f"value by a coordinate task of weight {HOLD_WEIGHT:g}" for n in held],
+        "notes": conv.notes
+        + [
+            f"coordinate {n} moves no weighted marker: held at its default "
+            f"value by a coordinate task of weight {HOLD_WEIGHT:g}"
+            for n in held
+        ],
         "seconds": 0.0,
     }
     info["seconds"] = time.perf_counter() - t0
-    paths = write_outputs(out_dir, name, urdf_text(conv, name, meshes),
-                          map_document(entries, conv.couplings, coordinates), info)
+    paths = write_outputs(
+        out_dir, name, urdf_text(conv, name, meshes), map_document(entries, conv.couplings, coordinates), info
+    )
     return ImportResult(paths, info, conv)
-

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from . import functions as fn
 from .xml import GROUND, Axis, Joint, OsimError, OsimModel
 
 UNLIMITED = 1e11  # limits of coupled joints: wider than any range recon3d treats as a limit
@@ -86,8 +85,13 @@ def _is_free(joint: Joint) -> bool:
         used.append(c.name)
     rot = np.array([a.axis for a in joint.axes if a.kind == "rotation"])
     trans = np.array([a.axis for a in joint.axes if a.kind == "translation"])
-    return (len(set(used)) == 6 and rot.shape == (3, 3) and trans.shape == (3, 3)
-            and np.allclose(rot @ rot.T, np.eye(3), atol=1e-12) and abs(np.linalg.det(trans)) > 1e-9)
+    return (
+        len(set(used)) == 6
+        and rot.shape == (3, 3)
+        and trans.shape == (3, 3)
+        and np.allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+        and abs(np.linalg.det(trans)) > 1e-9
+    )
 
 
 def _motion(joint: Joint, coordinate: str) -> str:
@@ -112,8 +116,10 @@ def convert(model: OsimModel) -> Converted:
     seen_child = [j.child for j in model.joints]
     duplicates = sorted({b for b in seen_child if seen_child.count(b) > 1})
     if duplicates:
-        raise OsimError(f"body {duplicates[0]} is the child of more than one joint (closed loops "
-                        "of joints are not supported; use a constraint)")
+        raise OsimError(
+            f"body {duplicates[0]} is the child of more than one joint (closed loops "
+            "of joints are not supported; use a constraint)"
+        )
     ground_joints = children.get(GROUND, [])
     if not ground_joints:
         raise OsimError("no joint connects the model to the ground")
@@ -156,17 +162,23 @@ def convert(model: OsimModel) -> Converted:
         # Identity axes of unlocked coordinates, first come first served, own their coordinate.
         own = {}
         for axis in j.axes:
-            if (len(axis.coordinates) == 1 and axis.function.is_identity()
-                    and axis.coordinates[0] not in locked and axis.coordinates[0] not in owner
-                    and axis.coordinates[0] not in own.values()):
+            if (
+                len(axis.coordinates) == 1
+                and axis.function.is_identity()
+                and axis.coordinates[0] not in locked
+                and axis.coordinates[0] not in owner
+                and axis.coordinates[0] not in own.values()
+            ):
                 own[axis.name] = axis.coordinates[0]
         pending = j.parent_offset
         made: list[str] = []
         joint_couplings = []
         for axis in j.axes:
             if len(axis.coordinates) > 1:
-                raise OsimError(f"joint {j.name} {axis.name}: functions of several coordinates "
-                                f"({', '.join(axis.coordinates)}) are not supported")
+                raise OsimError(
+                    f"joint {j.name} {axis.name}: functions of several coordinates "
+                    f"({', '.join(axis.coordinates)}) are not supported"
+                )
             coordinate = axis.coordinates[0] if axis.coordinates else None
             if coordinate is not None and coordinate not in coords:
                 raise OsimError(f"joint {j.name} {axis.name}: unknown coordinate {coordinate!r}")
@@ -183,8 +195,9 @@ def convert(model: OsimModel) -> Converted:
             else:
                 name = f"{j.name}_{axis.name}"
                 limits = (-UNLIMITED, UNLIMITED)
-                joint_couplings.append({"type": "coupling", "joint": name, "of": coordinate,
-                                        "function": axis.function.data()})
+                joint_couplings.append(
+                    {"type": "coupling", "joint": name, "of": coordinate, "function": axis.function.data()}
+                )
             link = f"{name}_link"
             add_link(UrdfLink(link))
             kind = "revolute" if axis.kind == "rotation" else "prismatic"
@@ -193,14 +206,26 @@ def convert(model: OsimModel) -> Converted:
                 owner[coordinate] = name
             made.append(name)
             parent_link, pending = link, pin.SE3.Identity()
-        joints.append(UrdfJoint(f"{j.name}_offset" if made else j.name, "fixed", parent_link, j.child,
-                                pending * j.child_offset.inverse()))
+        joints.append(
+            UrdfJoint(
+                f"{j.name}_offset" if made else j.name,
+                "fixed",
+                parent_link,
+                j.child,
+                pending * j.child_offset.inverse(),
+            )
+        )
         order.append(j.child)
         couplings.extend(joint_couplings)
-        report[j.name] = {"type": j.type, "parent": j.parent, "child": j.child, "urdf_joints": made,
-                          "couplings": [c["joint"] for c in joint_couplings],
-                          "locked": [c.name for c in j.coordinates if c.locked],
-                          "approximation_error_mm": 0.0}
+        report[j.name] = {
+            "type": j.type,
+            "parent": j.parent,
+            "child": j.child,
+            "urdf_joints": made,
+            "couplings": [c["joint"] for c in joint_couplings],
+            "locked": [c.name for c in j.coordinates if c.locked],
+            "approximation_error_mm": 0.0,
+        }
 
     stack = [root_link]
     while stack:
@@ -212,9 +237,15 @@ def convert(model: OsimModel) -> Converted:
         gj = ground_joints[0]
         for c in gj.coordinates:
             owner[c.name] = "root_joint"
-        report[gj.name] = {"type": gj.type, "parent": GROUND, "child": gj.child,
-                           "urdf_joints": ["root_joint"], "couplings": [], "locked": [],
-                           "approximation_error_mm": 0.0}
+        report[gj.name] = {
+            "type": gj.type,
+            "parent": GROUND,
+            "child": gj.child,
+            "urdf_joints": ["root_joint"],
+            "couplings": [],
+            "locked": [],
+            "approximation_error_mm": 0.0,
+        }
     unreached = [b for b in model.bodies if b not in order]
     if unreached:
         notes.append(f"bodies not connected to the ground, left out: {', '.join(unreached)}")
@@ -226,8 +257,9 @@ def convert(model: OsimModel) -> Converted:
         link = f"{n}_coordinate"
         add_link(UrdfLink(link))
         parent = j.parent if j.parent in order else root_link
-        joints.append(UrdfJoint(n, kind, parent, link, pin.SE3.Identity(), np.array([0.0, 0.0, 1.0]),
-                                c.range))
+        joints.append(
+            UrdfJoint(n, kind, parent, link, pin.SE3.Identity(), np.array([0.0, 0.0, 1.0]), c.range)
+        )
         owner[n] = n
         notes.append(f"coordinate {n} moves no axis directly: a leaf joint {n} holds its value")
     for cc in model.couplers:
@@ -240,8 +272,9 @@ def convert(model: OsimModel) -> Converted:
         if dep in locked or ind in locked or owner.get(dep) == "root_joint":
             notes.append(f"constraint {cc.name} left out (a locked or root coordinate)")
             continue
-        couplings.append({"type": "coupling", "joint": owner[dep], "of": owner[ind],
-                          "function": cc.function.data()})
+        couplings.append(
+            {"type": "coupling", "joint": owner[dep], "of": owner[ind], "function": cc.function.data()}
+        )
     for cp in couplings:
         if owner.get(cp["of"], cp["of"]) == "root_joint":
             raise OsimError(f"{cp['joint']}: couplings to a free-flyer coordinate are not supported")
@@ -250,11 +283,19 @@ def convert(model: OsimModel) -> Converted:
     for j in model.joints:
         for c in j.coordinates:
             motion = _motion(j, c.name)
-            coordinate_table.append({
-                "name": c.name, "joint": j.name, "urdf_joint": None if c.locked else owner.get(c.name),
-                "motion": motion, "default": default[c.name], "range": list(c.range),
-                "locked": c.locked, "clamped": c.clamped,
-            })
+            coordinate_table.append(
+                {
+                    "name": c.name,
+                    "joint": j.name,
+                    "urdf_joint": None if c.locked else owner.get(c.name),
+                    "motion": motion,
+                    "default": default[c.name],
+                    "range": list(c.range),
+                    "locked": c.locked,
+                    "clamped": c.clamped,
+                }
+            )
     ordered_links = [links[n] for n in order]
-    return Converted(root, root_link, ordered_links, joints, couplings, coordinate_table, report,
-                     root_joint, notes)
+    return Converted(
+        root, root_link, ordered_links, joints, couplings, coordinate_table, report, root_joint, notes
+    )

@@ -104,8 +104,14 @@ class Sine(Function):
         return self.amplitude * self.omega * math.cos(self.omega * x + self.phase)
 
     def data(self) -> dict:
-        return {"sine": {"amplitude": self.amplitude, "omega": self.omega, "phase": self.phase,
-                         "offset": self.offset}}
+        return {
+            "sine": {
+                "amplitude": self.amplitude,
+                "omega": self.omega,
+                "phase": self.phase,
+                "offset": self.offset,
+            }
+        }
 
 
 @dataclass(frozen=True)
@@ -165,8 +171,9 @@ class _Cubic(Function):
         return {self.kind: {"x": self.x.tolist(), "y": self.y.tolist()}}
 
     def __eq__(self, other: object) -> bool:
-        return (type(other) is type(self) and np.array_equal(self.x, other.x)
-                and np.array_equal(self.y, other.y))
+        return (
+            type(other) is type(self) and np.array_equal(self.x, other.x) and np.array_equal(self.y, other.y)
+        )
 
     def __hash__(self) -> int:
         return hash((self.kind, self.x.tobytes(), self.y.tobytes()))
@@ -280,7 +287,7 @@ def from_data(data: object, where: str) -> Function:
     """Build a function from its plain-data form (see the module docstring)."""
     if not isinstance(data, dict) or len(data) != 1:
         raise Recon3dError(f"{where}: a function is one of {', '.join(KINDS)} (one key), got {data!r}")
-    (kind, arg), = data.items()
+    ((kind, arg),) = data.items()
     if kind == "constant":
         return Constant(_numbers(arg, where)[0])
     if kind == "linear":
@@ -292,9 +299,11 @@ def from_data(data: object, where: str) -> Function:
         keys = ("amplitude", "omega", "phase", "offset")
         return Sine(*(_numbers(arg.get(k, 0.0), f"{where}: {k}")[0] for k in keys))
     if kind == "multiplier" and isinstance(arg, dict) and "function" in arg:
-        return Multiplier(_numbers(arg.get("scale", 1.0), f"{where}: scale")[0],
-                          from_data(arg["function"], where))
+        return Multiplier(
+            _numbers(arg.get("scale", 1.0), f"{where}: scale")[0], from_data(arg["function"], where)
+        )
     if kind in _SPLINES and isinstance(arg, dict):
-        return make_spline(kind, _numbers(arg.get("x"), f"{where}: x", 2),
-                           _numbers(arg.get("y"), f"{where}: y", 2), where)
+        return make_spline(
+            kind, _numbers(arg.get("x"), f"{where}: x", 2), _numbers(arg.get("y"), f"{where}: y", 2), where
+        )
     raise Recon3dError(f"{where}: unknown or malformed function {kind!r} (use one of {', '.join(KINDS)})")

@@ -11,8 +11,16 @@ from pathlib import Path
 import numpy as np
 
 _DIRECT = (".stl", ".obj", ".ply")
-_TYPES = {"Float32": "<f4", "Float64": "<f8", "Int32": "<i4", "Int64": "<i8", "UInt32": "<u4",
-          "UInt64": "<u8", "UInt8": "<u1", "Int8": "<i1"}
+_TYPES = {
+    "Float32": "<f4",
+    "Float64": "<f8",
+    "Int32": "<i4",
+    "Int64": "<i8",
+    "UInt32": "<u4",
+    "UInt64": "<u8",
+    "UInt8": "<u1",
+    "Int8": "<i1",
+}
 
 
 def find_mesh(name: str, folders: list[Path]) -> Path | None:

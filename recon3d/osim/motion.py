@@ -101,8 +101,9 @@ def configuration(
             for t in root["translations"]:
                 X = X * pin.SE3(np.eye(3), np.array(t["axis"]) * given[t["coordinate"]][k])
             for r in root["rotations"]:
-                X = X * pin.SE3(pin.AngleAxis(given[r["coordinate"]][k], np.array(r["axis"])).matrix(),
-                                np.zeros(3))
+                X = X * pin.SE3(
+                    pin.AngleAxis(given[r["coordinate"]][k], np.array(r["axis"])).matrix(), np.zeros(3)
+                )
             Q[k, ff] = pin.SE3ToXYZQUAT(F * X * M.inverse())
     for cp in couplings:
         Q[:, column[cp.joint]] = [cp.function.value(x) for x in Q[:, column[cp.of]]]

@@ -37,8 +37,14 @@ _STANDARD_JOINTS: dict[str, tuple[tuple[str, tuple[float, float, float], int], .
     "UniversalJoint": (("rotation", _X, 0), ("rotation", _Y, 1)),
     "GimbalJoint": (("rotation", _X, 0), ("rotation", _Y, 1), ("rotation", _Z, 2)),
     "BallJoint": (("rotation", _X, 0), ("rotation", _Y, 1), ("rotation", _Z, 2)),
-    "FreeJoint": (("translation", _X, 3), ("translation", _Y, 4), ("translation", _Z, 5),
-                  ("rotation", _X, 0), ("rotation", _Y, 1), ("rotation", _Z, 2)),
+    "FreeJoint": (
+        ("translation", _X, 3),
+        ("translation", _Y, 4),
+        ("translation", _Z, 5),
+        ("rotation", _X, 0),
+        ("rotation", _Y, 1),
+        ("rotation", _Z, 2),
+    ),
     "PlanarJoint": (("translation", _X, 1), ("translation", _Y, 2), ("rotation", _Z, 0)),
 }
 JOINT_TYPES = ("CustomJoint", *_STANDARD_JOINTS)
@@ -159,8 +165,11 @@ def _bool(text: str | None) -> bool:
 def body_fixed_xyz(angles: np.ndarray) -> np.ndarray:
     """OpenSim's frame orientation: body-fixed X-Y-Z rotations [rad], R = Rx Ry Rz."""
     ax, ay, az = angles
-    return (pin.AngleAxis(ax, np.array(_X)).matrix() @ pin.AngleAxis(ay, np.array(_Y)).matrix()
-            @ pin.AngleAxis(az, np.array(_Z)).matrix())
+    return (
+        pin.AngleAxis(ax, np.array(_X)).matrix()
+        @ pin.AngleAxis(ay, np.array(_Y)).matrix()
+        @ pin.AngleAxis(az, np.array(_Z)).matrix()
+    )
 
 
 def _frame(translation: str | None, orientation: str | None, where: str) -> pin.SE3:
@@ -175,8 +184,10 @@ def _function_element(el: ET.Element) -> ET.Element | None:
         if child.tag == "function":
             inner = [c for c in child if isinstance(c.tag, str)]
             return inner[0] if inner else None
-        if child.tag in _FUNCTION_TAGS or child.tag.endswith(("Function", "Spline")) or child.tag in (
-            "Constant", "Sine"
+        if (
+            child.tag in _FUNCTION_TAGS
+            or child.tag.endswith(("Function", "Spline"))
+            or child.tag in ("Constant", "Sine")
         ):
             return child
     return None
@@ -188,8 +199,9 @@ def read_function(el: ET.Element | None, where: str) -> fn.Function:
         raise OsimError(f"{where}: no function")
     kind = _FUNCTION_TAGS.get(el.tag)
     if kind is None:
-        raise OsimError(f"{where}: unsupported function type {el.tag} "
-                        f"(supported: {', '.join(_FUNCTION_TAGS)})")
+        raise OsimError(
+            f"{where}: unsupported function type {el.tag} (supported: {', '.join(_FUNCTION_TAGS)})"
+        )
     if kind == "constant":
         return fn.Constant(float(_floats(_text(el, "value", "0"), 1, where)[0]))
     if kind in ("linear", "polynomial"):
@@ -200,8 +212,9 @@ def read_function(el: ET.Element | None, where: str) -> fn.Function:
             return fn.Linear(float(c[0]), float(c[1]))
         return fn.Polynomial(tuple(float(v) for v in c))
     if kind == "sine":
-        values = [float(_floats(_text(el, k, "0"), 1, where)[0])
-                  for k in ("amplitude", "omega", "phase", "offset")]
+        values = [
+            float(_floats(_text(el, k, "0"), 1, where)[0]) for k in ("amplitude", "omega", "phase", "offset")
+        ]
         return fn.Sine(*values)
     if kind == "multiplier":
         scale = float(_floats(_text(el, "scale", "1"), 1, where)[0])
@@ -227,8 +240,9 @@ def _axes(joint_el: ET.Element, kind: str, coords: list[Coordinate], where: str)
         for k, (motion, axis, index) in enumerate(_STANDARD_JOINTS[kind]):
             if index >= len(coords):
                 raise OsimError(f"{where}: a {kind} needs {index + 1} coordinates, has {len(coords)}")
-            out.append(Axis(f"{motion}{k + 1}", motion, np.array(axis), (coords[index].name,),
-                            fn.Linear(1.0, 0.0)))
+            out.append(
+                Axis(f"{motion}{k + 1}", motion, np.array(axis), (coords[index].name,), fn.Linear(1.0, 0.0))
+            )
         return tuple(out)
     st = joint_el.find("SpatialTransform")
     if st is None:
@@ -248,10 +262,13 @@ def _axes(joint_el: ET.Element, kind: str, coords: list[Coordinate], where: str)
             f = fn.Linear(1.0, 0.0) if len(names) == 1 else fn.Constant(0.0)
         else:
             f = read_function(f_el, f"{where} {name}")
-        out.append(Axis(name, "rotation" if name.startswith("rotation") else "translation",
-                        axis / norm, names, f))
-    order = {f"{m}{i}": k for k, (m, i) in enumerate(
-        (m, i) for m in ("rotation", "translation") for i in (1, 2, 3))}
+        out.append(
+            Axis(name, "rotation" if name.startswith("rotation") else "translation", axis / norm, names, f)
+        )
+    order = {
+        f"{m}{i}": k
+        for k, (m, i) in enumerate((m, i) for m in ("rotation", "translation") for i in (1, 2, 3))
+    }
     # OpenSim applies the translations (in F) and then rotation1, 2, 3; keep that order.
     out.sort(key=lambda a: (a.kind == "rotation", order.get(a.name, 9)))
     return tuple(out)
@@ -263,8 +280,10 @@ def _joint_frames_4(joint_el: ET.Element, where: str) -> dict[str, tuple[str, pi
     frames = joint_el.find("frames")
     for el in frames if frames is not None else []:
         parent = (_text(el, "socket_parent") or "").rstrip("/").split("/")[-1]
-        raw[el.get("name", "")] = (parent, _frame(_text(el, "translation"), _text(el, "orientation"),
-                                                  f"{where} frame {el.get('name')}"))
+        raw[el.get("name", "")] = (
+            parent,
+            _frame(_text(el, "translation"), _text(el, "orientation"), f"{where} frame {el.get('name')}"),
+        )
     resolved: dict[str, tuple[str, pin.SE3]] = {}
 
     def resolve(name: str, depth: int = 0) -> tuple[str, pin.SE3]:
@@ -295,8 +314,12 @@ def _body(el: ET.Element, version: int) -> Body:
     if el.find("inertia") is not None:
         inertia = _floats(_text(el, "inertia"), 6, f"{where} inertia")
     else:
-        inertia = np.array([float(_floats(_text(el, f"inertia_{k}", "0"), 1, where)[0])
-                            for k in ("xx", "yy", "zz", "xy", "xz", "yz")])
+        inertia = np.array(
+            [
+                float(_floats(_text(el, f"inertia_{k}", "0"), 1, where)[0])
+                for k in ("xx", "yy", "zz", "xy", "xz", "yz")
+            ]
+        )
     meshes = []
     for tag in ("mesh_file", "geometry_file"):
         for mesh in el.iter(tag):
@@ -315,8 +338,16 @@ def _read_joint_4(el: ET.Element) -> Joint:
     child, child_offset = _socket_body(_text(el, "socket_child_frame"), frames)
     coord_parent = el.find("coordinates")
     coords = [_coordinate(c, where) for c in (coord_parent if coord_parent is not None else [])]
-    return Joint(name, el.tag, parent, child, parent_offset, child_offset, tuple(coords),
-                 _axes(el, el.tag, coords, where))
+    return Joint(
+        name,
+        el.tag,
+        parent,
+        child,
+        parent_offset,
+        child_offset,
+        tuple(coords),
+        _axes(el, el.tag, coords, where),
+    )
 
 
 def _read_joint_3(el: ET.Element, child: str) -> Joint:
@@ -326,17 +357,23 @@ def _read_joint_3(el: ET.Element, child: str) -> Joint:
         raise OsimError(f"{where}: reversed joints are not supported")
     coords = [_coordinate(c, where) for c in el.iter("Coordinate")]
     return Joint(
-        name, el.tag, _text(el, "parent_body", "") or "", child,
+        name,
+        el.tag,
+        _text(el, "parent_body", "") or "",
+        child,
         _frame(_text(el, "location_in_parent"), _text(el, "orientation_in_parent"), where),
         _frame(_text(el, "location"), _text(el, "orientation"), where),
-        tuple(coords), _axes(el, el.tag, coords, where),
+        tuple(coords),
+        _axes(el, el.tag, coords, where),
     )
 
 
 def _joint_type_check(el: ET.Element, where: str) -> None:
     if el.tag not in JOINT_TYPES:
-        raise OsimError(f"{where}: joint {el.get('name')!r} has unsupported type {el.tag} "
-                        f"(supported: {', '.join(JOINT_TYPES)})")
+        raise OsimError(
+            f"{where}: joint {el.get('name')!r} has unsupported type {el.tag} "
+            f"(supported: {', '.join(JOINT_TYPES)})"
+        )
 
 
 def read_markers(root: ET.Element, source: str) -> list[Marker]:
@@ -346,8 +383,14 @@ def read_markers(root: ET.Element, source: str) -> list[Marker]:
         name = el.get("name", "")
         frame = _text(el, "socket_parent_frame") or _text(el, "body") or ""
         body = frame.rstrip("/").split("/")[-1]
-        out.append(Marker(name, body, _floats(_text(el, "location"), 3, f"{source}: marker {name}"),
-                          _bool(_text(el, "fixed"))))
+        out.append(
+            Marker(
+                name,
+                body,
+                _floats(_text(el, "location"), 3, f"{source}: marker {name}"),
+                _bool(_text(el, "fixed")),
+            )
+        )
     return out
 
 
@@ -397,15 +440,15 @@ def read_osim(path: str | Path) -> OsimModel:
             dep = _text(el, "dependent_coordinate_name", "") or ""
             ind = tuple((_text(el, "independent_coordinate_names") or "").split())
             f_el = el.find("coupled_coordinates_function")
-            function = read_function(_function_element(f_el) if f_el is not None else None,
-                                     f"constraint {name}")
+            function = read_function(
+                _function_element(f_el) if f_el is not None else None, f"constraint {name}"
+            )
             couplers.append(Coupler(name, dep, ind, function))
         elif el.tag.endswith("Constraint") and el.tag != "ConstraintSet":
             skipped.append(f"constraint {el.get('name')} ({el.tag})")
     marker_set = model_el.find("MarkerSet")
     markers = read_markers(marker_set, str(path)) if marker_set is not None else []
-    return OsimModel(model_el.get("name", path.stem), version, bodies, joints, markers, couplers,
-                     skipped)
+    return OsimModel(model_el.get("name", path.stem), version, bodies, joints, markers, couplers, skipped)
 
 
 def read_marker_set(path: str | Path) -> list[Marker]:
@@ -444,7 +487,10 @@ def read_ik_setup(path: str | Path) -> IKSetup:
         value_type = _text(el, "value_type", "default_value")
         if value_type == "from_file":
             raise OsimError(f"{path}: coordinate task {name}: value_type from_file is not supported")
-        value = (float(_floats(_text(el, "value", "0"), 1, f"{path}: task {name} value")[0])
-                 if value_type == "manual_value" else None)
+        value = (
+            float(_floats(_text(el, "value", "0"), 1, f"{path}: task {name} value")[0])
+            if value_type == "manual_value"
+            else None
+        )
         coordinates[name] = (value, weight)
     return IKSetup(weights, coordinates, tuple(left_out))
