@@ -12,6 +12,8 @@ import numpy as np
 
 from . import __version__
 from .exceptions import Recon3dError
+from .io.atomic import install_signal_cleanup
+from .io.outputs import OutputSet
 from .markers import load_marker_map
 from .model import default_map_path, load_skeleton, resolve_urdf
 
@@ -40,24 +42,29 @@ class Progress:
 
 
 def _say(args: argparse.Namespace, text: str) -> None:
+    """Progress and summary text on stdout; ``--quiet`` silences it."""
     if not args.quiet:
         print(text)
 
 
-def _check_output(path: str | None, what: str) -> Path | None:
-    """Fail before any work if an output's folder does not exist."""
-    if path is None:
-        return None
-    out = Path(path)
-    if not out.parent.is_dir():
-        raise Recon3dError(f"{what} {out}: folder {out.parent} does not exist")
-    return out
+def _warn(text: str) -> None:
+    """Warnings and the pre-flight report on stderr (shown even with ``--quiet``)."""
+    if text:
+        print(text, file=sys.stderr)
+
+
+def _map_path(args: argparse.Namespace) -> Path:
+    return Path(args.map) if args.map else default_map_path(resolve_urdf(args.urdf), args.urdf)
+
+
+def _model_inputs(args: argparse.Namespace) -> dict[str, Path]:
+    """The model files a command reads (for the output checks): the URDF and the marker map."""
+    return {"--urdf": resolve_urdf(args.urdf), "--map": _map_path(args)}
 
 
 def _load_model_and_map(args: argparse.Namespace):
     skeleton = load_skeleton(args.urdf, root=args.root)
-    map_path = Path(args.map) if args.map else default_map_path(resolve_urdf(args.urdf), args.urdf)
-    marker_map = load_marker_map(map_path)
+    marker_map = load_marker_map(_map_path(args))
     marker_map.validate(skeleton.model)
     return skeleton, marker_map
 
@@ -87,10 +94,23 @@ def _fit_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_fit)
 
 
+def _fit_outputs(args: argparse.Namespace) -> OutputSet:
+    """Every output of ``fit``, checked against its inputs and each other before any work."""
+    out = args.out or Path(args.markers).with_suffix(".recon3d.csv")
+    return OutputSet(
+        {"--markers": args.markers, **_model_inputs(args)},
+        {"--out": out, "--report": args.report, "--mot": args.mot,
+         "--markers-out": args.markers_out, "--std-out": args.std_out, "--rrd": args.rrd},
+        suffixes={"--markers-out": (".c3d",)},
+    )
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     """``recon3d fit``: solve, then write every requested output (all or nothing)."""
     from .io import read_trial, write_c3d, write_result_csv
-    from .pipeline import run_fit
+    from .kinematics import Kinematics
+    from .pipeline import check_trial, run_fit
+    from .plausibility import check_noise_options, implausible_warning, mask_implausible
     from .report import build_report, summary, write_report
 
     if args.rrd and args.view:
@@ -99,45 +119,40 @@ def cmd_fit(args: argparse.Namespace) -> int:
         from .viz import require_display
 
         require_display()  # before the fit, not after it
-    for name in ("marker_noise", "process_noise"):
-        value = getattr(args, name)
-        if value is not None and not (np.isfinite(value) and value > 0):
-            raise Recon3dError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
+    check_noise_options(args.marker_noise, args.process_noise)
+    outputs = _fit_outputs(args)
     skeleton, marker_map = _load_model_and_map(args)
-    trial = read_trial(args.markers)
-    out = _check_output(args.out, "--out") or Path(args.markers).with_suffix(".recon3d.csv")
-    outputs = {k: _check_output(getattr(args, k), f"--{k.replace('_', '-')}")
-               for k in ("report", "mot", "markers_out", "std_out", "rrd")}
-    from .preflight import match_markers
-
-    match = match_markers(marker_map.names, trial)
-    _say(args, match.format())
+    trial = mask_implausible(read_trial(args.markers))
+    match = check_trial(Kinematics(skeleton, marker_map), trial)  # errors before any warning
+    _warn(implausible_warning(trial))
+    report = match.format().split("\n")
+    _warn("\n".join(report[1:] if args.quiet else report))
     progress = Progress(trial.n_frames, "fit", not args.quiet)
     result = run_fit(skeleton, marker_map, trial, method=args.method,
                      marker_noise=args.marker_noise, process_noise=args.process_noise,
                      progress=progress, match=match)
     std = result.std
-    if outputs["std_out"] is not None and std is None:
+    if "--std-out" in outputs and std is None:
         from .uncertainty import gn_std
 
         std = gn_std(result.kin, result.gn, marker_map.weights)
-    write_result_csv(out, trial.time, result.q, skeleton.q_names)
-    if outputs["report"]:
-        write_report(outputs["report"], build_report(result))
-    if outputs["mot"]:
-        _write_fit_mot(outputs["mot"], trial.time, result.q, skeleton)
-    if outputs["markers_out"]:
-        write_c3d(outputs["markers_out"], marker_map.names, trial.time,
-                  result.kin.marker_trajectory(result.q))
-    if outputs["std_out"]:
-        write_result_csv(outputs["std_out"], trial.time, std, skeleton.v_names)
-    if outputs["rrd"] or args.view:
-        from .viz import record_fit
+    with outputs.commit() as tmp:
+        write_result_csv(tmp["--out"], trial.time, result.q, skeleton.q_names)
+        if "--report" in tmp:
+            write_report(tmp["--report"], build_report(result))
+        if "--mot" in tmp:
+            _write_fit_mot(tmp["--mot"], trial.time, result.q, skeleton)
+        if "--markers-out" in tmp:
+            write_c3d(tmp["--markers-out"], marker_map.names, trial.time,
+                      result.kin.marker_trajectory(result.q))
+        if "--std-out" in tmp:
+            write_result_csv(tmp["--std-out"], trial.time, std, skeleton.v_names)
+        if "--rrd" in tmp or args.view:
+            from .viz import record_fit
 
-        record_fit(result, rrd=outputs["rrd"], spawn=args.view)
-    written = [out, *(p for p in outputs.values() if p is not None)]
-    opened = f" (open it with: rerun {outputs['rrd']})" if outputs["rrd"] else ""
-    _say(args, f"wrote {', '.join(map(str, written))}{opened}\n{summary(result)}")
+            record_fit(result, rrd=tmp.get("--rrd"), spawn=args.view)
+    opened = f" (open it with: rerun {args.rrd})" if args.rrd else ""
+    _say(args, f"wrote {', '.join(map(str, outputs.paths()))}{opened}\n{summary(result)}")
     return 0
 
 
@@ -192,14 +207,16 @@ def cmd_view(args: argparse.Namespace) -> int:
     from .io import read_result_csv, read_trial
     from .viz import record_result
 
-    rrd = _check_output(args.rrd, "--rrd")
+    outputs = OutputSet({"result": args.result, "--markers": args.markers, **_model_inputs(args)},
+                        {"--rrd": args.rrd})
     skeleton, marker_map = _load_model_and_map(args)
     time, columns, q = read_result_csv(args.result)
     trial = read_trial(args.markers)
-    record_result(skeleton, marker_map, trial, time, columns, q, rrd=rrd, spawn=rrd is None,
-                  source=args.result)
-    if rrd is not None:
-        _say(args, f"wrote {rrd} ({len(time)} frames; open it with: rerun {rrd})")
+    with outputs.commit() as tmp:
+        record_result(skeleton, marker_map, trial, time, columns, q, rrd=tmp.get("--rrd"),
+                      spawn=args.rrd is None, source=args.result)
+    if args.rrd is not None:
+        _say(args, f"wrote {args.rrd} ({len(time)} frames; open it with: rerun {args.rrd})")
     return 0
 
 
@@ -223,28 +240,25 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """``recon3d simulate``: walking-like motion of every joint → markers + noise → C3D/TRC."""
     from .io import write_c3d, write_result_csv, write_trc
     from .kinematics import Kinematics
+    from .plausibility import check_simulation_options
     from .synthetic import simulate, walking_motion
 
-    for name in ("noise_mm", "placement_error_mm"):
-        if not (np.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
-            raise Recon3dError(f"--{name.replace('_', '-')} must be ≥ 0")
-    if not (args.seconds > 0 and args.rate > 0):
-        raise Recon3dError("--seconds and --rate must be positive")
-    out = _check_output(args.out, "--out")
-    truth_out = _check_output(args.truth, "--truth")
-    if out.suffix.lower() not in (".c3d", ".trc"):
-        raise Recon3dError(f"--out {out}: use a .c3d or .trc file name")
+    outputs = OutputSet(_model_inputs(args), {"--out": args.out, "--truth": args.truth},
+                        suffixes={"--out": (".c3d", ".trc")})
     skeleton, marker_map = _load_model_and_map(args)
+    check_simulation_options(args.seconds, args.rate, args.noise_mm, args.placement_error_mm,
+                             args.seed, skeleton.model.nq, len(marker_map.names))
     kin = Kinematics(skeleton, marker_map)
     Q = walking_motion(skeleton, args.seconds, args.rate, seed=args.seed)
     sim = simulate(kin, Q, args.rate, noise_m=args.noise_mm / 1000, gaps=args.gaps,
                    dropout=0.01 if args.gaps else 0.0,
                    placement_error_m=args.placement_error_mm / 1000, seed=args.seed)
-    writer = write_c3d if out.suffix.lower() == ".c3d" else write_trc
-    writer(out, sim.trial.labels, sim.trial.time, sim.trial.positions)
-    if truth_out:
-        write_result_csv(truth_out, sim.trial.time, Q, skeleton.q_names)
-    _say(args, f"wrote {out}: {len(Q)} frames, {len(marker_map.names)} markers, "
+    writer = write_c3d if Path(args.out).suffix.lower() == ".c3d" else write_trc
+    with outputs.commit() as tmp:
+        writer(tmp["--out"], sim.trial.labels, sim.trial.time, sim.trial.positions)
+        if "--truth" in tmp:
+            write_result_csv(tmp["--truth"], sim.trial.time, Q, skeleton.q_names)
+    _say(args, f"wrote {args.out}: {len(Q)} frames, {len(marker_map.names)} markers, "
                f"noise {args.noise_mm} mm")
     return 0
 
@@ -320,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; 0 on success, 2 on bad input (one ``error:`` line on stderr)."""
+    install_signal_cleanup()
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)

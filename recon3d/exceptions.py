@@ -14,3 +14,20 @@ def suggest(name: str, candidates: Iterable[str], n: int = 3) -> str:
     """Return ``" (did you mean A, B?)"`` for the closest candidates, or ``""`` when none is close."""
     close = difflib.get_close_matches(name, list(candidates), n=n, cutoff=0.6)
     return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
+class OutputError(Recon3dError):
+    """An output path that cannot be written or would destroy something (an input, another output,
+    a special file). ``option`` is the command-line option (``--out``), ``path`` the path given."""
+
+    def __init__(self, message: str, option: str = "", path: object = None) -> None:
+        super().__init__(message)
+        self.option, self.path = option, path
+
+
+class UnitError(Recon3dError):
+    """Data whose size does not fit the model in the declared unit; ``fits`` is the unit that would."""
+
+    def __init__(self, message: str, fits: str = "") -> None:
+        super().__init__(message)
+        self.fits = fits

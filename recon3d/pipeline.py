@@ -11,6 +11,7 @@ from .exceptions import Recon3dError
 from .kinematics import Kinematics
 from .markers import MarkerMap
 from .model import Skeleton
+from .plausibility import check_units, mask_implausible
 from .preflight import MarkerMatch, match_markers, require_markers
 from .solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
 from .trial import Trial
@@ -75,6 +76,20 @@ def marker_residuals(kin: Kinematics, q: np.ndarray, measured: np.ndarray) -> np
     return np.linalg.norm(measured - kin.marker_trajectory(q), axis=2)
 
 
+def check_trial(kin: Kinematics, trial: Trial, match: MarkerMatch | None = None) -> MarkerMatch:
+    """The checks before any solve: markers in common with the map, some of them visible, and a
+    marker cloud of the model's size in the trial's unit; returns the marker match.
+
+    Raises:
+        Recon3dError: no usable marker in common.
+        UnitError: the markers do not fit the model's size in the trial's unit.
+    """
+    marker_map = kin.marker_map
+    match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
+    check_units(kin, measured_in_map_order(trial, match), trial, marker_map.source)
+    return match
+
+
 def run_fit(
     skeleton: Skeleton,
     marker_map: MarkerMap,
@@ -100,15 +115,21 @@ def run_fit(
         progress: called with the number of Gauss–Newton frames done.
         match: the map's markers matched to the trial, when already computed (pre-flight report).
 
+    Coordinates that are non-finite or beyond any laboratory are missing samples
+    (``plausibility.mask_implausible``).
+
     Raises:
         Recon3dError: unknown method, no usable marker in common, or no frame could be solved.
+        UnitError: the markers do not fit the model's size in the trial's unit.
     """
     if method not in METHODS:
         raise Recon3dError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
     if trial.n_frames == 0:
         raise Recon3dError(f"{trial.source}: the trial has no frames")
     kin = Kinematics(skeleton, marker_map)
-    match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
+    if "implausible" not in trial.meta:
+        trial = mask_implausible(trial)
+    match = check_trial(kin, trial, match)
     measured = measured_in_map_order(trial, match)
     weights = marker_map.weights
     gn = fit_trajectory(kin, measured, weights, settings, progress)

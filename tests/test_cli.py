@@ -127,14 +127,15 @@ def test_default_output_beside_the_trial(trial, tmp_path: Path) -> None:
 
 
 def test_summary_and_preflight_are_printed(trial, tmp_path: Path, capsys) -> None:
-    """Without --quiet: the pre-flight marker check, then a summary with the worst markers."""
+    """Without --quiet: the pre-flight marker check (stderr), then a summary with the worst markers."""
     folder, _ = trial
     assert (
         main(["fit", "--urdf", LEG, "--markers", str(folder / "walk.c3d"), "--out", str(tmp_path / "r.csv")])
         == 0
     )
-    out = capsys.readouterr().out
-    assert "markers: 15 of 15 map markers in the trial" in out
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "markers: 15 of 15 map markers in the trial" in captured.err  # pre-flight: stderr
     assert "failed frames  1" in out and "worst markers" in out
 
 
