@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from .markers import MarkerMap
-from .model import Skeleton
+from .model import Skeleton, frame_id
 
 
 class Evaluation(NamedTuple):
@@ -53,7 +53,7 @@ class Kinematics:
             points += [c.point_a, c.point_b]
         joints, local = [], []
         for frame, point in zip(frames, points, strict=True):
-            f = self.model.frames[self.model.getFrameId(frame)]
+            f = self.model.frames[frame_id(self.model, frame)]
             joints.append(int(f.parentJoint))
             local.append(f.placement.act(np.asarray(point, dtype=float)))
         self.n_markers = len(marker_map.markers)

@@ -33,6 +33,19 @@ _V_COMPONENTS = {
 }
 
 
+def frame_id(model: pin.Model, name: str) -> int:
+    """Id of the frame ``name``: the URDF link (BODY frame) when a joint has the same name (common
+    in real URDFs), else the one frame of that name."""
+    if model.existFrame(name, pin.FrameType.BODY):
+        return int(model.getFrameId(name, pin.FrameType.BODY))
+    if not model.existFrame(name):
+        raise Recon3dError(f"unknown frame {name!r}")
+    try:
+        return int(model.getFrameId(name))
+    except ValueError:  # several non-body frames of that name: prefer the joint's
+        return int(model.getFrameId(name, pin.FrameType.JOINT))
+
+
 def models_dir() -> Path:
     """The folder of the bundled models (``recon3d.models`` when installed, ``models/`` in a checkout)."""
     here = Path(__file__).resolve().parent
@@ -148,6 +161,31 @@ def _component_names(model: pin.Model, table: dict[str, tuple[str, ...]], size: 
     return names
 
 
+def _check_joints(robot: ET.Element, path: Path) -> None:
+    """Refuse what Pinocchio's URDF parser would silently get wrong: a ``<mimic>`` joint (it would
+    move freely) and a limit with lower > upper (it would be ignored)."""
+    for joint in robot.iter("joint"):
+        name = joint.get("name", "?")
+        mimic = joint.find("mimic")
+        if mimic is not None:
+            raise Recon3dError(
+                f"{path}: joint {name} mimics joint {mimic.get('joint', '?')}: mimic joints are not "
+                "supported (it would move independently); remove the <mimic> or make it a fixed ratio "
+                "in the model"
+            )
+        limit = joint.find("limit")
+        if limit is None or joint.get("type") not in ("revolute", "prismatic"):
+            continue
+        try:
+            lower, upper = float(limit.get("lower", 0)), float(limit.get("upper", 0))
+        except ValueError:
+            raise Recon3dError(f"{path}: joint {name}: limit lower/upper is not a number") from None
+        if lower > upper:
+            raise Recon3dError(
+                f"{path}: joint {name}: lower limit {lower:g} is above upper limit {upper:g}"
+            )
+
+
 def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
     """Load a URDF (a path or a bundled name) into Pinocchio.
 
@@ -162,9 +200,10 @@ def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
         raise Recon3dError(f"unknown root {root!r} (use free or fixed)")
     path = resolve_urdf(urdf)
     try:
-        ET.parse(path)
+        tree = ET.parse(path)
     except ET.ParseError as exc:
         raise Recon3dError(f"{path}: not valid XML ({exc})") from None
+    _check_joints(tree.getroot(), path)
     with _captured_stderr() as messages:
         try:
             if root == "free":

@@ -14,7 +14,7 @@ import pinocchio as pin
 from .exceptions import Recon3dError
 from .kinematics import Kinematics
 from .limits import JointLimits
-from .model import Skeleton
+from .model import Skeleton, frame_id
 from .trial import Trial
 
 
@@ -165,7 +165,7 @@ def _displaced(kin: Kinematics, offsets_joint_frame: np.ndarray) -> Kinematics:
 
     specs = []
     for spec, d in zip(kin.marker_map.markers, offsets_joint_frame, strict=True):
-        frame = kin.model.frames[kin.model.getFrameId(spec.frame)]
+        frame = kin.model.frames[frame_id(kin.model, spec.frame)]
         specs.append(
             MarkerSpec(spec.name, spec.frame, spec.position + frame.placement.rotation.T @ d, spec.weight)
         )
@@ -199,7 +199,7 @@ def crank_slider_motion(
     closure = kin.marker_map.constraints[0]
 
     def in_joint_frame(frame: str, point: np.ndarray) -> np.ndarray:
-        return model.frames[model.getFrameId(frame)].placement.act(point)
+        return model.frames[frame_id(model, frame)].placement.act(point)
 
     pivot = model.jointPlacements[crank].translation
     tip = model.jointPlacements[coupler].translation

@@ -34,6 +34,14 @@ class Trial:
                 f"{self.source or 'trial'}: positions shape {self.positions.shape} does not match "
                 f"{n} frames and {len(self.labels)} labels"
             )
+        step = np.diff(self.time)
+        if not np.isfinite(self.time).all() or (step <= 0).any():
+            bad = np.flatnonzero(~np.isfinite(self.time))
+            k = int(bad[0]) if len(bad) else int(np.flatnonzero(step <= 0)[0]) + 1
+            raise Recon3dError(
+                f"{self.source or 'trial'}: sample times must increase: frame {k + 1} has time "
+                f"{self.time[k]:g} s after {self.time[k - 1] if k else float('nan'):g} s"
+            )
 
     @property
     def n_frames(self) -> int:

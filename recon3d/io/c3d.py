@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import struct
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import ezc3d
@@ -30,6 +31,7 @@ NON_MARKER_GROUPS = (
 )
 _UNLABELLED = re.compile(r"\*\d+")
 _BLOCK = 512
+_MAX_WORD = 0xFFFF  # largest frame number of the header and of an integer POINT:FRAMES
 _PROBE_SECONDS = 300
 _PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
 
@@ -96,6 +98,43 @@ def _load(path: Path) -> dict:
         raise Recon3dError(f"{path}: cannot read C3D file ({err})") from err
 
 
+def _extended_frame_count(c3d: dict) -> int:
+    """Frames announced by TRIAL:ACTUAL_START_FIELD / ACTUAL_END_FIELD (0 when absent)."""
+    trial = c3d["parameters"].get("TRIAL", {})
+    try:
+        start, end = (np.asarray(trial[k]["value"], dtype=np.int64) & _MAX_WORD
+                      for k in ("ACTUAL_START_FIELD", "ACTUAL_END_FIELD"))
+        return int((end[0] | end[1] << 16) - (start[0] | start[1] << 16) + 1)
+    except (KeyError, IndexError, TypeError, ValueError):
+        return 0
+
+
+def _read_long_points(path: Path, c3d: dict, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points (4, m, n) and residual words (m, n) of a float C3D file of more than 65,535 frames
+    (ezc3d reads the first 65,535 only), read straight from its point block."""
+    point = c3d["parameters"]["POINT"]
+    with path.open("rb") as f:
+        head = f.read(_BLOCK)
+        f.seek((head[0] - 1) * _BLOCK + 3)
+        processor = f.read(1)[0]
+    words = struct.unpack_from("<12H", head)
+    n_points, n_analog = words[1], words[2]  # analog samples per frame, all channels
+    if processor != 84 or float(np.asarray(point["SCALE"]["value"]).ravel()[0]) >= 0:
+        raise Recon3dError(
+            f"{path}: more than 65,535 frames are only read from Intel float C3D files"
+        )
+    data_start = int(np.asarray(point["DATA_START"]["value"]).ravel()[0]) or words[8]
+    width = 4 * n_points + n_analog
+    offset = (data_start - 1) * _BLOCK
+    if path.stat().st_size < offset + 4 * width * n_frames:
+        raise Recon3dError(f"{path}: truncated C3D file ({n_frames} frames announced)")
+    raw = np.fromfile(path, dtype="<f4", count=width * n_frames, offset=offset)
+    block = raw.reshape(n_frames, width)[:, : 4 * n_points].reshape(n_frames, n_points, 4)
+    points = np.ones((4, n_points, n_frames))
+    points[:3] = block[..., :3].transpose(2, 1, 0)
+    return points, block[..., 3].T.astype(float)
+
+
 def read_c3d(path: str | os.PathLike) -> Trial:
     """Read the markers of a C3D file; positions in metres in the lab frame, NaN = missing.
 
@@ -128,8 +167,13 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     keep = [i for i, n in enumerate(names) if n not in non_markers and not unlabelled[i]]
     labels, prefixes, duplicates = clean_labels([raw[i] for i in keep])
 
+    residuals = c3d["data"]["meta_points"]["residuals"][0]
+    long_frames = _extended_frame_count(c3d)
+    if long_frames > n_frames:
+        points, residuals = _read_long_points(path, c3d, long_frames)
+        n_frames = long_frames
     xyz = points[:3, keep, :].transpose(2, 1, 0) * scale
-    residuals = c3d["data"]["meta_points"]["residuals"][0, keep, :].T
+    residuals = residuals[keep, :].T
     missing = np.isnan(xyz).any(axis=2) | (xyz == 0).all(axis=2) | (residuals < 0)
     xyz[missing] = np.nan
     first_frame = int(c3d["header"]["points"]["first_frame"])
@@ -168,6 +212,73 @@ def _rate_and_first_frame(
     return rate, first
 
 
+def _parameter_records(buf: bytes, start: int) -> Iterator[tuple[int, str, int, int]]:
+    """(group id, name, offset of the "next" field, its value) of each record of an Intel C3D
+    parameter section beginning at byte ``start``; group records have negative ids."""
+    pos = start + 4
+    while pos + 2 <= len(buf):
+        nchar, gid = struct.unpack_from("<bb", buf, pos)
+        if nchar == 0:
+            return
+        name = buf[pos + 2 : pos + 2 + abs(nchar)].decode("ascii", errors="replace")
+        offset_at = pos + 2 + abs(nchar)
+        (step,) = struct.unpack_from("<h", buf, offset_at)
+        yield gid, name, offset_at, step
+        if step <= 0:
+            return
+        pos = offset_at + step
+
+
+def _frames_parameter(buf: bytes, start: int) -> int:
+    """Byte offset of the 2-byte integer value of POINT:FRAMES in an ezc3d-written file."""
+    records = list(_parameter_records(buf, start))
+    point = next(-gid for gid, name, _, _ in records if gid < 0 and name == "POINT")
+    for gid, name, offset_at, _ in records:
+        if gid == point and name == "FRAMES":
+            kind, ndims = buf[offset_at + 2], buf[offset_at + 3]
+            if kind == 2:
+                return offset_at + 4 + ndims
+    raise Recon3dError("ezc3d wrote no integer POINT:FRAMES parameter")
+
+
+def _point_block(positions: np.ndarray, scale: float, path: Path) -> np.ndarray:
+    """The C3D float point block (n, m, 4) <f4: x, y, z in file units, then the residual word
+    (0 = measured, −1 = missing)."""
+    missing = np.isnan(positions).any(axis=2)
+    block = np.empty(positions.shape[:2] + (4,), dtype="<f4")
+    with np.errstate(over="ignore", invalid="ignore"):
+        block[..., :3] = np.where(missing[..., None], 0.0, positions / scale)
+    block[..., 3] = np.where(missing, -1.0, 0.0)
+    if not np.isfinite(block).all():
+        raise Recon3dError(f"{path}: coordinates too large for a C3D file (32-bit floats)")
+    return block
+
+
+def _write_points(tmp: Path, block: np.ndarray, first: int) -> None:
+    """Put the frame count and the whole point block into the one-frame file ezc3d wrote."""
+    n, m = block.shape[:2]
+    with tmp.open("r+b") as f:
+        head = f.read(_BLOCK)
+        if len(head) < _BLOCK or head[1] != 0x50:
+            raise OSError(errno.EIO, "ezc3d did not write a complete C3D header")
+        data_start = struct.unpack_from("<H", head, 16)[0]
+        f.seek((head[0] - 1) * _BLOCK)
+        section = f.read((data_start - head[0]) * _BLOCK)
+        frames_at = (head[0] - 1) * _BLOCK + _frames_parameter(section, 0)
+        f.seek(8)  # header word 5: last frame (1-based); 65535 at most
+        f.write(struct.pack("<H", min(first + n, _MAX_WORD)))
+        f.seek(frames_at)
+        f.write(struct.pack("<H", min(n, _MAX_WORD)))
+        f.seek((data_start - 1) * _BLOCK)
+        f.truncate()
+        block.reshape(n, 4 * m).tofile(f)
+        f.flush()
+        os.fsync(f.fileno())
+    expected = (data_start - 1) * _BLOCK + block.nbytes
+    if tmp.stat().st_size != expected:
+        raise OSError(errno.EIO, f"wrote {tmp.stat().st_size} of {expected} bytes")
+
+
 def write_c3d(
     path: str | os.PathLike,
     labels: Sequence[str],
@@ -179,7 +290,10 @@ def write_c3d(
 
     ``time_or_rate`` is a rate [Hz] or uniform sample times [s] (then the first frame number is
     ``time[0] * rate``). Missing points get residual -1 and zero coordinates, which every C3D
-    reader treats as missing.
+    reader treats as missing. ezc3d writes the header and parameters; the point block (32-bit
+    floats) is written whole after them, so a trial of any length is stored: beyond 65,535 frames
+    the count is in TRIAL:ACTUAL_START_FIELD / ACTUAL_END_FIELD (two 16-bit words each, the C3D
+    extended frame count that ``read_c3d`` honours). The file's size is checked after writing.
     """
     path = Path(path)
     if path.suffix.lower() != ".c3d":
@@ -190,17 +304,20 @@ def write_c3d(
             f"{path}: positions shape {positions.shape} does not match {len(labels)} labels"
         )
     scale = unit_scale(unit, path, allowed=("mm", "m"))
-    rate, first = _rate_and_first_frame(time_or_rate, len(positions), path)
-    missing = np.isnan(positions).any(axis=2).T  # (m, n)
-    points = np.ones((4, len(labels), len(positions)))
-    points[:3] = np.nan_to_num(positions.transpose(2, 1, 0) / scale, nan=0.0)
-    points[:3, missing] = 0.0
+    n = len(positions)
+    rate, first = _rate_and_first_frame(time_or_rate, n, path)
+    block = _point_block(positions, scale, path)
     c3d = ezc3d.c3d()
     c3d["parameters"]["POINT"]["RATE"]["value"] = [rate]
     c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
     c3d["parameters"]["POINT"]["UNITS"]["value"] = [unit.strip().lower()]
     c3d["header"]["points"]["first_frame"] = first
-    c3d["data"]["points"] = points
-    c3d["data"]["meta_points"] = {"residuals": np.where(missing, -1.0, 0.0)[np.newaxis]}
+    c3d["data"]["points"] = np.ones((4, len(labels), 1))  # the whole block is written below
+    c3d["data"]["meta_points"] = {"residuals": np.zeros((1, len(labels), 1))}
+    if n > _MAX_WORD:
+        for name, frame in (("ACTUAL_START_FIELD", first + 1), ("ACTUAL_END_FIELD", first + n)):
+            c3d.add_parameter("TRIAL", name, [frame & _MAX_WORD, frame >> 16])
+            c3d["parameters"]["TRIAL"][name]["type"] = ezc3d.ezc3d.INT
     with atomic_path(path) as tmp:
         c3d.write(str(tmp))
+        _write_points(tmp, block, first)

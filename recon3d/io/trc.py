@@ -59,7 +59,7 @@ def read_trc(path: str | os.PathLike) -> Trial:
     """
     path = require_file(path)
     try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()
     except OSError as err:
         raise Recon3dError(f"{path}: cannot read ({err.strerror or err})") from err
     if len(lines) < _HEADER_LINES - 1 or not lines[0].startswith("PathFileType"):
