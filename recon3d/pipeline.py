@@ -154,6 +154,7 @@ def run_fit(
         smooth=method == "smooth",
         marker_noise=marker_noise,
         process_noise=process_noise,
+        sample_times=trial.time,
     )
     # Frames before the filter could start (no three solved Gauss–Newton frames yet) are NaN rows.
     status = [CONVERGED if np.isfinite(row).all() else "filter not started" for row in fr.q]

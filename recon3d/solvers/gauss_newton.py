@@ -26,6 +26,8 @@ from .blas import one_blas_thread
 
 CONVERGED = "converged"
 _UNSATISFIABLE = "constraints cannot be satisfied"
+QP_BUDGET = "QP iteration budget reached"
+NON_FINITE = "residuals too large to evaluate"
 _REFRESH = 25  # frames between fresh measurements of the convergence rate
 
 
@@ -36,7 +38,8 @@ class GNSettings:
     Iterations stop when the step moves the weighted model markers by less than
     ``relative_tolerance`` times the residual standard deviation (so the remaining error is a tiny
     fraction of the statistical one), or by less than ``step_tolerance`` [m] in all, and Φ is below
-    ``constraint_tolerance`` [m].
+    ``constraint_tolerance`` [m]. Work per frame is bounded: at most ``max_iterations`` Gauss–Newton
+    iterations, each QP at most ``qp_max_iter`` ProxSuite iterations (``qp_max_iter_in`` inner).
     """
 
     max_iterations: int = 30
@@ -49,6 +52,8 @@ class GNSettings:
     jump_factor: float = 10.0
     jump_floor: float = 0.25
     qp_eps: float = 1e-10
+    qp_max_iter: int = 1000
+    qp_max_iter_in: int = 200
 
 
 @dataclass
@@ -99,12 +104,11 @@ class FrameSolver:
         self.model = kin.model
         self.nv = kin.nv
         self.limits = JointLimits.from_model(self.model)
-        self.sqrt_w = np.sqrt(np.asarray(weights, dtype=float))
+        # Only the weights' ratios matter: markers and coordinate tasks share one scale.
+        self.weight_scale = weight_scale(weights)
+        self.sqrt_w = np.sqrt(np.asarray(weights, dtype=float) * self.weight_scale)
         self.n_eq = kin.n_phi
-        self.qp = proxqp.dense.QP(self.nv, self.n_eq, 0, True)
-        self.qp.settings.eps_abs = self.settings.qp_eps
-        self.qp.settings.eps_rel = 0.0
-        self.qp.settings.verbose = False
+        self.qp = self._new_qp(self.n_eq)
         self.qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         self._initialised = False
         self._diagonal = np.diag_indices(self.nv)
@@ -112,6 +116,16 @@ class FrameSolver:
         self._carried_rate: float | None = None
         self._elastic: proxqp.dense.QP | None = None
         self._carried_age = 0
+
+    def _new_qp(self, n_eq: int) -> proxqp.dense.QP:
+        """A dense box-constrained ProxSuite QP with the tolerance and iteration budget of the settings."""
+        qp = proxqp.dense.QP(self.nv, n_eq, 0, True)
+        qp.settings.eps_abs = self.settings.qp_eps
+        qp.settings.eps_rel = 0.0
+        qp.settings.verbose = False
+        qp.settings.max_iter = self.settings.qp_max_iter
+        qp.settings.max_iter_in = self.settings.qp_max_iter_in
+        return qp
 
     def _qp_step(
         self,
@@ -140,10 +154,7 @@ class FrameSolver:
         """The step when the linearised loop closures cannot be met inside the bounds: the
         equalities become a stiff penalty ρ‖Aδ − b‖² (always feasible), so Φ still shrinks."""
         if self._elastic is None:
-            self._elastic = proxqp.dense.QP(self.nv, 0, 0, True)
-            self._elastic.settings.eps_abs = self.settings.qp_eps
-            self._elastic.settings.eps_rel = 0.0
-            self._elastic.settings.verbose = False
+            self._elastic = self._new_qp(0)
         rho = 1e6 * max(H.trace() / self.nv, 1.0)
         He, ge = H + rho * (A.T @ A), g - rho * (A.T @ b)
         self._elastic.init(He, ge, None, None, None, None, None, l_box=lo, u_box=hi)
@@ -188,7 +199,7 @@ class FrameSolver:
             ev = self.kin.evaluate(q)
             Jw = (ev.marker_jacobian * (self.sqrt_w * visible)[:, None, None]).reshape(-1, self.nv)
             if self.kin.n_tasks:  # coordinate tasks determine their coordinates too
-                Jw = np.vstack([Jw, self.kin.task_rows(q)[1]])
+                Jw = np.vstack([Jw, np.sqrt(self.weight_scale) * self.kin.task_rows(q)[1]])
             if self.n_eq:
                 _, s, vt = np.linalg.svd(ev.phi_jacobian)
                 rank = int(np.sum(s > 1e-9 * max(s.max(initial=0.0), 1.0)))
@@ -224,15 +235,19 @@ class FrameSolver:
             task_cost = 0.0
             if kin.n_tasks:  # coordinate tasks: residual rows r + J_t δ
                 r_t, J_t = kin.task_rows(q)
-                H += J_t.T @ J_t
-                g += J_t.T @ r_t
-                task_cost = float(r_t @ r_t)
+                H += self.weight_scale * (J_t.T @ J_t)
+                g += self.weight_scale * (J_t.T @ r_t)
+                task_cost = self.weight_scale * float(r_t @ r_t)
+            if not (np.isfinite(g).all() and np.isfinite(H).all()):
+                return FrameSolution(q, it, NON_FINITE, np.full(len(z), np.nan), np.inf)
             if self.n_eq:
                 A, b = ev.phi_jacobian, -ev.phi
             lo, hi = self._box(q)
             dq = self._qp_step(H, g, A, b, lo, hi)
             if dq is None:
                 status = _UNSATISFIABLE if self.n_eq else "QP failed"
+                if self.qp.results.info.status == proxqp.PROXQP_MAX_ITER_REACHED:
+                    status = QP_BUDGET
                 return FrameSolution(q, it, status, np.full(len(z), np.nan), np.inf)
             q = pin.integrate(self.model, q, dq)
             if s.hard_limits:
@@ -263,6 +278,15 @@ class FrameSolver:
             if not math.isfinite(move):
                 break
         return FrameSolution(q, s.max_iterations, "did not converge", np.full(len(z), np.nan), np.inf)
+
+
+def weight_scale(weights: np.ndarray) -> float:
+    """1 / the mean positive marker weight: the solver multiplies every weight (markers and
+    coordinate tasks) by it, so only their ratios matter and scaling all of them changes nothing
+    (the QP keeps the scale of the markers' metres)."""
+    w = np.asarray(weights, dtype=float)
+    positive = w[w > 0]
+    return 1.0 / float(positive.mean()) if positive.size else 1.0
 
 
 def _stalled(history: list[float], tolerance: float, window: int = 6) -> bool:

@@ -280,12 +280,18 @@ class ManifoldUKF:
         gn: TrajectoryFit,
         marker_noise: float,
         dimension: int,
+        sample_times: np.ndarray | None = None,
     ) -> None:
         self.kin = kin
         self.model = kin.model
         self.space = LoopManifold(kin, dimension)
         self.d = dimension
         self.dt = 1.0 / rate
+        # Each step's length in frames of Δt (1 for uniform sampling, more across a time gap).
+        n = len(positions)
+        self.steps = (
+            np.ones(max(n - 1, 0)) if sample_times is None else np.diff(np.asarray(sample_times)) * rate
+        )
         self.positions = positions
         self.weights = np.asarray(weights, dtype=float)
         self.visible = np.all(np.isfinite(positions), axis=2) & (self.weights > 0)[None, :]
@@ -374,6 +380,20 @@ class ManifoldUKF:
         cov = np.block([[POINT_WEIGHT * Dq @ Dq.T, q_rates], [q_rates.T, next_rates(AP.T)]])
         cross = np.hstack([POINT_WEIGHT * X @ Dq.T, AP.T])
         return Estimate(mean, rates, basis, cov + process), cross
+
+    def predict_step(self, est: Estimate, process: np.ndarray, steps: float) -> tuple[Estimate, np.ndarray]:
+        """``predict`` across ``steps`` frames of Δt (a time gap): the rates are rescaled to the
+        step's length (ν·r, α·r², covariance likewise), predicted with the process noise of that
+        length (× r⁵), and scaled back."""
+        if abs(steps - 1.0) < 1e-6:
+            return self.predict(est, process)
+        r = np.array([[steps], [steps * steps]])
+        scale = np.repeat([1.0, steps, steps * steps], self.d)
+        outer = np.outer(scale, scale)
+        pred, cross = self.predict(
+            Estimate(est.q, est.rates * r, est.basis, est.cov * outer), process * steps**5
+        )
+        return Estimate(pred.q, pred.rates / r, pred.basis, pred.cov / outer), cross / outer
 
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
         """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
@@ -477,7 +497,7 @@ class ManifoldUKF:
                     est, predicted_until = self.start(k), k + 2
                     record(k, est)
                 continue
-            pred, cross = self.predict(est, process)
+            pred, cross = self.predict_step(est, process, self.steps[k - 1])
             chol = _cholesky(pred.cov)
             new = pred
             if k > predicted_until and self.visible[k].any() and (self.solved[k] or not through_gn):
@@ -558,6 +578,7 @@ def run_filter(
     smooth: bool,
     marker_noise: float | None = None,
     process_noise: float | None = None,
+    sample_times: np.ndarray | None = None,
 ) -> FilterResult:
     """Filter (``smooth=False``: ``--method ukf``) or smooth (``--method smooth``) a trial.
 
@@ -571,6 +592,8 @@ def run_filter(
         marker_noise: σ [m] of a unit-weight marker; estimated from ``gn`` when None.
         process_noise: white-jerk spectral density s [(rad or m)²/s⁵]; chosen by maximising the
             innovation likelihood when None.
+        sample_times: times [s] (n,); each prediction then spans its real time step (gaps).
+            None: uniform steps of 1 / ``rate``.
 
     Raises:
         Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
@@ -599,7 +622,7 @@ def run_filter(
         if marker_noise is not None
         else estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
     )
-    filt = ManifoldUKF(kin, positions, weights, rate, gn, sigma, dimension)
+    filt = ManifoldUKF(kin, positions, weights, rate, gn, sigma, dimension, sample_times)
     if not filt.can_start.any():
         raise Recon3dError(
             "the filter needs three consecutive frames solved by Gauss–Newton to start; there are none"
