@@ -111,6 +111,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from .kinematics import Kinematics
     from .pipeline import check_trial, run_fit
     from .plausibility import check_noise_options, implausible_warning, mask_implausible
+    from .preflight import match_markers, require_markers
     from .report import build_report, summary, write_report
 
     if args.rrd and args.view:
@@ -122,8 +123,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
     check_noise_options(args.marker_noise, args.process_noise)
     outputs = _fit_outputs(args)
     skeleton, marker_map = _load_model_and_map(args)
-    trial = mask_implausible(read_trial(args.markers))
-    match = check_trial(Kinematics(skeleton, marker_map), trial)  # errors before any warning
+    kin = Kinematics(skeleton, marker_map)
+    raw = read_trial(args.markers)
+    check_trial(kin, raw)  # errors (no marker in common, units) before any warning
+    trial = mask_implausible(raw)
+    match = require_markers(match_markers(marker_map.names, trial), marker_map.source)
     _warn(implausible_warning(trial))
     report = match.format().split("\n")
     _warn("\n".join(report[1:] if args.quiet else report))

@@ -115,8 +115,9 @@ def run_fit(
         progress: called with the number of Gauss–Newton frames done.
         match: the map's markers matched to the trial, when already computed (pre-flight report).
 
-    Coordinates that are non-finite or beyond any laboratory are missing samples
-    (``plausibility.mask_implausible``).
+    Unless ``trial.meta`` says it was done (``implausible``), the trial is checked first
+    (``check_trial``) and coordinates that are non-finite or beyond any laboratory become missing
+    samples (``plausibility.mask_implausible``).
 
     Raises:
         Recon3dError: unknown method, no usable marker in common, or no frame could be solved.
@@ -127,9 +128,11 @@ def run_fit(
     if trial.n_frames == 0:
         raise Recon3dError(f"{trial.source}: the trial has no frames")
     kin = Kinematics(skeleton, marker_map)
-    if "implausible" not in trial.meta:
+    if "implausible" not in trial.meta:  # not yet checked and cleaned (by the command line)
+        check_trial(kin, trial, match)
         trial = mask_implausible(trial)
-    match = check_trial(kin, trial, match)
+        match = None
+    match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
     measured = measured_in_map_order(trial, match)
     weights = marker_map.weights
     gn = fit_trajectory(kin, measured, weights, settings, progress)

@@ -82,7 +82,8 @@ def size_ratio(kin: Kinematics, measured: np.ndarray) -> float:
     frames = measured[np.unique(np.linspace(0, n - 1, min(n, _SAMPLE_FRAMES)).astype(int))]
     i, j, model = _segment_pairs(kin)
     if len(i):
-        d = np.linalg.norm(frames[:, i] - frames[:, j], axis=2)  # (k, pairs), NaN where missing
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd coordinates give inf: robust
+            d = np.linalg.norm(frames[:, i] - frames[:, j], axis=2)  # (k, pairs), NaN where missing
         seen = np.isfinite(d).any(axis=0)
         if seen.any():
             return float(np.median(np.nanmedian(d[:, seen], axis=0) / model[seen]))

@@ -52,8 +52,8 @@ class GNSettings:
     jump_factor: float = 10.0
     jump_floor: float = 0.25
     qp_eps: float = 1e-10
-    qp_max_iter: int = 1000
-    qp_max_iter_in: int = 200
+    qp_max_iter: int = 200
+    qp_max_iter_in: int = 100
 
 
 @dataclass
