@@ -184,7 +184,7 @@ def test_a_full_disk_is_an_error_and_leaves_no_file(tmp_path: Path) -> None:
     )
     assert done.returncode == 2, done.stderr
     assert done.stderr.startswith("error: ") and done.stderr.count("\n") == 1, done.stderr
-    assert "cannot write" in done.stderr
+    assert f"--out {out}: cannot write" in done.stderr and ".tmp" not in done.stderr
     assert list(tmp_path.iterdir()) == []
 
 

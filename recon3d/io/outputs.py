@@ -21,7 +21,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..exceptions import OutputError
+from ..exceptions import OutputError, Recon3dError
 from .atomic import destination, discard, new_temporary, publish
 
 PathLike = str | os.PathLike
@@ -109,6 +109,13 @@ class OutputSet:
                     raise OutputError(
                         f"{option} {self.given[option]}: cannot write ({err.strerror or err})", option
                     ) from err
+        except Recon3dError as err:
+            text = str(err)
+            for option, tmp in temporaries.items():  # name the output, not its temporary file
+                text = text.replace(str(tmp), f"{option} {self.given[option]}")
+            if text == str(err):
+                raise
+            raise OutputError(text, getattr(err, "option", ""), getattr(err, "path", None)) from err
         except OSError as err:
             raise OutputError(f"cannot write the outputs ({err.strerror or err})") from err
         finally:

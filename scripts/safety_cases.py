@@ -1,0 +1,202 @@
+"""Hostile-but-realistic inputs through the command line of one or more checkouts: exit status,
+first stderr line, whether inputs survived, what files were left. Prints a Markdown table.
+
+    OPENBLAS_NUM_THREADS=1 python scripts/safety_cases.py [CHECKOUT …]   (default: this one)
+
+Inputs are made with this checkout's code; each checkout's ``python -m recon3d`` runs them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import resource
+import shutil
+import stat
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from recon3d.io import read_c3d, write_c3d, write_trc  # noqa: E402
+from recon3d.kinematics import Kinematics  # noqa: E402
+from recon3d.markers import load_marker_map  # noqa: E402
+from recon3d.model import load_skeleton, models_dir  # noqa: E402
+from recon3d.synthetic import simulate, walking_motion  # noqa: E402
+
+TIMEOUT = 45.0
+LEG, LEG_MAP = models_dir() / "leg.urdf", models_dir() / "leg.yaml"
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "-"
+
+
+def make_inputs(folder: Path) -> None:
+    """Trials and models for every case (a 2 s leg walk with 2 mm noise)."""
+    skeleton = load_skeleton(LEG)
+    kin = Kinematics(skeleton, load_marker_map(LEG_MAP))
+    truth = walking_motion(skeleton, 2.0, 100.0, seed=5)
+    trial = simulate(kin, truth, 100.0, noise_m=0.002, seed=5).trial
+    labels, time, xyz = trial.labels, trial.time, trial.positions
+    write_c3d(folder / "t.c3d", labels, time, xyz)
+    write_trc(folder / "t.trc", labels, time, xyz)
+    write_trc(folder / "mm_as_m.trc", labels, time, xyz * 1000.0, unit="m")
+    write_trc(folder / "m_as_mm.trc", labels, time, xyz / 1000.0, unit="mm")
+    for name, value in (("1e308", 1e308), ("1e20", 1e20)):
+        bad = xyz.copy()
+        bad[50, 0, 0] = value / 1000.0  # written in mm
+        write_trc(folder / f"x{name}.trc", labels, time, bad)
+    big = xyz.copy()
+    big[50, 0, 0] = 3e35  # 3e38 mm
+    write_c3d(folder / "x3e38.c3d", labels, time, big)
+    text = (folder / "t.trc").read_text()
+    (folder / "bom.trc").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    lines = text.split("\n")
+    lines[10], lines[11] = lines[11], lines[10]
+    (folder / "swapped.trc").write_text("\n".join(lines))
+    keep = [i for i, n in enumerate(labels) if n != "RTOE"]
+    write_trc(folder / "no_rtoe.trc", [labels[i] for i in keep], time, xyz[:, keep])
+    yaml = LEG_MAP.read_text()
+    (folder / "dup.yaml").write_text(yaml + "  RASI:  {frame: femur_r, position: [0, 0, 0]}\n")
+    (folder / "w1e12.yaml").write_text(yaml.replace(
+        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
+        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e12}"))
+    (folder / "w1e9.yaml").write_text(yaml.replace("position: [", "weight: 1.0e+9, position: ["))
+    urdf = LEG.read_text()
+    (folder / "named.urdf").write_text(urdf.replace('"femur_r"', '"hip_rotation_r"'))
+    (folder / "named.yaml").write_text(yaml.replace("femur_r", "hip_rotation_r"))
+    (folder / "mimic.urdf").write_text(
+        urdf.replace('<axis xyz="1 0 0"/>', '<axis xyz="1 0 0"/><mimic joint="hip_flexion_r"/>', 1))
+    (folder / "inverted.urdf").write_text(urdf.replace('lower="-0.17" upper="2.4"', 'lower="2.4" upper="-0.17"'))
+    for stem in ("mimic", "inverted"):
+        (folder / f"{stem}.yaml").write_text(yaml)
+
+
+FIT = ["fit", "--urdf", str(LEG), "--quiet"]
+
+#: name → (setup(folder) → extra files to watch, arguments, files that must stay intact).
+CASES: dict[str, tuple[list[str], list[str]]] = {
+    "--out names the trial": (FIT + ["--markers", "t.c3d", "--out", "t.c3d"], ["t.c3d"]),
+    "--markers-out names the trial": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "t.c3d"], ["t.c3d"]),
+    "--markers-out via symlink to the trial": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "link.c3d"], ["t.c3d"]),
+    "--out on a FIFO": (FIT + ["--markers", "t.c3d", "--out", "fifo.csv"], []),
+    "--out on a character device": (FIT + ["--markers", "t.c3d", "--out", "null.csv"], []),
+    "--report DIR": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--report", "dir"], []),
+    "--markers-out x.trc": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "x.trc"], []),
+    "ukf --marker-noise 2 (meant mm)": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--method", "ukf", "--marker-noise", "2", "--report", "r.json"], []),
+    "ukf --process-noise 1e30": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--method", "ukf", "--process-noise", "1e30", "--report", "r.json"], []),
+    "TRC in mm labelled m": (FIT + ["--markers", "mm_as_m.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "TRC in m labelled mm": (FIT + ["--markers", "m_as_mm.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "duplicate marker key in the map": (FIT + ["--markers", "t.c3d", "--map", "dup.yaml", "--out", "r.csv", "--report", "r.json"], []),
+    "weight: 1e12 in the map": (FIT + ["--markers", "t.c3d", "--map", "w1e12.yaml", "--out", "r.csv", "--report", "r.json"], []),
+    "all weights x 1e9": (FIT + ["--markers", "t.c3d", "--map", "w1e9.yaml", "--out", "r.csv", "--report", "r.json"], []),
+    "one coordinate 1e308 (TRC)": (FIT + ["--markers", "x1e308.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "one coordinate 3e38 mm (C3D)": (FIT + ["--markers", "x3e38.c3d", "--out", "r.csv", "--report", "r.json"], []),
+    "one coordinate 1e20 (TRC)": (FIT + ["--markers", "x1e20.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "joint named like a link": (["fit", "--urdf", "named.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet", "--report", "r.json"], []),
+    "mimic joint": (["fit", "--urdf", "mimic.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"], []),
+    "lower > upper limit": (["fit", "--urdf", "inverted.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"], []),
+    "TRC with UTF-8 BOM": (FIT + ["--markers", "bom.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "non-monotonic TRC time": (FIT + ["--markers", "swapped.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "--quiet with a missing marker": (FIT + ["--markers", "no_rtoe.trc", "--out", "r.csv"], []),
+    "simulate --seconds 1000": (["simulate", "--urdf", str(LEG), "--out", "long.c3d", "--seconds", "1000", "--quiet"], []),
+    "simulate with ulimit -f 64 kB": (["simulate", "--urdf", str(LEG), "--out", "full.c3d", "--seconds", "10", "--quiet"], []),
+    "simulate --seconds inf": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "inf", "--quiet"], []),
+    "simulate --seconds 1e9": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "1e9", "--quiet"], []),
+    "simulate --seed -1": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seed", "-1", "--quiet"], []),
+    "simulate --truth names the map": (["simulate", "--urdf", str(LEG), "--map", "dup.yaml", "--out", "s.c3d", "--truth", "dup.yaml", "--quiet"], ["dup.yaml"]),
+}
+
+
+def _prepare(case: str, folder: Path) -> None:
+    if "symlink" in case:
+        (folder / "link.c3d").symlink_to(folder / "t.c3d")
+    if "FIFO" in case:
+        os.mkfifo(folder / "fifo.csv")
+    if "character device" in case:
+        os.mknod(folder / "null.csv", stat.S_IFCHR | 0o666, os.makedev(1, 3))
+    if "DIR" in case:
+        (folder / "dir").mkdir()
+
+
+def _outcome(case: str, folder: Path, done: subprocess.CompletedProcess | None, intact: dict) -> str:
+    if done is None:
+        return f"killed after {TIMEOUT:g} s (no end)"
+    err = [line for line in done.stderr.splitlines() if line.strip()]
+    parts = [f"exit {done.returncode}"]
+    if "Traceback" in done.stderr:
+        parts.append("traceback: " + err[-1][:70])
+    elif done.returncode != 0 and err:
+        parts.append(err[-1][:90])
+    if "quiet" in case:
+        parts.append("warning shown" if "RTOE" in done.stderr else "warning hidden")
+    report = folder / "r.json"
+    if done.returncode == 0 and report.is_file():
+        data = json.loads(report.read_text())
+        parts.append(f"{data['failed_frames']}/{data['frames']} failed, RMS {data['marker_rms_mm']:.3g} mm")
+    for name in ("fifo.csv", "null.csv"):
+        p = folder / name
+        if p.exists() or p.is_symlink():
+            parts.append(f"{name} still {'FIFO' if p.is_fifo() else 'device' if p.is_char_device() else 'REGULAR FILE'}")
+    for name, digest in intact.items():
+        if _digest(folder / name) != digest:
+            parts.append(f"{name} OVERWRITTEN")
+    if (folder / "long.c3d").is_file():
+        parts.append(f"C3D reads back {read_c3d(folder / 'long.c3d').n_frames} of 100000 frames")
+    left = sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+    if left:
+        parts.append(f"temporaries left: {len(left)}")
+    if done.returncode != 0:
+        for name in ("r.csv", "full.c3d", "s.c3d"):
+            if (folder / name).exists():
+                parts.append(f"{name} left")
+    return "; ".join(parts)
+
+
+def run(checkout: Path, inputs: Path) -> dict[str, str]:
+    results = {}
+    for case, (args, keep) in CASES.items():
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = Path(tmp)
+            for p in inputs.iterdir():
+                shutil.copy(p, folder / p.name)
+            _prepare(case, folder)
+            intact = {name: _digest(folder / name) for name in keep}
+            env = {**os.environ, "PYTHONPATH": str(checkout), "OPENBLAS_NUM_THREADS": "1"}
+            limit: Callable[[], None] | None = None
+            if "ulimit" in case:
+                def limit() -> None:
+                    resource.setrlimit(resource.RLIMIT_FSIZE, (64_000, 64_000))
+            try:
+                done = subprocess.run([sys.executable, "-m", "recon3d", *args], cwd=folder, env=env,
+                                      capture_output=True, text=True, timeout=TIMEOUT,
+                                      preexec_fn=limit, check=False)
+            except subprocess.TimeoutExpired:
+                done = None
+            results[case] = _outcome(case, folder, done, intact)
+        print(f"{checkout.name}: {case}: {results[case]}", file=sys.stderr)
+    return results
+
+
+def main() -> None:
+    checkouts = [Path(p).resolve() for p in sys.argv[1:]] or [ROOT]
+    with tempfile.TemporaryDirectory() as tmp:
+        inputs = Path(tmp)
+        make_inputs(inputs)
+        table = {c: run(c, inputs) for c in checkouts}
+    print("| case | " + " | ".join(c.name for c in checkouts) + " |")
+    print("|---" * (len(checkouts) + 1) + "|")
+    for case in CASES:
+        print(f"| {case} | " + " | ".join(table[c][case].replace("|", "/") for c in checkouts) + " |")
+
+
+if __name__ == "__main__":
+    main()
