@@ -1,7 +1,8 @@
 """Hostile-but-realistic inputs through the command line of one or more checkouts: exit status,
 first stderr line, whether inputs survived, what files were left. Prints a Markdown table.
 
-    OPENBLAS_NUM_THREADS=1 python scripts/safety_cases.py [CHECKOUT …]   (default: this one)
+    OPENBLAS_NUM_THREADS=1 python scripts/safety_cases.py [--only TEXT] [CHECKOUT …]
+    (default: this checkout; --only: the cases whose name contains TEXT)
 
 Inputs are made with this checkout's code; each checkout's ``python -m recon3d`` runs them.
 """
@@ -69,6 +70,9 @@ def make_inputs(folder: Path) -> None:
     (folder / "w1e12.yaml").write_text(yaml.replace(
         "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
         "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e12}"))
+    (folder / "w1e3.yaml").write_text(yaml.replace(
+        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
+        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e3}"))
     (folder / "w1e9.yaml").write_text(yaml.replace("position: [", "weight: 1.0e+9, position: ["))
     urdf = LEG.read_text()
     (folder / "named.urdf").write_text(urdf.replace('"femur_r"', '"hip_rotation_r"'))
@@ -97,6 +101,7 @@ CASES: dict[str, tuple[list[str], list[str]]] = {
     "TRC in m labelled mm": (FIT + ["--markers", "m_as_mm.trc", "--out", "r.csv", "--report", "r.json"], []),
     "duplicate marker key in the map": (FIT + ["--markers", "t.c3d", "--map", "dup.yaml", "--out", "r.csv", "--report", "r.json"], []),
     "weight: 1e12 in the map": (FIT + ["--markers", "t.c3d", "--map", "w1e12.yaml", "--out", "r.csv", "--report", "r.json"], []),
+    "weight: 1e3 in the map": (FIT + ["--markers", "t.c3d", "--map", "w1e3.yaml", "--out", "r.csv", "--report", "r.json"], []),
     "all weights x 1e9": (FIT + ["--markers", "t.c3d", "--map", "w1e9.yaml", "--out", "r.csv", "--report", "r.json"], []),
     "one coordinate 1e308 (TRC)": (FIT + ["--markers", "x1e308.trc", "--out", "r.csv", "--report", "r.json"], []),
     "one coordinate 3e38 mm (C3D)": (FIT + ["--markers", "x3e38.c3d", "--out", "r.csv", "--report", "r.json"], []),
@@ -161,9 +166,10 @@ def _outcome(case: str, folder: Path, done: subprocess.CompletedProcess | None, 
     return "; ".join(parts)
 
 
-def run(checkout: Path, inputs: Path) -> dict[str, str]:
+def run(checkout: Path, inputs: Path, cases: list[str]) -> dict[str, str]:
     results = {}
-    for case, (args, keep) in CASES.items():
+    for case in cases:
+        args, keep = CASES[case]
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(tmp)
             for p in inputs.iterdir():
@@ -187,14 +193,19 @@ def run(checkout: Path, inputs: Path) -> dict[str, str]:
 
 
 def main() -> None:
-    checkouts = [Path(p).resolve() for p in sys.argv[1:]] or [ROOT]
+    argv = sys.argv[1:]
+    only = argv[argv.index("--only") + 1] if "--only" in argv else ""
+    if only:
+        del argv[argv.index("--only") : argv.index("--only") + 2]
+    checkouts = [Path(p).resolve() for p in argv] or [ROOT]
+    cases = [c for c in CASES if only in c]
     with tempfile.TemporaryDirectory() as tmp:
         inputs = Path(tmp)
         make_inputs(inputs)
-        table = {c: run(c, inputs) for c in checkouts}
+        table = {c: run(c, inputs, cases) for c in checkouts}
     print("| case | " + " | ".join(c.name for c in checkouts) + " |")
     print("|---" * (len(checkouts) + 1) + "|")
-    for case in CASES:
+    for case in cases:
         print(f"| {case} | " + " | ".join(table[c][case].replace("|", "/") for c in checkouts) + " |")
 
 
