@@ -190,6 +190,11 @@ def cmd_import_osim(args: argparse.Namespace) -> int:
     """``recon3d import-osim``: write the URDF, the map and the import report, print a summary."""
     from .osim import import_osim
 
+    out_dir, name = Path(args.out_dir), args.name or Path(args.model).stem
+    if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
+        OutputSet({"model": args.model, "--ik-setup": args.ik_setup, "--marker-set": args.marker_set},
+                  {"--out-dir": None, **{f"--out-dir {name}{suffix}": out_dir / f"{name}{suffix}"
+                                         for suffix in (".urdf", ".yaml", ".import.json")}})
     result = import_osim(args.model, args.out_dir, ik_setup=args.ik_setup,
                          marker_set=args.marker_set, name=args.name, geometry=args.geometry)
     _say(args, result.summary())

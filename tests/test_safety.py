@@ -426,3 +426,15 @@ def test_output_error_carries_the_option(tmp_path: Path) -> None:
     with pytest.raises(OutputError) as info:
         OutputSet({"--markers": Path(LEG)}, {"--out": Path(LEG)})
     assert info.value.option == "--out"
+
+
+def test_import_osim_cannot_overwrite_its_ik_setup(tmp_path: Path, capsys) -> None:
+    """An IK setup named like an output of import-osim (NAME.yaml in --out-dir): exit 2 naming
+    both, the setup byte-identical."""
+    setup = tmp_path / "model.yaml"
+    setup.write_text("<OpenSimDocument/>\n")
+    model = tmp_path / "model.osim"
+    model.write_text("<OpenSimDocument/>\n")
+    rc = main(["import-osim", str(model), "--out-dir", str(tmp_path), "--ik-setup", str(setup), "--quiet"])
+    assert rc == 2 and "same file as --ik-setup" in _one_error(capsys)
+    assert setup.read_text() == "<OpenSimDocument/>\n"

@@ -76,12 +76,12 @@ def map_document(markers: list[dict], couplings: list[dict], coordinates: dict[s
 
 
 def write_outputs(out_dir: Path, name: str, urdf: str, map_yaml: str, info: dict) -> list[Path]:
-    """Write the three files (each written whole to a temporary name first)."""
-    from ..io.atomic import atomic_path
+    """Write the three files, all or none (each to a temporary name first, then all renamed)."""
+    from ..io.outputs import OutputSet
 
     paths = [out_dir / f"{name}.urdf", out_dir / f"{name}.yaml", out_dir / f"{name}.import.json"]
     texts = [urdf, map_yaml, json.dumps(info, indent=1) + "\n"]
-    for path, text in zip(paths, texts, strict=True):
-        with atomic_path(path) as tmp:
-            tmp.write_text(text, encoding="utf-8")
+    with OutputSet({}, {str(p): p for p in paths}).commit() as tmp:
+        for path, text in zip(paths, texts, strict=True):
+            tmp[str(path)].write_text(text, encoding="utf-8")
     return paths
