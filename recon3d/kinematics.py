@@ -21,6 +21,9 @@ from .markers import MarkerMap
 from .model import Skeleton, frame_id
 
 
+_TRAJECTORY_BLOCK = 4096  # frames per block of marker_trajectory
+
+
 class Evaluation(NamedTuple):
     """Kinematics at one configuration.
 
@@ -131,10 +134,14 @@ class Kinematics:
         return (T[..., :3, :3] @ self.marker_local[:, :, None])[..., 0] + T[..., :3, 3]
 
     def marker_trajectory(self, Q: np.ndarray) -> np.ndarray:
-        """Model marker positions [m] along a trajectory ``Q`` (n, nq); NaN rows give NaN, (n, m, 3)."""
+        """Model marker positions [m] along a trajectory ``Q`` (n, nq); NaN rows give NaN, (n, m, 3).
+        Computed in blocks of ``_TRAJECTORY_BLOCK`` frames, so the transforms of a long trial never
+        all sit in memory at once."""
         out = np.full((len(Q), self.n_markers, 3), np.nan)
-        solved = np.isfinite(Q).all(axis=1)
-        out[solved] = self.marker_positions_many(Q[solved])
+        solved = np.flatnonzero(np.isfinite(Q).all(axis=1))
+        for start in range(0, len(solved), _TRAJECTORY_BLOCK):
+            rows = solved[start : start + _TRAJECTORY_BLOCK]
+            out[rows] = self.marker_positions_many(Q[rows])
         return out
 
     def constraint_residual(self, q: np.ndarray) -> np.ndarray:
