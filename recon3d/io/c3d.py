@@ -109,9 +109,9 @@ def _extended_frame_count(c3d: dict) -> int:
         return 0
 
 
-def _read_long_points(path: Path, c3d: dict, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """Points (4, m, n) and residual words (m, n) of a float C3D file of more than 65,535 frames
-    (ezc3d reads the first 65,535 only), read straight from its point block."""
+def _read_long_points(path: Path, c3d: dict, n_frames: int) -> np.ndarray:
+    """The point block (n, m, 4) <f4 (x, y, z in file units, residual word) of a float C3D file of
+    more than 65,535 frames (ezc3d reads the first 65,535 only), read straight from the file."""
     point = c3d["parameters"]["POINT"]
     with path.open("rb") as f:
         head = f.read(_BLOCK)
@@ -129,10 +129,7 @@ def _read_long_points(path: Path, c3d: dict, n_frames: int) -> tuple[np.ndarray,
     if path.stat().st_size < offset + 4 * width * n_frames:
         raise Recon3dError(f"{path}: truncated C3D file ({n_frames} frames announced)")
     raw = np.fromfile(path, dtype="<f4", count=width * n_frames, offset=offset)
-    block = raw.reshape(n_frames, width)[:, : 4 * n_points].reshape(n_frames, n_points, 4)
-    points = np.ones((4, n_points, n_frames))
-    points[:3] = block[..., :3].transpose(2, 1, 0)
-    return points, block[..., 3].T.astype(float)
+    return raw.reshape(n_frames, width)[:, : 4 * n_points].reshape(n_frames, n_points, 4)
 
 
 def read_c3d(path: str | os.PathLike) -> Trial:
@@ -167,13 +164,14 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     keep = [i for i, n in enumerate(names) if n not in non_markers and not unlabelled[i]]
     labels, prefixes, duplicates = clean_labels([raw[i] for i in keep])
 
-    residuals = c3d["data"]["meta_points"]["residuals"][0]
     long_frames = _extended_frame_count(c3d)
     if long_frames > n_frames:
-        points, residuals = _read_long_points(path, c3d, long_frames)
-        n_frames = long_frames
-    xyz = points[:3, keep, :].transpose(2, 1, 0) * scale
-    residuals = residuals[keep, :].T
+        block, n_frames = _read_long_points(path, c3d, long_frames), long_frames
+        xyz = block[:, keep, :3].astype(float) * scale
+        residuals = block[:, keep, 3]
+    else:
+        xyz = points[:3, keep, :].transpose(2, 1, 0) * scale
+        residuals = c3d["data"]["meta_points"]["residuals"][0, keep, :].T
     missing = np.isnan(xyz).any(axis=2) | (xyz == 0).all(axis=2) | (residuals < 0)
     xyz[missing] = np.nan
     first_frame = int(c3d["header"]["points"]["first_frame"])
@@ -247,8 +245,9 @@ def _point_block(positions: np.ndarray, scale: float, path: Path) -> np.ndarray:
     missing = np.isnan(positions).any(axis=2)
     block = np.empty(positions.shape[:2] + (4,), dtype="<f4")
     with np.errstate(over="ignore", invalid="ignore"):
-        block[..., :3] = np.where(missing[..., None], 0.0, positions / scale)
-    block[..., 3] = np.where(missing, -1.0, 0.0)
+        np.divide(positions, scale, out=block[..., :3], casting="same_kind")
+    block[missing] = (0.0, 0.0, 0.0, -1.0)
+    block[~missing, 3] = 0.0
     if not np.isfinite(block).all():
         raise Recon3dError(f"{path}: coordinates too large for a C3D file (32-bit floats)")
     return block
