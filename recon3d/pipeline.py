@@ -11,7 +11,7 @@ from .exceptions import Recon3dError
 from .kinematics import Kinematics
 from .markers import MarkerMap
 from .model import Skeleton
-from .plausibility import check_units, mask_implausible
+from .plausibility import check_units, check_weights, mask_implausible
 from .preflight import MarkerMatch, match_markers, require_markers
 from .solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
 from .trial import Trial
@@ -77,14 +77,15 @@ def marker_residuals(kin: Kinematics, q: np.ndarray, measured: np.ndarray) -> np
 
 
 def check_trial(kin: Kinematics, trial: Trial, match: MarkerMatch | None = None) -> MarkerMatch:
-    """The checks before any solve: markers in common with the map, some of them visible, and a
-    marker cloud of the model's size in the trial's unit; returns the marker match.
+    """The checks before any solve: sensible weight ratios, markers in common with the map, some of
+    them visible, and a marker cloud of the model's size in the trial's unit; returns the match.
 
     Raises:
         Recon3dError: no usable marker in common.
         UnitError: the markers do not fit the model's size in the trial's unit.
     """
     marker_map = kin.marker_map
+    check_weights(marker_map.names, marker_map.weights, marker_map.source)
     match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
     check_units(kin, measured_in_map_order(trial, match), trial, marker_map.source)
     return match

@@ -324,6 +324,21 @@ def test_duplicate_map_key_is_an_error_and_yaml_12_floats_are_numbers(tmp_path: 
     assert load_marker_map(big).markers[0].weight == 1e12
 
 
+def test_weights_spanning_more_than_1e8_are_refused(leg, walk, tmp_path: Path) -> None:
+    """One marker at 1e12 against 1: the others would count for nothing; a clear error naming both
+    markers (1e3 is fine)."""
+    skeleton, _, _ = leg
+    _, trial, _ = walk
+    for weight, fails in (("1e12", True), ("1e3", False)):
+        path = tmp_path / f"w{weight}.yaml"
+        path.write_text(_map_text(weight=weight))
+        if fails:
+            with pytest.raises(Recon3dError, match="marker weights span 1.0e[+]12 [(]RASI 1e[+]12, LASI 1[)]"):
+                run_fit(skeleton, load_marker_map(path), trial)
+        else:
+            assert not len(run_fit(skeleton, load_marker_map(path), trial).failed)
+
+
 def test_weights_are_scale_free(leg, walk) -> None:
     """Scaling every weight by 1e9 (or 1e-9) changes nothing: same solution, every frame solved."""
     _, marker_map, kin = leg
