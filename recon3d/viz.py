@@ -30,7 +30,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pinocchio as pin
 import rerun as rr
-import rerun.blueprint as rrb
 import trimesh
 import yourdfpy
 
@@ -40,6 +39,8 @@ from .kinematics import Kinematics
 from .markers import MarkerMap
 from .model import Skeleton, share_dir
 from .trial import Trial
+from .viz_layout import (UNITS, PlotGroups, blueprint, chain_names, eye, limb_chains, long_axis,
+                         up_axis, view_coordinates)
 
 if TYPE_CHECKING:
     from .pipeline import FitResult
@@ -52,6 +53,7 @@ _RESIDUAL_RADIUS = 0.002
 _BONE_STYLE = {"colors": [225, 225, 225], "radii": 0.012}
 _MESH_RGBA = (190, 190, 200, 255)
 _BAND_RGBA = (150, 150, 150, 255)
+_HIDDEN_SCALE = 1e-6  # a link's scale in frames without a solution (0 is taken as no scale)
 _share_dir = functools.cache(share_dir)
 
 
@@ -186,6 +188,18 @@ def _times(time: np.ndarray, frames: np.ndarray) -> list[rr.TimeColumn]:
     return [rr.TimeColumn("time", duration=time[frames]), rr.TimeColumn("frame", sequence=frames)]
 
 
+def _send(rec: rr.RecordingStream, path: str, time: np.ndarray, frames: np.ndarray,
+          columns: rr.ComponentColumnList) -> None:
+    """``send_columns`` at ``frames`` (indices into ``time`` [s]); nothing when there are none.
+
+    Never an empty column: the viewer (0.41) panics as it opens a recording that holds three or
+    more temporal chunks without rows (``AbsoluteTimeRange { min: TimeInt::MIN, max: TimeInt::MAX }``
+    in ``re_time_panel/src/time_axis.rs``), as markers missing from a whole trial used to make.
+    """
+    if len(frames):
+        rec.send_columns(path, indexes=_times(time, frames), columns=columns)
+
+
 def _escape(name: str) -> str:
     return rr.escape_entity_path_part(name)
 
@@ -203,6 +217,13 @@ def _trajectory(kin: Kinematics, q: np.ndarray, solved: np.ndarray,
         pin.updateFramePlacements(kin.model, kin.data)
         poses[k] = [pin.SE3ToXYZQUAT(oMf[f]) for f in frame_ids]
     return points, poses
+
+
+def _nearest_solved(solved: np.ndarray) -> np.ndarray:
+    """For each frame, the index of the last solved frame at or before it (the first solved frame
+    before that); (n,) ints. ``solved`` must hold at least one True."""
+    index = np.flatnonzero(solved)
+    return index[np.maximum(np.searchsorted(index, np.arange(len(solved)), side="right") - 1, 0)]
 
 
 def _residual_colors(length: np.ndarray) -> np.ndarray:
@@ -224,29 +245,49 @@ def _rotation_matrices(quaternions: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Series:
-    """One coordinate plot: entity path below ``plots/coordinates``, legend, values (n, 1 or 3)."""
+    """One coordinate plot: its chain, unit (a key of ``viz_layout.UNITS``), entity path below
+    ``plots/coordinates/<chain>/<unit>``, legend, values (n, 1 or 3)."""
 
+    chain: str
+    unit: str
     path: str
     label: str
     values: np.ndarray
 
+    @property
+    def entity(self) -> str:
+        return f"plots/coordinates/{_escape(self.chain)}/{self.unit}/{self.path}"
 
-def _series(path: str, label: str, value: np.ndarray, sigma: np.ndarray | None) -> _Series:
+
+def _series(chain: str, unit: str, path: str, label: str, value: np.ndarray,
+            sigma: np.ndarray | None) -> _Series:
     if sigma is None:
-        return _Series(path, label, value[:, None])
-    return _Series(path, label, np.stack([value, value - 2 * sigma, value + 2 * sigma], 1))
+        return _Series(chain, unit, path, label, value[:, None])
+    return _Series(chain, unit, path, label, np.stack([value, value - 2 * sigma, value + 2 * sigma], 1))
+
+
+def _component_unit(component: str) -> str:
+    """Unit of one component of a multi-dof joint: ``m`` for positions, ``quaternion``, ``other``."""
+    if component in ("x", "y", "z"):
+        return "m"
+    if component in ("qx", "qy", "qz", "qw"):
+        return "quaternion"
+    return "other"
 
 
 def _coordinate_series(skeleton: Skeleton, q: np.ndarray, std: np.ndarray | None) -> list[_Series]:
-    """Every coordinate as a plot: 1-dof joints as an angle [deg] (continuous joints unwrapped) or a
-    length [m], multi-dof joints component by component (free-flyer translation in [m]).
+    """Every coordinate as a plot, in chains (``viz_layout.limb_chains``): 1-dof joints as an angle
+    [deg] (continuous joints unwrapped) or a length [m], multi-dof joints component by component
+    (positions [m], quaternion components, others as they are).
 
     With tangent-space standard deviations ``std`` (n, nv), a 1-dof coordinate gets its ±2σ band and
     the free-flyer translation the world-frame band ``sqrt(R² σ²)`` of its local-frame σ.
     """
     model, names = skeleton.model, skeleton.q_names
+    chain = chain_names(model, limb_chains(model))
     out = []
-    for joint, name in zip(list(model.joints)[1:], list(model.names)[1:], strict=True):
+    for j in range(1, model.njoints):
+        joint, name = model.joints[j], model.names[j]
         iq, iv = joint.idx_q, joint.idx_v
         if joint.nv == 1:
             if joint.nq == 2:  # continuous joint stored as (cos, sin)
@@ -258,7 +299,8 @@ def _coordinate_series(skeleton: Skeleton, q: np.ndarray, std: np.ndarray | None
                 value, angle = q[:, iq], bool(skeleton.rotation_q_mask[iq])
             scale, unit = (180 / np.pi, "deg") if angle else (1.0, "m")
             sigma = None if std is None else scale * std[:, iv]
-            out.append(_series(_escape(name), f"{name} [{unit}]", scale * value, sigma))
+            out.append(_series(chain[j], unit, _escape(name), f"{name} [{unit}]", scale * value,
+                               sigma))
             continue
         sigma = None
         free_flyer = joint.shortname() == "JointModelFreeFlyer"
@@ -267,25 +309,51 @@ def _coordinate_series(skeleton: Skeleton, q: np.ndarray, std: np.ndarray | None
             sigma = np.sqrt(np.einsum("nij,nj->ni", R**2, std[:, iv : iv + 3] ** 2))
         for a, column in enumerate(names[iq : iq + joint.nq]):
             component = column.rpartition(":")[2]
-            translation = free_flyer and a < 3
-            label = f"{column} [m]" if translation else column
-            band = sigma[:, a] if translation and sigma is not None else None
-            out.append(_series(f"{_escape(name)}/{_escape(component)}", label, q[:, iq + a], band))
+            unit = _component_unit(component)
+            label = f"{column} [m]" if unit == "m" else column
+            band = sigma[:, a] if free_flyer and a < 3 and sigma is not None else None
+            out.append(_series(chain[j], unit, f"{_escape(name)}/{_escape(component)}", label,
+                               q[:, iq + a], band))
     return out
 
 
-def _blueprint(has_constraints: bool) -> rrb.Blueprint:
-    plots = [rrb.TimeSeriesView(origin="plots/coordinates", name="coordinates"),
-             rrb.TimeSeriesView(origin="plots/markers", name="marker residuals [mm]")]
-    if has_constraints:
-        plots.append(rrb.TimeSeriesView(origin="plots/constraints", name="loop closure [mm]"))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="world", name="reconstruction"),
-                                        rrb.Vertical(*plots), column_shares=[3, 2]))
+def _up(kin: Kinematics, measured: np.ndarray, q: np.ndarray) -> tuple[int, int]:
+    """The world's vertical (``viz_layout.up_axis``), with the model's long axis (its markers at the
+    neutral configuration, in the root frame) carried by the free-flyer root of the solved frames."""
+    root = kin.model.joints[1] if kin.model.njoints > 1 else None
+    body_axes = None
+    if root is not None and root.shortname() == "JointModelFreeFlyer":
+        axis = long_axis(kin.marker_positions(pin.neutral(kin.model)))
+        solved = np.all(np.isfinite(q), axis=1)
+        if axis is not None:
+            body_axes = _rotation_matrices(q[solved, root.idx_q + 3 : root.idx_q + 7])[:, :, axis]
+    return up_axis(measured, body_axes, kin.skeleton.root == "fixed")
+
+
+def _marker_chains(kin: Kinematics) -> list[str]:
+    """The chain (``viz_layout.limb_chains``) of each map marker's segment, in map order."""
+    names = chain_names(kin.model, limb_chains(kin.model))
+    return [names[j] for j in kin.marker_joints]
+
+
+def _plot_groups(kin: Kinematics, solved: np.ndarray) -> PlotGroups:
+    """The plots ``log_reconstruction`` makes: angle chains first, then the root's, then others;
+    one marker-residual plot per chain that holds markers."""
+    root = limb_chains(kin.model)[0].name if kin.skeleton.root == "free" else None
+    pairs = list(dict.fromkeys((s.chain, s.unit) for s in _coordinate_series(
+        kin.skeleton, np.zeros((0, kin.nq)), None)))
+    pairs.sort(key=lambda p: (p[0] == root, p[1] != "deg"))
+    coordinates = tuple((f"plots/coordinates/{_escape(c)}/{u}", f"{c}: {UNITS[u]}")
+                        for c, u in pairs)
+    markers = tuple((f"plots/markers/residual_mm/{_escape(c)}", f"{c}: marker residuals [mm]")
+                    for c in dict.fromkeys(_marker_chains(kin)))
+    return PlotGroups(coordinates, markers, kin.n_constraints > 0, not bool(np.all(solved)))
 
 
 def log_reconstruction(rec: rr.RecordingStream, kin: Kinematics, geometry: ModelGeometry,
                        time: np.ndarray, measured: np.ndarray, q: np.ndarray,
-                       std: np.ndarray | None = None) -> None:
+                       std: np.ndarray | None = None,
+                       status: Sequence[str] | None = None) -> None:
     """Log a reconstructed trial into ``rec``, whole trajectories at once (layout: module doc).
 
     Args:
@@ -296,107 +364,127 @@ def log_reconstruction(rec: rr.RecordingStream, kin: Kinematics, geometry: Model
         measured: measured markers [m] in map order (n, m, 3), NaN = missing.
         q: configurations (n, nq), NaN rows = frames without a solution.
         std: tangent-space standard deviations (n, nv) for the ±2σ bands, or None.
+        status: per frame, ``converged`` or why it failed (the text of the failed-frame log), or
+            None ("no solution").
     """
     n, m = len(time), kin.n_markers
     if measured.shape != (n, m, 3) or q.shape != (n, kin.nq) or (
-            std is not None and std.shape != (n, kin.nv)):
+            std is not None and std.shape != (n, kin.nv)) or (
+            status is not None and len(status) != n):
         raise ValueError(f"shapes do not match {n} frames, {m} markers, nq {kin.nq}, nv {kin.nv}")
     solved = np.all(np.isfinite(q), axis=1)
     links = list(dict.fromkeys([mesh.link for mesh in geometry.meshes]
                                + [link for joint in geometry.joints for link in joint]))
     frame_ids = [int(kin.model.getFrameId(link, pin.FrameType.BODY)) for link in links]
     points, poses = _trajectory(kin, q, solved, frame_ids)
-    at_solved = _times(time, np.flatnonzero(solved))
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    at_solved = np.flatnonzero(solved)
+    rec.log("world", view_coordinates(_up(kin, measured, q)), static=True)
     if solved.any():
-        _log_model(rec, kin.model, geometry, links, frame_ids, poses[solved], at_solved)
+        _log_model(rec, kin.model, geometry, links, frame_ids, poses, solved, time)
     residual = _log_markers(rec, kin.marker_map.names, time, measured, points[:, :m], solved)
     for s in _coordinate_series(kin.skeleton, q, std):
-        path = f"plots/coordinates/{s.path}"
         labels = [s.label] if s.values.shape[1] == 1 else [s.label, "−2σ", "+2σ"]
         colors = None if s.values.shape[1] == 1 else [[60, 160, 255, 255], _BAND_RGBA, _BAND_RGBA]
-        rec.log(path, rr.SeriesLines(names=labels, colors=colors), static=True)
-        rec.send_columns(path, indexes=at_solved,
-                         columns=rr.Scalars.columns(scalars=s.values[solved]))
-    _log_residual_plots(rec, kin.marker_map.names, time, residual)
+        rec.log(s.entity, rr.SeriesLines(names=labels, colors=colors), static=True)
+        _send(rec, s.entity, time, at_solved, rr.Scalars.columns(scalars=s.values[solved]))
+    _log_residual_plots(rec, kin.marker_map.names, _marker_chains(kin), time, residual)
     if kin.n_constraints:
         anchors = points[solved, m:]
         phi_mm = 1000 * np.linalg.norm(anchors[:, 0::2] - anchors[:, 1::2], axis=2)
         labels = [f"loop {k + 1}: {c.frame_a}–{c.frame_b} [mm]"
                   for k, c in enumerate(kin.marker_map.constraints)]
         rec.log("plots/constraints/residual_mm", rr.SeriesLines(names=labels), static=True)
-        rec.send_columns("plots/constraints/residual_mm", indexes=at_solved,
-                         columns=rr.Scalars.columns(scalars=phi_mm))
+        _send(rec, "plots/constraints/residual_mm", time, at_solved,
+              rr.Scalars.columns(scalars=phi_mm))
+    _log_failures(rec, time, solved, status)
+
+
+def _log_failures(rec: rr.RecordingStream, time: np.ndarray, solved: np.ndarray,
+                  status: Sequence[str] | None) -> None:
+    """One warning in the text log ``status`` at each frame without a solution: a mark on the
+    timeline at every failed frame."""
+    failed = np.flatnonzero(~solved)
+    reasons = ["no solution" if status is None else status[k] for k in failed]
+    text = [f"frame {k} ({time[k]:.3f} s): {reason}" for k, reason in zip(failed, reasons,
+                                                                            strict=True)]
+    _send(rec, "status", time, failed, rr.TextLog.columns(text=text, level=["WARN"] * len(text)))
 
 
 def _log_model(rec: rr.RecordingStream, model: pin.Model, geometry: ModelGeometry,
-               links: list[str], frame_ids: list[int], poses: np.ndarray,
-               at_solved: list[rr.TimeColumn]) -> None:
-    """Link poses (solved frames, L, 7) with their static meshes, and the bones."""
+               links: list[str], frame_ids: list[int], poses: np.ndarray, solved: np.ndarray,
+               time: np.ndarray) -> None:
+    """Link poses (n, L, 7; NaN where not solved) with their static meshes, and the bones.
+
+    In a frame without a solution every moving link is scaled to a millionth at its last solved pose
+    (the first one before that), so the model disappears instead of showing a pose nobody found;
+    the bones have no segment there.
+    """
+    frames = np.arange(len(time))
+    filled = poses[_nearest_solved(solved)]
+    scale = np.repeat(np.where(solved, 1.0, _HIDDEN_SCALE)[:, None], 3, axis=1)
     for i, link in enumerate(links):
         path = f"world/model/{_escape(link)}"
         meshes = [mesh for mesh in geometry.meshes if mesh.link == link]
         if not meshes:
             continue
         if model.frames[frame_ids[i]].parentJoint == 0:  # welded to the world
-            rec.log(path, rr.Transform3D(translation=poses[0, i, :3], quaternion=poses[0, i, 3:]),
-                    static=True)
+            rec.log(path, rr.Transform3D(translation=filled[0, i, :3],
+                                         quaternion=filled[0, i, 3:]), static=True)
         else:
-            rec.send_columns(path, indexes=at_solved, columns=rr.Transform3D.columns(
-                translation=poses[:, i, :3], quaternion=poses[:, i, 3:]))
+            _send(rec, path, time, frames, rr.Transform3D.columns(
+                translation=filled[:, i, :3], quaternion=filled[:, i, 3:], scale=scale))
         for j, mesh in enumerate(meshes):
             rec.log(f"{path}/visual_{j}", rr.Mesh3D(
                 vertex_positions=mesh.vertices, triangle_indices=mesh.faces,
                 vertex_normals=mesh.normals, albedo_factor=mesh.color), static=True)
     pairs = np.array([[links.index(a), links.index(b)] for a, b in geometry.bones], dtype=int)
-    ends = poses[:, :, :3][:, pairs.reshape(-1, 2)]  # (solved frames, bones, 2, 3)
+    ends = poses[solved][:, :, :3][:, pairs.reshape(-1, 2)]  # (solved frames, bones, 2, 3)
     ends = ends[:, np.linalg.norm(ends[:, :, 1] - ends[:, :, 0], axis=2).max(axis=0) > 1e-6]
     if ends.size:
         rec.log("world/model/bones", rr.LineStrips3D.from_fields(**_BONE_STYLE), static=True)
-        rec.send_columns("world/model/bones", indexes=at_solved, columns=rr.LineStrips3D.columns(
-            strips=ends.reshape(-1, 2, 3)).partition(lengths=[ends.shape[1]] * len(ends)))
+        _send(rec, "world/model/bones", time, frames, rr.LineStrips3D.columns(
+            strips=ends.reshape(-1, 2, 3)).partition(lengths=ends.shape[1] * solved))
 
 
 def _log_markers(rec: rr.RecordingStream, names: list[str], time: np.ndarray,
                  measured: np.ndarray, model_markers: np.ndarray, solved: np.ndarray) -> np.ndarray:
     """Measured markers (visible ones only), model markers (solved frames only) and the residual
     segments between them; returns the residual lengths [m] (n, m), NaN where not both exist."""
-    at_all = _times(time, np.arange(len(time)))
+    frames = np.arange(len(time))
     visible = np.all(np.isfinite(measured), axis=2)
     rec.log("world/markers/measured", rr.Points3D.from_fields(**_MEASURED_STYLE), static=True)
-    rec.send_columns("world/markers/measured", indexes=at_all, columns=rr.Points3D.columns(
+    _send(rec, "world/markers/measured", time, frames, rr.Points3D.columns(
         positions=measured[visible], labels=np.array(names)[np.nonzero(visible)[1]]).partition(
         lengths=visible.sum(axis=1)))
     rec.log("world/markers/model", rr.Points3D.from_fields(**_MODEL_STYLE), static=True)
-    rec.send_columns("world/markers/model", indexes=at_all, columns=rr.Points3D.columns(
-        positions=model_markers[solved].reshape(-1, 3)).partition(
-        lengths=len(names) * solved))
+    _send(rec, "world/markers/model", time, frames, rr.Points3D.columns(
+        positions=model_markers[solved].reshape(-1, 3)).partition(lengths=len(names) * solved))
     pair = visible & solved[:, None]
     residual = np.where(pair, np.linalg.norm(measured - model_markers, axis=2), np.nan)
     rec.log("world/markers/residuals", rr.LineStrips3D.from_fields(radii=_RESIDUAL_RADIUS),
             static=True)
-    rec.send_columns("world/markers/residuals", indexes=at_all, columns=rr.LineStrips3D.columns(
+    _send(rec, "world/markers/residuals", time, frames, rr.LineStrips3D.columns(
         strips=np.stack([measured[pair], model_markers[pair]], axis=1),
         colors=_residual_colors(residual[pair])).partition(lengths=pair.sum(axis=1)))
     return residual
 
 
-def _log_residual_plots(rec: rr.RecordingStream, names: list[str], time: np.ndarray,
-                        residual: np.ndarray) -> None:
-    """Per-frame marker RMS and per-marker residual series [mm], only where they exist."""
+def _log_residual_plots(rec: rr.RecordingStream, names: list[str], chains: list[str],
+                        time: np.ndarray, residual: np.ndarray) -> None:
+    """Per-frame marker RMS and per-marker residual series [mm] grouped by chain, only where they
+    exist (a marker never seen has no series)."""
     frames = np.arange(len(time))
     seen = np.isfinite(residual)
     rows = seen.any(axis=1)
     rms_mm = 1000 * np.sqrt(np.nanmean(residual[rows] ** 2, axis=1))
     rec.log("plots/markers/rms_mm", rr.SeriesLines(names=["marker RMS [mm]"], widths=2.0),
             static=True)
-    rec.send_columns("plots/markers/rms_mm", indexes=_times(time, frames[rows]),
-                     columns=rr.Scalars.columns(scalars=rms_mm))
-    for j, name in enumerate(names):
-        path = f"plots/markers/residual_mm/{_escape(name)}"
-        rec.log(path, rr.SeriesPoints(names=[f"{name} [mm]"], marker_sizes=1.5), static=True)
-        rec.send_columns(path, indexes=_times(time, frames[seen[:, j]]),
-                         columns=rr.Scalars.columns(scalars=1000 * residual[seen[:, j], j]))
+    _send(rec, "plots/markers/rms_mm", time, frames[rows], rr.Scalars.columns(scalars=rms_mm))
+    for j in np.flatnonzero(seen.any(axis=0)):
+        path = f"plots/markers/residual_mm/{_escape(chains[j])}/{_escape(names[j])}"
+        rec.log(path, rr.SeriesPoints(names=[f"{names[j]} [mm]"], marker_sizes=1.5), static=True)
+        _send(rec, path, time, frames[seen[:, j]],
+              rr.Scalars.columns(scalars=1000 * residual[seen[:, j], j]))
 
 
 def require_display() -> None:
@@ -408,8 +496,8 @@ def require_display() -> None:
 
 
 def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarray, *,
-           std: np.ndarray | None = None, rrd: Path | None = None, spawn: bool = False,
-           name: str = APPLICATION_ID) -> None:
+           std: np.ndarray | None = None, status: Sequence[str] | None = None,
+           rrd: Path | None = None, spawn: bool = False, name: str = APPLICATION_ID) -> None:
     """Write a rerun recording of a reconstruction to ``rrd`` (atomically) or stream it to a
     spawned viewer (``spawn``). Arguments as in ``log_reconstruction``; ``name`` names it.
 
@@ -429,15 +517,16 @@ def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarra
         print(f"warning: {kin.skeleton.urdf}: mesh file(s) not found or unreadable: "
               f"{', '.join(geometry.missing)}; those links are drawn as bones", file=sys.stderr)
     rec = rr.RecordingStream(APPLICATION_ID)
-    blueprint = _blueprint(kin.n_constraints > 0)
+    layout = blueprint(_plot_groups(kin, np.all(np.isfinite(q), axis=1)),
+                       eye(measured, _up(kin, measured, q)))
     try:
         if rrd is None:
-            rec.spawn(default_blueprint=blueprint)
-            _write(rec, name, kin, geometry, time, measured, q, std)
+            rec.spawn(default_blueprint=layout)
+            _write(rec, name, kin, geometry, time, measured, q, std, status)
             return
         with atomic_path(rrd) as tmp:
-            rec.save(tmp, default_blueprint=blueprint)
-            _write(rec, name, kin, geometry, time, measured, q, std)
+            rec.save(tmp, default_blueprint=layout)
+            _write(rec, name, kin, geometry, time, measured, q, std, status)
     except (RuntimeError, OSError) as exc:  # gRPC or file sink failures of the rerun SDK
         raise Recon3dError(f"rerun could not record ({exc})") from None
 
@@ -456,8 +545,9 @@ def _write(rec: rr.RecordingStream, name: str, *args: object) -> None:
 def record_fit(result: FitResult, rrd: Path | None = None, spawn: bool = False) -> None:
     """Record a fit of ``recon3d.pipeline.run_fit`` (with the ±2σ bands of ukf/smooth); see
     ``record``."""
-    record(result.kin, result.trial.time, result.measured, result.q, std=result.std, rrd=rrd,
-           spawn=spawn, name=Path(result.trial.source).stem or APPLICATION_ID)
+    record(result.kin, result.trial.time, result.measured, result.q, std=result.std,
+           status=result.status, rrd=rrd, spawn=spawn,
+           name=Path(result.trial.source).stem or APPLICATION_ID)
 
 
 def record_result(skeleton: Skeleton, marker_map: MarkerMap, trial: Trial, time: np.ndarray,

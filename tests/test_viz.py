@@ -22,8 +22,10 @@ from recon3d.model import load_skeleton, models_dir, resolve_urdf, share_dir
 from recon3d.pipeline import marker_residuals, run_fit
 from recon3d.synthetic import crank_slider_motion, simulate, walking_motion
 from recon3d.viz import load_geometry, record, record_fit
+from recon3d.viz_layout import chain_names, limb_chains
 
 RATE = 100.0
+LEG_KNEE = "plots/coordinates/calcn_r/deg/knee_angle_r"  # the leg's one chain ends at calcn_r
 F32 = 2e-6  # float32 rounding of positions of a few metres [m]
 
 
@@ -57,6 +59,13 @@ class Recording:
             values += rb.column(component).to_pylist()
         order = np.argsort(frames, kind="stable")
         return np.array(frames)[order], np.array(times)[order], [values[k] for k in order]
+
+
+def residual_entity(kin: Kinematics, marker: str) -> str:
+    """The residual plot of a marker: below the chain of the segment it sits on."""
+    chain = chain_names(kin.model, limb_chains(kin.model))[kin.marker_joints[
+        kin.marker_map.names.index(marker)]]
+    return f"plots/markers/residual_mm/{chain}/{marker}"
 
 
 def frame_poses(model: pin.Model, q: np.ndarray, frames: list[str]) -> np.ndarray:
@@ -97,8 +106,8 @@ def test_entities_and_one_row_per_frame(leg_fit, leg_recording) -> None:
     names = leg_fit.kin.marker_map.names
     for entity in ["world/model/pelvis", "world/model/pelvis/visual_0", "world/markers/measured",
                    "world/markers/model", "world/markers/residuals", "plots/markers/rms_mm",
-                   "plots/coordinates/knee_angle_r", "plots/coordinates/root_joint/qw",
-                   *[f"plots/markers/residual_mm/{n}" for n in names]]:
+                   LEG_KNEE, "plots/coordinates/pelvis/quaternion/root_joint/qw",
+                   *[residual_entity(leg_fit.kin, n) for n in names]]:
         assert rec.chunks[entity], entity
     assert not rec.chunks["world/model/bones"]  # every bone of leg.urdf has zero length
     n = leg_fit.trial.n_frames
@@ -158,16 +167,16 @@ def test_plots_are_the_coordinates_and_residuals(leg_fit, leg_recording) -> None
     skeleton = leg_fit.skeleton
     residuals = marker_residuals(leg_fit.kin, leg_fit.q, leg_fit.measured)
     knee = skeleton.q_names.index("knee_angle_r")
-    _, _, knee_deg = leg_recording.temporal("plots/coordinates/knee_angle_r", "Scalars:scalars")
+    _, _, knee_deg = leg_recording.temporal(LEG_KNEE, "Scalars:scalars")
     np.testing.assert_allclose(np.ravel(knee_deg), np.degrees(leg_fit.q[:, knee]), rtol=1e-12)
-    assert leg_recording.static("plots/coordinates/knee_angle_r", "SeriesLines:names") == [
+    assert leg_recording.static(LEG_KNEE, "SeriesLines:names") == [
         "knee_angle_r [deg]"]
     _, _, rms = leg_recording.temporal("plots/markers/rms_mm", "Scalars:scalars")
     expected = 1000 * np.sqrt(np.nanmean(residuals**2, axis=1))
     np.testing.assert_allclose(np.ravel(rms), expected, rtol=1e-9)
     assert 1.0 < np.median(rms) < 4.0  # 2 mm noise per coordinate
     j = 1  # the occluded marker
-    frames, _, values = leg_recording.temporal("plots/markers/residual_mm/LASI", "Scalars:scalars")
+    frames, _, values = leg_recording.temporal(residual_entity(leg_fit.kin, "LASI"), "Scalars:scalars")
     seen = np.flatnonzero(np.isfinite(residuals[:, j]))
     assert frames.tolist() == seen.tolist() and len(seen) < leg_fit.trial.n_frames - 50
     np.testing.assert_allclose(np.ravel(values), 1000 * residuals[seen, j], rtol=1e-9)
@@ -192,13 +201,13 @@ def test_failed_frames_and_std_bands(leg, tmp_path) -> None:
     frames, _, markers = rec.temporal("world/markers/model", "Points3D:positions")
     assert len(frames) == len(q) and markers[10] == [] and all(len(p) == 15 for p in
                                                               markers[:10] + markers[11:])
-    frames, _, knee = rec.temporal("plots/coordinates/knee_angle_r", "Scalars:scalars")
+    frames, _, knee = rec.temporal(LEG_KNEE, "Scalars:scalars")
     assert 10 not in frames.tolist()
     iv = skeleton.v_names.index("knee_angle_r")
     value = np.degrees(np.delete(q[:, skeleton.q_names.index("knee_angle_r")], 10))
     np.testing.assert_allclose(np.array(knee), np.c_[value, value - np.degrees(2 * std[0, iv]),
                                                      value + np.degrees(2 * std[0, iv])])
-    _, _, x = rec.temporal("plots/coordinates/root_joint/x", "Scalars:scalars")
+    _, _, x = rec.temporal("plots/coordinates/pelvis/m/root_joint/x", "Scalars:scalars")
     x = np.array(x)
     for k, qk in enumerate(np.delete(q, 10, axis=0)):
         R = pin.Quaternion(qk[6], *qk[3:6]).matrix()
@@ -320,7 +329,7 @@ def test_crank_slider_constraint_residual_and_unwrapped_crank(tmp_path) -> None:
     expected = [1000 * np.linalg.norm(kin.constraint_residual(q)) for q in fit.q]
     np.testing.assert_allclose(np.ravel(phi), expected, rtol=1e-9, atol=1e-12)
     assert rec.static("world/model/ground", "Transform3D:translation") == [[0.0, 0.0, 0.0]]
-    _, _, crank = rec.temporal("plots/coordinates/crank_angle", "Scalars:scalars")
+    _, _, crank = rec.temporal("plots/coordinates/coupler/deg/crank_angle", "Scalars:scalars")
     crank = np.ravel(crank)
     true_deg = np.degrees(2 * np.pi * np.arange(len(truth)) / RATE)
     assert np.ptp(crank) > 400 and np.abs(crank - true_deg).max() < 1.0
@@ -347,7 +356,7 @@ def test_view_rebuilds_the_fit_recording(cli_trial, tmp_path) -> None:
     for entity, component in [("world/markers/measured", "Points3D:positions"),
                               ("world/markers/model", "Points3D:positions"),
                               ("world/model/tibia_r", "Transform3D:quaternion"),
-                              ("plots/coordinates/hip_flexion_r", "Scalars:scalars")]:
+                              ("plots/coordinates/calcn_r/deg/hip_flexion_r", "Scalars:scalars")]:
         frames, _, values = a.temporal(entity, component)
         assert len(frames) == n and values == b.temporal(entity, component)[2], entity
 
