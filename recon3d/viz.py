@@ -1,6 +1,7 @@
 """Rerun recordings of a reconstruction: posed model, measured and model markers, residuals, plots.
 
-Entity layout (world frame, z up, metres; timelines ``time`` [s] from the trial and ``frame``):
+Entity layout (world frame, metres, its up axis from the data (``viz_layout.up_axis``) as the view
+coordinates of ``world``; timelines ``time`` [s] from the trial and ``frame``):
 
 - ``world/model/<link>``: the link's pose from Pinocchio (``data.oMf`` of its BODY frame), with its
   URDF visuals as static meshes ``world/model/<link>/visual_<i>`` in the link frame; links that do
@@ -9,12 +10,17 @@ Entity layout (world frame, z up, metres; timelines ``time`` [s] from the trial 
 - ``world/markers/measured`` (labelled; only the markers visible in that frame),
   ``world/markers/model`` and ``world/markers/residuals`` (measured → model segment coloured by its
   length, green at 0 mm to red at ``RESIDUAL_RED_M`` and beyond);
-- ``plots/coordinates/<joint>[/<component>]`` (degrees for revolute joints; value, −2σ, +2σ when
-  standard deviations are given), ``plots/markers/rms_mm``, ``plots/markers/residual_mm/<marker>``
-  and, for a closed-loop model, ``plots/constraints/residual_mm``.
+- ``plots/coordinates/<chain>/<unit>/<joint>[/<component>]``, ``<chain>`` a limb
+  (``viz_layout.limb_chains``) and ``<unit>`` ``deg`` (revolute joints), ``m`` (prismatic joints,
+  free-flyer positions), ``quaternion`` or ``other``; value, −2σ, +2σ when standard deviations are
+  given;
+- ``plots/markers/rms_mm``, ``plots/markers/residual_mm/<chain>/<marker>`` (markers seen at least
+  once) and, for a closed-loop model, ``plots/constraints/residual_mm``;
+- ``status``: a warning text log entry at each frame without a solution.
 
-In a frame without a solution the model keeps its last solved pose, and the model markers, the
-residual segments and every plot have no value.
+In a frame without a solution the model is hidden (its links shrunk at their last solved pose),
+and the model markers, the residual segments and every plot have no value. No entity is ever sent
+an empty column (see ``_send``).
 """
 
 from __future__ import annotations

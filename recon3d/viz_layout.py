@@ -21,6 +21,7 @@ import rerun.blueprint as rrb
 WORLD_CHAIN = "world"
 UNITS = {"deg": "angles [deg]", "m": "translations [m]", "quaternion": "orientation (quaternion)",
          "other": "coordinates"}
+_ELEVATION_DEG, _FLAT_ELEVATION_DEG = 15.0, 55.0
 _TALL = 1.3  # an upright subject: one axis's marker extent at least this times the others'
 _AXIS_COORDINATES = {
     (0, 1): rr.ViewCoordinates.RIGHT_HAND_X_UP, (0, -1): rr.ViewCoordinates.RIGHT_HAND_X_DOWN,
@@ -114,7 +115,8 @@ def view_coordinates(up: tuple[int, int]) -> rr.ViewCoordinates:
 def eye(measured: np.ndarray, up: tuple[int, int]) -> rrb.EyeControls3D | None:
     """An orbital camera framed on the subject: looking at the middle of the volume the markers
     [m] (n, m, 3) sweep, from the side of its main horizontal direction (a walk crosses the view),
-    15° above, far enough for the whole sweep. None when no marker was seen."""
+    15° above (55° for a flat sweep such as a mechanism moving in a horizontal plane), far enough
+    for the whole sweep. None when no marker was seen."""
     points = measured[np.all(np.isfinite(measured), axis=2)]
     if len(points) < 3:
         return None
@@ -128,8 +130,11 @@ def eye(measured: np.ndarray, up: tuple[int, int]) -> rrb.EyeControls3D | None:
     _, _, vt = np.linalg.svd(flat[:: max(1, len(flat) // 5000)], full_matrices=False)
     side = np.cross(vertical, vt[0])  # horizontal, across the main direction
     size = float(np.linalg.norm(hi - lo))
-    distance = max(1.2 * size, 2.0)
-    direction = np.cos(np.radians(15)) * side + np.sin(np.radians(15)) * vertical
+    height = (hi - lo)[axis]
+    flat_object = height < 0.5 * np.delete(hi - lo, axis).max()
+    elevation = np.radians(_FLAT_ELEVATION_DEG if flat_object else _ELEVATION_DEG)
+    distance = max(1.2 * size, 2.0 if not flat_object else 1.5 * size)
+    direction = np.cos(elevation) * side + np.sin(elevation) * vertical
     return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=target + distance * direction,
                              look_target=target, eye_up=vertical)
 
