@@ -45,8 +45,17 @@ from .kinematics import Kinematics
 from .markers import MarkerMap
 from .model import Skeleton, share_dir
 from .trial import Trial
-from .viz_layout import (UNITS, PlotGroups, blueprint, chain_names, eye, limb_chains, long_axis,
-                         up_axis, view_coordinates)
+from .viz_layout import (
+    UNITS,
+    PlotGroups,
+    blueprint,
+    chain_names,
+    eye,
+    limb_chains,
+    long_axis,
+    up_axis,
+    view_coordinates,
+)
 
 if TYPE_CHECKING:
     from .pipeline import FitResult

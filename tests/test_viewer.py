@@ -14,7 +14,7 @@ import os
 import shutil
 import socket
 import subprocess
-import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +41,10 @@ _SCREENSHOT = ["--new", "--window-size", "640x400", "--screenshot-to"]
 
 
 def _rerun() -> Path:
-    exe = Path(sys.executable).with_name("rerun")
-    return exe if exe.is_file() else Path(shutil.which("rerun") or "rerun")
+    """The viewer's executable itself (the ``rerun`` command is a Python shim that starts it)."""
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).with_name("rerun")
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +121,11 @@ def recordings(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
-def _screenshot(display: str, rrd: Path, png: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([str(_rerun()), str(rrd), *_SCREENSHOT, str(png)], env={**os.environ, "DISPLAY": display}, capture_output=True,
-                          text=True, timeout=180)
+def _screenshot(display: str, rrd: Path, png: Path) -> subprocess.Popen:
+    """``rerun RRD --screenshot-to PNG`` on ``display``, started (stderr piped as text)."""
+    return subprocess.Popen([str(_rerun()), str(rrd), *_SCREENSHOT, str(png)],
+                            env={**os.environ, "DISPLAY": display}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
 
 
 def _drawn(image: np.ndarray) -> float:
@@ -162,18 +166,17 @@ def test_the_viewer_panics_on_empty_columns(display, tmp_path) -> None:
                          columns=rr.Scalars.columns(scalars=np.zeros(0)))
     rec.flush()
     rec.disconnect()
-    done = _screenshot(display, path, tmp_path / "empty.png")
-    assert done.returncode != 0 and "panicked" in done.stderr
+    run = _screenshot(display, path, tmp_path / "empty.png")
+    stderr = run.communicate(timeout=300)[1]
+    assert run.returncode != 0 and "panicked" in stderr
 
 
 def test_the_viewer_opens_each_kind(display, recordings, tmp_path) -> None:
     """``rerun REC --screenshot-to`` for every kind (run side by side): exit 0, no panic, and the
     3-D view (left part of the window) shows the subject: at least 0.3 % of its pixels drawn
     (markers, meshes), where the grid alone draws none."""
-    runs = {kind: subprocess.Popen(
-        [str(_rerun()), str(path), *_SCREENSHOT, str(tmp_path / f"{kind}.png")], env={**os.environ, "DISPLAY": display},
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        for kind, path in recordings.items()}
+    runs = {kind: _screenshot(display, path, tmp_path / f"{kind}.png")
+            for kind, path in recordings.items()}
     errors = {kind: run.communicate(timeout=300)[1] for kind, run in runs.items()}
     for kind, run in runs.items():
         assert run.returncode == 0 and "panicked" not in errors[kind], (kind, errors[kind][-2000:])
@@ -185,24 +188,27 @@ def test_the_viewer_opens_each_kind(display, recordings, tmp_path) -> None:
 
 @pytest.fixture(scope="module")
 def viewer(display):
-    """A viewer in a window of the X server, driven through rerun's viewer API."""
+    """A viewer in a 1200x750 window of the X server, driven through rerun's viewer API."""
     from rerun.experimental import ViewerClient
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    previous = os.environ.get("DISPLAY")
-    os.environ["DISPLAY"] = display
-    try:
-        client = ViewerClient.spawn(port=port, hide_welcome_screen=True, detach_process=False,
-                                    executable_path=str(_rerun()))
-    finally:
-        if previous is None:
-            del os.environ["DISPLAY"]
-        else:
-            os.environ["DISPLAY"] = previous
+    process = subprocess.Popen([str(_rerun()), "--port", str(port), "--window-size", "1200x750",
+                                "--hide-welcome-screen"], env={**os.environ, "DISPLAY": display},
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(300):  # the viewer's server answers within a few seconds
+        try:
+            client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+            client.get_state()
+            break
+        except (RuntimeError, OSError):
+            if process.poll() is not None:
+                pytest.fail(f"the viewer exited with status {process.returncode}")
+            time.sleep(0.1)
     yield client
-    client.quit()
+    process.terminate()
+    process.wait(timeout=30)
 
 
 def test_time_points_and_failed_frames_in_the_viewer(viewer, recordings) -> None:
@@ -212,13 +218,15 @@ def test_time_points_and_failed_frames_in_the_viewer(viewer, recordings) -> None
     viewer.open(str(recordings["fit"]))
     state = viewer.get_state()
     recording = next(r for r in state.recordings if r.store_id == state.active_recording)
-    time = next(t for t in recording.timelines if t.name == "time")
-    assert time.start == round(START_S * 1e9) and time.end == round((START_S + 0.59) * 1e9)
+    timeline = next(t for t in recording.timelines if t.name == "time")
+    assert timeline.start == round(START_S * 1e9)
+    assert timeline.end == round((START_S + 0.59) * 1e9)
     view = next(v for v in state.views if v.view_class == "3D")
     shots = {}
     for frame in (10, 30, 26):
         viewer.set_time("time", duration=START_S + frame / RATE, play_state="paused")
-        shots[frame] = _pixels(viewer.take_screenshot(view.view_id)).astype(float)
+        image = _pixels(viewer.take_screenshot(view.view_id))
+        shots[frame] = image[int(0.1 * len(image)) :].astype(float)  # below the view's title
     assert _drawn(shots[10]) > 0.01 and _drawn(shots[30]) > 0.01
     assert _drawn(shots[26]) < 0.1 * min(_drawn(shots[10]), _drawn(shots[30]))
     assert np.abs(shots[10] - shots[30]).mean() > 1.0
