@@ -212,16 +212,23 @@ def viewer(display):
 
 
 def test_time_points_and_failed_frames_in_the_viewer(viewer, recordings) -> None:
-    """The fit of the hard trial: its timeline starts at 5.78 s; two solved frames 0.2 s apart give
-    pictures of the 3-D view that differ; a frame without markers or solution draws (almost)
-    nothing, a solved one draws the body; no view reports a warning or an error."""
+    """The fit of the hard trial: its timeline starts at 5.78 s; the blueprint's views are there
+    (3-D, failed frames, plots by limb and unit); two solved frames 0.2 s apart give pictures of
+    the 3-D view that differ; a frame without markers or solution draws (almost) nothing, a solved
+    one draws the body; no view reports a warning or an error."""
     viewer.open(str(recordings["fit"]))
     state = viewer.get_state()
     recording = next(r for r in state.recordings if r.store_id == state.active_recording)
     timeline = next(t for t in recording.timelines if t.name == "time")
     assert timeline.start == round(START_S * 1e9)
     assert timeline.end == round((START_S + 0.59) * 1e9)
-    view = next(v for v in state.views if v.view_class == "3D")
+    views = {v.name: v for v in state.views}
+    assert views["reconstruction"].view_class == "3D"
+    assert views["failed frames"].view_class == "TextLog"
+    assert {"left_foot: angles [deg]", "middle_pelvis: translations [m]",
+            "middle_pelvis: orientation (quaternion)", "marker RMS [mm]",
+            "left_foot: marker residuals [mm]"} <= set(views)
+    view = views["reconstruction"]
     shots = {}
     for frame in (10, 30, 26):
         viewer.set_time("time", duration=START_S + frame / RATE, play_state="paused")

@@ -401,3 +401,70 @@ def test_record_needs_exactly_one_destination(leg, tmp_path) -> None:
         with pytest.raises(Recon3dError):
             record(kin, np.zeros(1), kin.marker_trajectory(q), q, rrd=rrd, spawn=spawn)
     assert not list(tmp_path.iterdir())
+
+
+def _rotated(kin: Kinematics, q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The same motion in a world turned by R: free-flyer poses R·M, markers R·p [m]."""
+    turned = q.copy()
+    for k, qk in enumerate(q):
+        turned[k, :7] = pin.SE3ToXYZQUAT(pin.SE3(R, np.zeros(3)) * pin.XYZQUATToSE3(qk[:7]))
+    return turned, kin.marker_trajectory(turned)
+
+
+@pytest.mark.parametrize("model", ["leg", "human"])
+def test_the_up_axis_comes_from_the_data(model, tmp_path) -> None:
+    """A walk in a Z-up lab is logged Z up, the same walk turned into a Y-up world Y up (ViewDir
+    1 = Up in ``ViewCoordinates:xyz``): for the leg (URDF z up) and the full body (pelvis y up)."""
+    if model == "leg":
+        skeleton = load_skeleton(models_dir() / "leg.urdf")
+        marker_map = load_marker_map(models_dir() / "leg.yaml")
+    else:
+        skeleton = load_skeleton("human")
+        marker_map = load_marker_map(models_dir() / "human.yaml")
+    kin = Kinematics(skeleton, marker_map)
+    q = walking_motion(skeleton, 0.05, RATE, seed=1)
+    y_up = pin.rpy.rpyToMatrix(-np.pi / 2, 0.0, 0.0)  # world z goes to +y
+    for name, (qq, positions) in {"z": (q, kin.marker_trajectory(q)),
+                                  "y": _rotated(kin, q, y_up)}.items():
+        path = tmp_path / f"{name}.rrd"
+        record(kin, np.arange(len(q)) / RATE, positions, qq, rrd=path)
+        xyz = Recording(path).static("world", "ViewCoordinates:xyz")[0]
+        assert xyz.index(1) == "xyz".index(name), (model, name, xyz)
+
+
+def test_full_body_plots_are_grouped_by_limb_and_unit(tmp_path) -> None:
+    """Full body: coordinates under plots/coordinates/<chain>/<unit>, at most 8 series a plot, only
+    revolute angles (labels ending in [deg]) in degree plots, the root quaternion on its own;
+    each marker's residual below the chain of its segment; a failed frame in the text log."""
+    skeleton = load_skeleton("human")
+    kin = Kinematics(skeleton, load_marker_map(models_dir() / "human.yaml"))
+    q = walking_motion(skeleton, 0.05, RATE, seed=1)
+    q[2] = np.nan
+    path = tmp_path / "human.rrd"
+    record(kin, 3.0 + np.arange(len(q)) / RATE, kin.marker_trajectory(q), q,
+           status=["converged", "converged", "too few visible markers", "converged", "converged"],
+           rrd=path)
+    rec = Recording(path)
+    plots = defaultdict(list)
+    for entity in rec.chunks:
+        if entity.startswith("plots/coordinates/"):
+            chain, unit, series = entity.split("/", 4)[2:]
+            plots[chain, unit].append(series)
+    assert sum(map(len, plots.values())) == skeleton.model.nq  # every coordinate exactly once
+    assert max(map(len, plots.values())) == 8  # an arm: clavicle, shoulder ×3, elbow ×2, wrist ×2
+    assert sorted(plots["middle_pelvis", "quaternion"]) == [f"root_joint/q{c}" for c in "wxyz"]
+    assert sorted(plots["middle_pelvis", "m"]) == [f"root_joint/{c}" for c in "xyz"]
+    assert sorted(plots["left_foot", "deg"]) == sorted(
+        ["left_hip_Z", "left_hip_X", "left_hip_Y", "left_knee_Z", "left_ankle_Z", "left_ankle_X"])
+    for (chain, unit), series in plots.items():
+        for s in series:
+            names = rec.static(f"plots/coordinates/{chain}/{unit}/{s}", "SeriesLines:names")
+            assert names[0].endswith(" [deg]") == (unit == "deg"), (chain, unit, s)
+    chains = chain_names(kin.model, limb_chains(kin.model))
+    for name, joint in zip(kin.marker_map.names, kin.marker_joints, strict=True):
+        assert rec.chunks[f"plots/markers/residual_mm/{chains[joint]}/{name}"], name
+    frames, times, text = rec.temporal("status", "TextLog:text")
+    assert frames.tolist() == [2] and text == [["frame 2 (3.020 s): too few visible markers"]]
+    np.testing.assert_allclose(times, [3.02])
+    _, _, scale = rec.temporal("world/model/left_upperleg", "Transform3D:scale")
+    assert np.allclose(scale[2], 1e-6) and np.allclose(np.delete(np.array(scale), 2, axis=0), 1)
