@@ -6,8 +6,10 @@
 
 Trials: every ``.c3d`` and ``.trc`` below ``--data`` fitted as a new user would (``recon3d fit
 --urdf human --markers TRIAL --rrd REC``; those it cannot read are listed with the error), the
-bundled leg example (``models/leg_walk.c3d`` with ``models/leg.urdf``) and 2 s of the crank-slider
-(``--root fixed``, simulated turning once per second with 1 mm noise). Each recording is opened
+bundled leg example (``models/leg_walk.c3d`` with ``models/leg.urdf``), 2 s of the crank-slider
+(``--root fixed``, simulated turning once per second with 1 mm noise) and, when ``--opensim``
+holds it, OpenSim's gait2354 walk (a Y-up trial: ``subject01_walk1.trc`` with the scaled model
+imported by ``recon3d import-osim`` with its IK setup). Each recording is opened
 with ``rerun REC --screenshot-to PNG --window-size …``. It needs a display: without one, run it
 as ``xvfb-run -a -s "-screen 0 1920x1200x24" python scripts/viewer_screenshots.py …`` (Mesa's
 software Vulkan renders it). Printed: a Markdown table of trial, frames, failed
@@ -96,6 +98,19 @@ def crank_trial(out: Path) -> Path:
     return path
 
 
+def opensim_walk(data: Path, out: Path) -> tuple[str, Path] | None:
+    """gait2354's scaled model imported into ``out`` (URDF path) and its walking trial, or None."""
+    folder = data / "gait2354"
+    if not (folder / "subject01_walk1.trc").is_file():
+        return None
+    subprocess.run([sys.executable, "-m", "recon3d", "import-osim",
+                    str(folder / "OutputReference" / "subject01_simbody.osim"), "--out-dir",
+                    str(out), "--ik-setup", str(folder / "subject01_Setup_IK.xml"), "--name",
+                    "gait2354"], check=True, capture_output=True,
+                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return str(out / "gait2354.urdf"), folder / "subject01_walk1.trc"
+
+
 def docs_screenshot(rrd: Path, csv: Path, png: Path, window: str) -> None:
     """The whole viewer at the solved frame nearest the trial's middle, scaled to 1200x750."""
     from PIL import Image
@@ -137,6 +152,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "c3d")
     parser.add_argument("--out-dir", type=Path, default=Path("/tmp/recon3d_viewer"))
+    parser.add_argument("--opensim", type=Path,
+                        default=ROOT.parent / "shared" / "data" / "opensim_gait")
     parser.add_argument("--window", default="1600x1000")
     parser.add_argument("--docs", type=Path, help="PNG of the whole viewer for the README")
     parser.add_argument("--docs-trial", default="kineticstoolkit_kinematics_tennis_serve",
@@ -151,6 +168,9 @@ def main() -> None:
     rows.append(fit(str(models_dir() / "leg.urdf"), models_dir() / "leg_walk.c3d",
                     args.out_dir, []))
     rows.append(fit("crank_slider", crank_trial(args.out_dir), args.out_dir, ["--root", "fixed"]))
+    walk = opensim_walk(args.opensim, args.out_dir)
+    if walk is not None:
+        rows.append(fit(walk[0], walk[1], args.out_dir, []))
 
     print("| trial | frames | failed frames | fit | viewer exit | seconds to screenshot |")
     print("|---|---:|---:|---|---:|---:|")
