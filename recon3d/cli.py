@@ -1,5 +1,5 @@
-"""The ``recon3d`` command line: ``fit``, ``view``, ``simulate``, ``batch`` and ``import-osim``
-(see DESIGN.md)."""
+"""The ``recon3d`` command line: ``fit``, ``view``, ``simulate``, ``batch``, ``import-osim`` and
+``calibrate`` (see DESIGN.md)."""
 
 from __future__ import annotations
 
@@ -328,6 +328,90 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrate_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="scale the model and register the markers to one subject")
+    _add_model_args(p)
+    p.add_argument("--markers", required=True,
+                   help="static trial (.c3d or .trc); a dynamic trial also works")
+    p.add_argument("--trials", nargs="+", default=[], help="dynamic trials used as well")
+    p.add_argument("--out-dir", required=True, help="folder for NAME.urdf, NAME.yaml, "
+                   "NAME.calibration.json (created if needed)")
+    p.add_argument("--name", default="subject", help="file stem of the outputs (default: subject)")
+    p.add_argument("--scale", default="segments",
+                   help="segments (one factor per segment, default), uniform or none")
+    p.add_argument("--height", type=float, help="the subject's height [m]")
+    p.add_argument("--mass", type=float, help="the subject's mass [kg] (for the model's inertias)")
+    p.add_argument("--static-pose", help="zero, or a YAML of joint angles [rad] of the static trial")
+    p.add_argument("--rrd", help="recording of the static trial, generic and calibrated model")
+    p.add_argument("--quiet", action="store_true", help="no summary")
+    p.set_defaults(func=cmd_calibrate)
+
+
+def _static_pose(value: str | None) -> dict[str, float] | None:
+    """``--static-pose``: None, ``zero`` (every joint 0) or a YAML mapping joint → angle [rad]."""
+    if value is None:
+        return None
+    if value == "zero":
+        return {}
+    import yaml
+
+    path = Path(value)
+    if not path.is_file():
+        raise Recon3dError(f"--static-pose {value}: not 'zero' and no such file")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise Recon3dError(f"--static-pose {path}: malformed YAML ({exc})") from None
+    doc = doc.get("coordinates", doc) if isinstance(doc, dict) else doc
+    if not isinstance(doc, dict) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in doc.values()):
+        raise Recon3dError(f"--static-pose {path}: expected a mapping joint name → angle [rad]")
+    return {str(k): float(v) for k, v in doc.items()}
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``recon3d calibrate``: scale factors, registered markers; writes the subject's files."""
+    from .calibrate.output import summary, write_calibration
+    from .calibrate.problem import SCALE_MODES
+    from .calibrate.run import CalibrationOptions, calibrate
+    from .io import read_trial
+
+    if args.scale not in SCALE_MODES:
+        raise Recon3dError(f"unknown --scale {args.scale!r} (use one of {', '.join(SCALE_MODES)})")
+    if not args.name or Path(args.name).name != args.name:
+        raise Recon3dError(f"--name {args.name!r} must be a plain file stem")
+    rrd = _check_output(args.rrd, "--rrd")
+    options = CalibrationOptions(scale=args.scale, height=args.height, mass=args.mass,
+                                 static_pose=_static_pose(args.static_pose))
+    skeleton = load_skeleton(args.urdf, root=args.root)
+    map_path = Path(args.map) if args.map else default_map_path(resolve_urdf(args.urdf), args.urdf)
+    marker_map = load_marker_map(map_path, positions_required=False)
+    marker_map.validate(skeleton.model)
+    trials = [read_trial(path) for path in [args.markers, *args.trials]]
+    out_dir = Path(args.out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise Recon3dError(f"--out-dir {out_dir}: not a folder")
+    result = calibrate(skeleton, marker_map, trials, static=0, options=options)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise Recon3dError(f"--out-dir {out_dir}: cannot create it ({exc.strerror})") from None
+    written = write_calibration(result, out_dir, args.name, mass=args.mass, map_source=map_path)
+    if rrd is not None:
+        from .calibrate.record import record_calibration
+
+        try:
+            record_calibration(result, trials[0], written[0], rrd)
+        except Recon3dError:
+            for path in written:  # all or nothing
+                path.unlink(missing_ok=True)
+            raise
+        written.append(rrd)
+    _say(args, f"{summary(result)}\nwrote {', '.join(map(str, written))}\n"
+               f"next: recon3d fit --urdf {written[0]} --markers TRIAL.c3d")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = _Parser(prog="recon3d", description="Marker-based motion reconstruction.")
@@ -338,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     _simulate_parser(sub)
     _batch_parser(sub)
     _import_osim_parser(sub)
+    _calibrate_parser(sub)
     return parser
 
 

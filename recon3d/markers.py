@@ -53,12 +53,17 @@ MapLoader.add_implicit_resolver(
 
 @dataclass(frozen=True)
 class MarkerSpec:
-    """One marker: ``position`` [m] expressed in the Pinocchio frame ``frame``; ``weight`` ≥ 0."""
+    """One marker: ``position`` [m] expressed in the Pinocchio frame ``frame``; ``weight`` ≥ 0.
+
+    ``fixed``: calibration keeps the position (a trusted anatomical landmark). A map read with
+    ``positions_required=False`` (calibration) may leave ``position`` out: it is then NaN.
+    """
 
     name: str
     frame: str
     position: np.ndarray
     weight: float = 1.0
+    fixed: bool = False
 
 
 @dataclass(frozen=True)
@@ -155,30 +160,34 @@ def _vector3(value: object, where: str) -> np.ndarray:
     return arr
 
 
-def _marker(source: str, name: object, entry: object) -> MarkerSpec:
+_MARKER_KEYS = ("frame", "position", "weight", "fixed")
+
+
+def _marker(source: str, name: object, entry: object, positions_required: bool) -> MarkerSpec:
     where = f"{source}: marker {name}"
     if not isinstance(entry, dict):
         raise Recon3dError(f"{where}: expected a mapping with frame and position, got {entry!r}")
-    unknown = set(entry) - {"frame", "position", "weight"}
+    unknown = set(entry) - set(_MARKER_KEYS)
     if unknown:
         key = sorted(unknown)[0]
-        raise Recon3dError(
-            f"{where}: unknown key {key!r}{suggest(key, ['frame', 'position', 'weight'])}"
-        )
-    for key in ("frame", "position"):
+        raise Recon3dError(f"{where}: unknown key {key!r}{suggest(key, _MARKER_KEYS)}")
+    for key in ("frame", "position") if positions_required else ("frame",):
         if key not in entry:
             raise Recon3dError(f"{where}: missing {key!r}")
+    fixed = entry.get("fixed", False)
+    if not isinstance(fixed, bool):
+        raise Recon3dError(f"{where}: fixed must be true or false, got {fixed!r}")
+    if fixed and "position" not in entry:
+        raise Recon3dError(f"{where}: a fixed marker needs a position")
     weight = entry.get("weight", 1.0)
     if isinstance(weight, bool) or not isinstance(weight, int | float) or not np.isfinite(weight):
         raise Recon3dError(f"{where}: weight must be a number, got {weight!r}")
     if weight < 0:
         raise Recon3dError(f"{where}: negative weight {weight}")
-    return MarkerSpec(
-        str(name),
-        str(entry["frame"]),
-        _vector3(entry["position"], f"{where}: position"),
-        float(weight),
+    position = (
+        _vector3(entry["position"], f"{where}: position") if "position" in entry else np.full(3, np.nan)
     )
+    return MarkerSpec(str(name), str(entry["frame"]), position, float(weight), fixed)
 
 
 def _coupling(where: str, entry: dict) -> CouplingConstraint:
@@ -233,8 +242,11 @@ def _constraint(source: str, k: int, entry: object) -> PointConstraint | Couplin
     )
 
 
-def load_marker_map(path: str | Path) -> MarkerMap:
-    """Read a YAML marker map (see DESIGN.md); every syntax problem is a one-line Recon3dError."""
+def load_marker_map(path: str | Path, positions_required: bool = True) -> MarkerMap:
+    """Read a YAML marker map (see DESIGN.md); every syntax problem is a one-line Recon3dError.
+
+    ``positions_required=False`` (calibration only) lets markers leave ``position`` out (NaN).
+    """
     path = Path(path)
     if not path.is_file():
         raise Recon3dError(f"marker map {path} not found")
@@ -259,7 +271,9 @@ def load_marker_map(path: str | Path) -> MarkerMap:
         raise Recon3dError(
             f"{path}: 'markers' must be a non-empty mapping of name → {{frame, position}}"
         )
-    markers = tuple(_marker(str(path), name, entry) for name, entry in entries.items())
+    markers = tuple(
+        _marker(str(path), name, entry, positions_required) for name, entry in entries.items()
+    )
     raw = doc.get("constraints") or []
     if not isinstance(raw, list):
         raise Recon3dError(f"{path}: 'constraints' must be a list")

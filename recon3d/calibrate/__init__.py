@@ -1,0 +1,1 @@
+"""Subject calibration: segment scale factors, marker registration and poses, estimated jointly."""

@@ -1,0 +1,131 @@
+"""The calibrated subject's files: NAME.urdf (scaled model), NAME.yaml (registered map) and
+NAME.calibration.json (scales, marker registration, residuals, what the priors held), all or none."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ..exceptions import Recon3dError
+from ..io.atomic import atomic_path
+from .run import CalibrationResult
+from .urdf_writer import absolute_mesh_paths, write_urdf
+
+
+def _mm(values: np.ndarray, how: str) -> float | None:
+    finite = values[np.isfinite(values)]
+    if not finite.size:
+        return None
+    return float(1000 * (np.sqrt(np.mean(finite**2)) if how == "rms" else finite.max()))
+
+
+def _finite(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
+
+
+def calibration_report(result: CalibrationResult, urdf: Path, yaml_path: Path) -> dict:
+    """The content of NAME.calibration.json (see DESIGN.md "Subject calibration")."""
+    names = result.marker_map.names
+    static = next((t for t in result.trials if t.static), None)
+    frames = np.concatenate([t.frames for t in result.trials]) if result.trials else np.empty(0)
+    return _finite({
+        "model": str(urdf),
+        "map": str(yaml_path),
+        "scales": result.scales,
+        "markers": {
+            name: {
+                "moved_mm": None if not np.isfinite(result.moved[m]) else 1000 * float(result.moved[m]),
+                "rms_mm": _mm(result.residuals[:, m], "rms"),
+                "max_mm": _mm(result.residuals[:, m], "max"),
+            }
+            for m, name in enumerate(names)
+        },
+        "static_marker_rms_mm": None if static is None else static.after_mm,
+        "trials": {
+            t.source: {"marker_rms_mm": t.after_mm, "generic_marker_rms_mm": t.before_mm,
+                       "frames_used": len(t.frames), "noise_mm": 1000 * float(result.sigma[k])}
+            for k, t in enumerate(result.trials)
+        },
+        "frames_used": int(len(frames)),
+        "held_by_prior": result.held_by_prior,
+        "iterations": result.iterations,
+        "seconds": result.seconds,
+    })
+
+
+def registered_map_text(result: CalibrationResult, source: Path | None) -> str:
+    """The registered map as YAML: the input map's document with each marker's position replaced
+    (names, frames, weights, ``fixed``, constraints and any other keys kept)."""
+    doc: dict = {}
+    if source is not None and source.is_file():
+        doc = yaml.safe_load(source.read_text()) or {}
+    entries = doc.setdefault("markers", {})
+    for spec in result.marker_map.markers:
+        entry = entries.setdefault(spec.name, {"frame": spec.frame})
+        entry["position"] = [round(float(v), 6) for v in spec.position]
+    header = (f"# Marker map registered to one subject by recon3d calibrate (from {source}).\n"
+              "# Positions in metres, in the named frame of the scaled model beside this file.\n")
+    lines = ["markers:"] + [
+        f"  {yaml.safe_dump({name: entry}, default_flow_style=True, width=1000).strip()[1:-1]}"
+        for name, entry in entries.items()]
+    rest = {k: v for k, v in doc.items() if k != "markers"}
+    tail = yaml.safe_dump(rest, sort_keys=False, default_flow_style=None, width=100) if rest else ""
+    return header + "\n".join(lines) + "\n" + tail
+
+
+def write_calibration(result: CalibrationResult, out_dir: Path, name: str, *,
+                      mass: float | None = None, map_source: Path | None = None) -> list[Path]:
+    """Write OUT_DIR/NAME.urdf, NAME.yaml and NAME.calibration.json; on any failure none is left.
+
+    Returns the three paths."""
+    urdf, yaml_path = out_dir / f"{name}.urdf", out_dir / f"{name}.yaml"
+    report = out_dir / f"{name}.calibration.json"
+    root = result.scalable.urdf(np.array(list(result.scales.values())), mass)
+    absolute_mesh_paths(root, Path(result.scalable.skeleton.urdf).resolve().parent)
+    text = registered_map_text(result, map_source)
+    content = json.dumps(calibration_report(result, urdf, yaml_path), indent=2)
+    with contextlib.ExitStack() as stack:
+        tmp_urdf = stack.enter_context(atomic_path(urdf))
+        tmp_yaml = stack.enter_context(atomic_path(yaml_path))
+        tmp_json = stack.enter_context(atomic_path(report))
+        try:
+            write_urdf(tmp_urdf, root)
+            tmp_yaml.write_text(text)
+            tmp_json.write_text(content + "\n")
+        except OSError as exc:
+            raise Recon3dError(f"{out_dir}: cannot write ({exc.strerror or exc})") from None
+    return [urdf, yaml_path, report]
+
+
+def summary(result: CalibrationResult, most: int = 5) -> str:
+    """The closing summary printed by ``recon3d calibrate``."""
+    lines = ["marker RMS, generic model → calibrated:"]
+    for t in result.trials:
+        label = " (static)" if t.static else ""
+        lines.append(f"  {Path(t.source).name}{label}: {t.before_mm:.1f} mm → {t.after_mm:.1f} mm "
+                     f"({len(t.frames)} frames)")
+    if result.scales:
+        lines.append("scale factors: " + ", ".join(f"{k} {v:.3f}" for k, v in result.scales.items()))
+    order = np.argsort(-np.nan_to_num(result.moved, nan=-1.0))[:most]
+    moved = [f"{result.marker_map.names[m]} {1000 * result.moved[m]:.0f} mm" for m in order
+             if np.isfinite(result.moved[m])]
+    if moved:
+        lines.append("markers moved most: " + ", ".join(moved))
+    if result.held_by_prior:
+        shown = result.held_by_prior[:10]
+        more = f", … ({len(result.held_by_prior)} in all)" if len(result.held_by_prior) > 10 else ""
+        lines.append("held by their priors (the data do not determine them): "
+                     + ", ".join(shown) + more)
+    lines.append(f"{result.iterations} iterations, {result.seconds:.1f} s")
+    return "\n".join(lines)

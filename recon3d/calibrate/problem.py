@@ -1,0 +1,250 @@
+"""The calibration least-squares problem: residuals and analytic Jacobians of all frames together.
+
+Unknowns: the pose q_f of every frame used (tangent increments through ``pin.integrate``), the
+scale parameters θ (segment factors s = S θ + s₀, plus the whole-body factor) and the offsets d_m
+[m] of the free markers in their map frames. Marker m seen in frame f:
+
+    x_fm = oMj(q_f; s) · (R_F (s_L p_m + d_m) + t_F(s))         (j its parent joint, F its frame)
+
+    ∂x/∂s_k = Σ_{i on the chain to j} R_parent(i) c_ik + R_j ∂l_m/∂s_k,     ∂x/∂d_m = R_j R_F
+
+with c_ik the translation basis of joint i's placement (``ScalableModel``). The residual of
+marker m in frame f is √w_m / σ_t (x_fm − z_fm), σ_t the noise of the frame's trial. Priors (linear
+in the global parameters): offsets toward 0 (σ_marker), segment factors toward the whole-body
+factor (σ_scale), left toward right (σ_symmetry), the whole-body factor toward the height ratio
+(σ_height, when given), and static frames' joint angles toward a given pose (σ_pose).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from ..kinematics import Kinematics
+from ..limits import JointLimits
+from ..markers import MarkerMap, MarkerSpec
+from ..model import Skeleton
+from .scaling import ScalableModel
+
+SCALE_MODES = ("segments", "uniform", "none")
+
+
+@dataclass(frozen=True)
+class Priors:
+    """Prior standard deviations: marker offsets [m], factors, joint angles [rad]."""
+
+    marker: float = 0.015
+    scale: float = 0.3
+    symmetry: float = 0.02
+    height: float = 0.02
+    pose: float = np.radians(3.0)
+
+
+@dataclass
+class State:
+    """A point of the problem: poses ``Q`` (F, nq), scale parameters ``theta``, ``offsets`` (M, 3) [m]."""
+
+    Q: np.ndarray
+    theta: np.ndarray
+    offsets: np.ndarray
+
+    def copy(self) -> State:
+        """An independent copy."""
+        return State(self.Q.copy(), self.theta.copy(), self.offsets.copy())
+
+
+class Linearization(NamedTuple):
+    """Weighted residuals and Jacobians at one state (F frames, M markers, nv, nθ parameters).
+
+    Attributes:
+        e: marker residuals (F, M, 3); 0 where not seen.
+        J: ∂e/∂δ_f (F, M, 3, nv).
+        Gs: ∂e/∂θ (F, M, 3, nθ).
+        Gd: ∂e_m/∂d_m (F, M, 3, 3) (zero for fixed markers).
+        pose: pose-prior residuals (F, nl) and their tangent columns are the limited joints'.
+        prior: global prior residuals (p,); ``prior_jacobian`` (p, nθ + 3M).
+        cost: ½ of the squared norm of every residual.
+    """
+
+    e: np.ndarray
+    J: np.ndarray
+    Gs: np.ndarray
+    Gd: np.ndarray
+    pose: np.ndarray
+    prior: np.ndarray
+    prior_jacobian: np.ndarray
+    cost: float
+
+
+class CalibrationProblem:
+    """The joint problem over the frames of one or more trials.
+
+    Args:
+        scalable: the model and map as functions of the scale factors.
+        measured: markers [m] (F, M, 3), map order, NaN = missing.
+        trial_of_frame: trial index of each frame (F,).
+        mode: ``segments``, ``uniform`` or ``none``.
+        priors: prior standard deviations.
+        height_factor: the whole-body factor implied by the subject's height, or None.
+        pose_target: joint-angle targets of the limited joints (F, nl) [rad]; NaN = no prior.
+        marker_sigma: prior σ [m] of each marker's offset (M,); default ``priors.marker``.
+    """
+
+    def __init__(
+        self,
+        scalable: ScalableModel,
+        measured: np.ndarray,
+        trial_of_frame: np.ndarray,
+        mode: str = "segments",
+        priors: Priors | None = None,
+        height_factor: float | None = None,
+        pose_target: np.ndarray | None = None,
+        marker_sigma: np.ndarray | None = None,
+    ) -> None:
+        self.scalable = scalable
+        self.skeleton = scalable.skeleton
+        self.model = self.skeleton.model
+        self.priors = priors or Priors()
+        self.mode = mode
+        markers = scalable.marker_map.markers
+        self.M, self.K = len(markers), scalable.n_segments
+        self.visible = np.all(np.isfinite(measured), axis=2)
+        self.z = np.where(self.visible[..., None], measured, 0.0)
+        self.trial_of_frame = np.asarray(trial_of_frame, dtype=int)
+        self.n_trials = int(self.trial_of_frame.max(initial=0)) + 1
+        self.sigma = np.full(self.n_trials, 0.01)
+        self.weights = np.array([m.weight for m in markers])
+        self.free = np.array([not m.fixed for m in markers])
+        self.marker_sigma = (np.full(self.M, self.priors.marker) if marker_sigma is None
+                             else np.asarray(marker_sigma, dtype=float))
+        self.limits = JointLimits.from_model(self.model)
+        self.v_limited = np.arange(self.model.nv)[self.limits.v_index]
+        self.pose_target = pose_target
+        K = self.K
+        if mode == "segments":
+            self.S = np.hstack([np.eye(K), np.zeros((K, 1))])
+        elif mode == "uniform":
+            self.S = np.ones((K, 1))
+        else:
+            self.S = np.zeros((K, 0))
+        self.s_const = np.ones(K) if mode == "none" else np.zeros(K)
+        self.n_theta = self.S.shape[1]
+        self.n_global = self.n_theta + 3 * self.M
+        self._prior_matrix(height_factor)
+        self._local_basis = scalable.local_basis()
+
+    def _prior_matrix(self, height_factor: float | None) -> None:
+        """The global priors r = A x − b (x = [θ, offsets])."""
+        p = self.priors
+        rows, targets = [], []
+
+        def row(entries: dict[int, float], target: float) -> None:
+            r = np.zeros(self.n_global)
+            for k, v in entries.items():
+                r[k] += v
+            rows.append(r)
+            targets.append(target)
+
+        whole = self.n_theta - 1
+        if self.mode == "segments":
+            for k in range(self.K):
+                row({k: 1 / p.scale, whole: -1 / p.scale}, 0.0)
+            for a, b in self.scalable.segments.pairs():
+                row({a: 1 / p.symmetry, b: -1 / p.symmetry}, 0.0)
+        if self.mode != "none" and height_factor is not None:
+            row({whole: 1 / p.height}, height_factor / p.height)
+        for m in np.flatnonzero(self.free):
+            for c in range(3):
+                row({self.n_theta + 3 * m + c: 1 / self.marker_sigma[m]}, 0.0)
+        self.prior_A = np.array(rows).reshape(-1, self.n_global)
+        self.prior_b = np.array(targets)
+
+    def initial_state(self, Q: np.ndarray, height_factor: float | None = None) -> State:
+        """The generic model (factors 1, or the height ratio) at poses ``Q``, no offsets."""
+        start = 1.0 if height_factor is None else height_factor
+        theta = np.full(self.n_theta, start)
+        return State(Q.copy(), theta, np.zeros((self.M, 3)))
+
+    def scales(self, state: State) -> np.ndarray:
+        """Segment factors s (K,)."""
+        return self.S @ state.theta + self.s_const
+
+    def marker_map(self, state: State) -> MarkerMap:
+        """The registered marker map at ``state`` (positions in the map frames [m])."""
+        positions = self.scalable.marker_positions(self.scales(state), state.offsets)
+        base = self.scalable.marker_map
+        specs = tuple(MarkerSpec(m.name, m.frame, p, m.weight, m.fixed)
+                      for m, p in zip(base.markers, positions, strict=True))
+        return MarkerMap(specs, base.constraints, base.source)
+
+    def kinematics(self, state: State) -> Kinematics:
+        """Kinematics of the scaled model with the registered markers."""
+        model = self.scalable.model(self.scales(state))
+        skeleton = Skeleton(model=model, urdf=self.skeleton.urdf, root=self.skeleton.root)
+        return Kinematics(skeleton, self.marker_map(state))
+
+    def row_weights(self) -> np.ndarray:
+        """√w_m / σ_t per frame and marker (F, M); 0 where not seen."""
+        return np.sqrt(self.weights)[None, :] / self.sigma[self.trial_of_frame][:, None] * self.visible
+
+    def _pose_residual(self, Q: np.ndarray) -> np.ndarray:
+        if self.pose_target is None:
+            return np.zeros((len(Q), 0))
+        r = (Q[:, self.limits.q_index] - self.pose_target) / self.priors.pose
+        return np.where(np.isfinite(r), r, 0.0)
+
+    def _prior_residual(self, state: State) -> np.ndarray:
+        x = np.concatenate([state.theta, state.offsets.ravel()])
+        return self.prior_A @ x - self.prior_b
+
+    def residuals(self, state: State) -> tuple[np.ndarray, float]:
+        """Raw marker residuals x − z [m] (F, M, 3), NaN where not seen, and the cost."""
+        kin = self.kinematics(state)
+        x = kin.marker_positions_many(state.Q)
+        raw = np.where(self.visible[..., None], x - self.z, np.nan)
+        e = np.nan_to_num(raw) * self.row_weights()[..., None]
+        cost = 0.5 * (float(np.sum(e * e)) + _sq(self._pose_residual(state.Q))
+                      + _sq(self._prior_residual(state)))
+        return raw, cost
+
+    def linearize(self, state: State) -> Linearization:
+        """Residuals and every Jacobian at ``state`` (one kinematics pass per frame)."""
+        kin = self.kinematics(state)
+        F, nv, nj = len(state.Q), self.model.nv, self.model.njoints
+        X = np.empty((F, self.M, 3))
+        J = np.empty((F, self.M, 3, nv))
+        R = np.empty((F, nj, 3, 3))
+        for f, q in enumerate(state.Q):
+            ev = kin.evaluate(q)
+            X[f], J[f] = ev.markers, ev.marker_jacobian
+            R[f] = [M.rotation for M in kin.data.oMi]
+        sc = self.scalable
+        # Σ_i anc[m, i] R_parent(i) c_i  +  R_j ∂l/∂s, then through s = S θ.
+        D = np.einsum("fiab,ibk->fiak", R[:, sc.parents], sc.joint_basis).reshape(F, nj, -1)
+        dxds = (sc.ancestors @ D).reshape(F, self.M, 3, self.K)
+        Rm = R[:, sc.marker_joint]
+        dxds += Rm @ self._local_basis
+        w = self.row_weights()[..., None]
+        e = (X - self.z) * w
+        J *= w[..., None]
+        Gs = (dxds @ self.S) * w[..., None]
+        Gd = (Rm @ sc.marker_rotation) * (w * self.free[None, :, None])[..., None]
+        pose = self._pose_residual(state.Q)
+        prior = self._prior_residual(state)
+        cost = 0.5 * (float(np.sum(e * e)) + _sq(pose) + _sq(prior))
+        return Linearization(e, J, Gs, Gd, pose, prior, self.prior_A, cost)
+
+    def retract(self, state: State, dQ: np.ndarray, dtheta: np.ndarray, doffsets: np.ndarray) -> State:
+        """The state moved by tangent steps ``dQ`` (F, nv) and global steps; joints kept in limits."""
+        Q = np.array([pin.integrate(self.model, q, dq) for q, dq in zip(state.Q, dQ, strict=True)])
+        Q[:, self.limits.q_index] = np.clip(Q[:, self.limits.q_index], self.limits.lower,
+                                            self.limits.upper)
+        offsets = state.offsets + doffsets * self.free[:, None]
+        return State(Q, state.theta + dtheta, offsets)
+
+
+def _sq(x: np.ndarray) -> float:
+    return float(np.sum(x * x))
