@@ -243,7 +243,8 @@ class CalibrationProblem:
         Q[:, self.limits.q_index] = np.clip(Q[:, self.limits.q_index], self.limits.lower,
                                             self.limits.upper)
         offsets = state.offsets + doffsets * self.free[:, None]
-        return State(Q, state.theta + dtheta, offsets)
+        # Factors stay in (0.25, 4): a step cannot fold a segment through zero length.
+        return State(Q, np.clip(state.theta + dtheta, 0.25, 4.0), offsets)
 
 
 def _sq(x: np.ndarray) -> float:

@@ -61,6 +61,7 @@ class CalibrationOptions:
             zero), or None (no prior).
         priors: prior standard deviations.
         max_frames: at most this many frames per trial (farthest-point in joint space), or None.
+        static_frames: at most this many frames of the static trial.
         restarts: random restarts of a start frame in a bad basin.
         noise_rounds: re-weightings by the estimated trial noise.
         stage_frames: frames of the first stage (spread in joint space; the noise is estimated
@@ -74,10 +75,11 @@ class CalibrationOptions:
     static_pose: dict[str, float] | None = None
     priors: Priors = field(default_factory=Priors)
     max_frames: int | None = None
+    static_frames: int = 10
     restarts: int = 6
-    noise_rounds: int = 4
+    noise_rounds: int = 3
     stage_frames: int = 150
-    lm_stage: LMSettings = field(default_factory=lambda: LMSettings(tolerance=1e-6, absolute=1e-2))
+    lm_stage: LMSettings = field(default_factory=lambda: LMSettings(tolerance=1e-5, absolute=0.1))
     lm: LMSettings = field(default_factory=lambda: LMSettings(max_iterations=30, absolute=0.1))
 
 
@@ -103,7 +105,8 @@ class CalibrationResult:
         marker_map: the registered map (positions [m] in the map frames).
         trials: per trial, the frames used and the marker RMS before/after.
         residuals: |model − measured marker| [m] of the frames used (F, M), NaN = unseen.
-        moved: distance [m] of each registered marker from its map position (NaN: none given).
+        moved: distance [m] of each registered marker from its map position scaled with its
+            segment (NaN: the map gave none).
         held_by_prior: the parameters the data could not determine.
         sigma: estimated marker noise [m] of each trial.
         iterations: Levenberg–Marquardt iterations; ``seconds``: the whole calibration's time.
@@ -299,8 +302,11 @@ def calibrate(
     frames, rows, owner = [], [], []
     for t, (Q, Z) in enumerate(zip(Qs, measured, strict=True)):
         ok = np.flatnonzero(np.isfinite(Q).all(axis=1))
-        if options.max_frames is not None:
-            ok = ok[farthest_frames(Q[ok], options.max_frames)]
+        # A static trial repeats one pose: its frames carry the information of a few, so only a
+        # few, spread by the sway, are used (otherwise its systematic errors count hundreds of times).
+        limit = options.static_frames if t == static else options.max_frames
+        if limit is not None:
+            ok = ok[farthest_frames(Q[ok], limit)]
         frames.append(ok)
         rows.append((Q[ok], Z[ok]))
         owner.append(np.full(len(ok), t))
@@ -351,9 +357,7 @@ def calibrate(
     raw, _ = problem.residuals(state)
     residuals = np.linalg.norm(raw, axis=2)
     registered = problem.marker_map(state)
-    moved = np.array([np.linalg.norm(r.position - m.position) if ok else np.nan
-                      for r, m, ok in zip(registered.markers, marker_map.markers, positioned,
-                                          strict=True)])
+    moved = np.where(positioned, np.linalg.norm(state.offsets, axis=1), np.nan)
     fits = [TrialFit(trial.source, idx, b, _rms_mm(residuals[trial_of_frame == t]), t == static)
             for t, (trial, idx, b) in enumerate(zip(trials, frames, before, strict=True))]
     return CalibrationResult(

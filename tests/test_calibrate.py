@@ -1,0 +1,347 @@
+"""Subject calibration on synthetic subjects (the bundled leg scaled segment by segment, markers
+moved) whose truth the tests know: factors, registered markers, joint errors on held-out trials,
+derivatives against finite differences, the written URDF and map, bad inputs."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from recon3d.calibrate.output import write_calibration
+from recon3d.calibrate.problem import CalibrationProblem, State
+from recon3d.calibrate.run import CalibrationOptions, calibrate
+from recon3d.calibrate.scaling import ScalableModel, mirror_name
+from recon3d.calibrate.solver import normal_equations, schur_solve
+from recon3d.calibrate.urdf_writer import read_urdf_xml
+from recon3d.cli import main
+from recon3d.io import write_c3d
+from recon3d.kinematics import Kinematics
+from recon3d.markers import MarkerMap, MarkerSpec, load_marker_map
+from recon3d.model import Skeleton, load_skeleton, models_dir, resolve_urdf
+from recon3d.pipeline import run_fit
+from recon3d.synthetic import simulate, walking_motion
+from recon3d.trial import Trial
+
+NOISE = 0.002  # m
+RATE = 100.0
+
+
+class Subject:
+    """A synthetic subject: the leg with segment factors ``s`` and marker offsets (joint frame)."""
+
+    def __init__(self, leg, seed: int, offset_m: float) -> None:
+        skeleton, marker_map, _ = leg
+        self.generic = (skeleton, marker_map)
+        self.scalable = ScalableModel(skeleton, marker_map)
+        rng = np.random.default_rng(seed)
+        self.s = rng.uniform(0.85, 1.15, self.scalable.n_segments)
+        d = rng.standard_normal((len(marker_map.markers), 3))
+        self.offsets = offset_m * d / np.linalg.norm(d, axis=1, keepdims=True)
+        positions = self.scalable.marker_positions(self.s, self.offsets)
+        self.map = MarkerMap(tuple(MarkerSpec(m.name, m.frame, p)
+                                   for m, p in zip(marker_map.markers, positions, strict=True)))
+        self.skeleton = Skeleton(self.scalable.model(self.s), skeleton.urdf, "free")
+        self.kin = Kinematics(self.skeleton, self.map)
+
+    def trial(self, seconds: float, seed: int, static: bool = False):
+        """A walking (or standing still: ``static``) trial with 2 mm noise and its truth."""
+        Q = walking_motion(self.skeleton, seconds, RATE, seed=seed)
+        if static:
+            Q[:] = Q[0]
+            Q[:, 7:] = 0.0
+        return simulate(self.kin, Q, RATE, noise_m=NOISE, seed=seed + 100)
+
+
+def joint_rms(model: pin.Model, truth: np.ndarray, estimate: np.ndarray) -> float:
+    """RMS [rad] of the joint-angle errors (tangent coordinates after the root)."""
+    d = np.array([pin.difference(model, a, b) for a, b in zip(truth, estimate, strict=True)])
+    return float(np.sqrt(np.mean(d[:, 6:] ** 2)))
+
+
+def held_out(skeleton: Skeleton, marker_map: MarkerMap, sim) -> tuple[float, np.ndarray]:
+    """Joint RMS [rad] of a fit of ``sim`` and the model markers along it (n, m, 3)."""
+    fit = run_fit(skeleton, marker_map, sim.trial)
+    assert len(fit.failed) == 0
+    return joint_rms(skeleton.model, sim.truth, fit.q), fit.kin.marker_trajectory(fit.q)
+
+
+@pytest.fixture(scope="module")
+def registered_subject(leg):
+    """Case (ii): every marker moved 10 mm; calibrated from a dynamic trial."""
+    subject = Subject(leg, seed=3, offset_m=0.010)
+    train, test = subject.trial(4.0, seed=1), subject.trial(2.0, seed=2)
+    result = calibrate(*subject.generic, [train.trial], static=None)
+    return subject, result, test
+
+
+def test_segments_and_left_right_names(leg) -> None:
+    """Empty links join their parent's segment; names pair across sides."""
+    scalable = ScalableModel(*leg[:2])
+    assert scalable.segments.names == ("pelvis", "femur_r", "tibia_r", "calcn_r")
+    assert scalable.segments.of_link["hip_r_2"] == 0 and scalable.segments.of_link["talus_r"] == 2
+    assert [mirror_name(n) for n in ("left_foot", "femur_r", "LThigh", "pelvis")] == [
+        "right_foot", "femur_l", "RThigh", None]
+
+
+def test_scaled_model_is_the_scaled_urdf(leg, tmp_path: Path) -> None:
+    """The model of the factors equals the model Pinocchio builds from the written URDF."""
+    subject = Subject(leg, seed=0, offset_m=0.0)
+    path = tmp_path / "scaled.urdf"
+    from recon3d.calibrate.urdf_writer import write_urdf
+
+    write_urdf(path, subject.scalable.urdf(subject.s))
+    reloaded = load_skeleton(path).model
+    for a, b in zip(reloaded.jointPlacements, subject.skeleton.model.jointPlacements, strict=True):
+        np.testing.assert_allclose(a.homogeneous, b.homogeneous, atol=1e-9)
+    femur = ET.parse(path).getroot().find("link[@name='femur_r']/visual/geometry/cylinder")
+    assert float(femur.get("length")) == pytest.approx(0.40 * subject.s[1], rel=1e-8)
+
+
+def test_human_urdf_meshes_and_inertias_scale() -> None:
+    """Mesh scale attributes multiply, masses follow --mass as the model's, inertia ∝ mass · s²."""
+    root = read_urdf_xml(resolve_urdf("human"))
+    skeleton = load_skeleton("human")
+    scalable = ScalableModel(skeleton, load_marker_map(models_dir() / "human.yaml"))
+    s = np.linspace(0.9, 1.1, scalable.n_segments)
+    out = scalable.urdf(s, mass=70.0)
+    k = scalable.segments.names.index("left_upperleg")
+    before = root.find("link[@name='left_upperleg']")
+    after = out.find("link[@name='left_upperleg']")
+    scale = [float(v) for v in before.find("visual/geometry/mesh").get("scale").split()]
+    np.testing.assert_allclose([float(v) for v in after.find("visual/geometry/mesh").get(
+        "scale").split()], np.array(scale) * s[k], rtol=1e-8)
+    masses = [float(m.get("value")) for m in out.iter("mass")]
+    total = sum(float(m.get("value")) for m in root.iter("mass"))
+    assert sum(masses) == pytest.approx(70.0)
+    ratio = 70.0 / total
+    assert float(after.find("inertial/inertia").get("ixx")) == pytest.approx(
+        float(before.find("inertial/inertia").get("ixx")) * ratio * s[k] ** 2, rel=1e-8)
+    assert after.find("visual/geometry/mesh").get("filename").startswith("package://")
+
+
+def test_derivatives_match_finite_differences(leg) -> None:
+    """∂e/∂δ (poses), ∂e/∂θ (scales) and ∂e/∂d (offsets) against central differences."""
+    skeleton, marker_map, _ = leg
+    scalable = ScalableModel(skeleton, marker_map)
+    rng = np.random.default_rng(5)
+    F, M = 3, len(marker_map.markers)
+    lo, hi = -np.ones(skeleton.model.nq), np.ones(skeleton.model.nq)
+    Q = np.array([pin.randomConfiguration(skeleton.model, lo, hi) for _ in range(F)])
+    Z = rng.normal(size=(F, M, 3))
+    Z[0, 2] = np.nan
+    problem = CalibrationProblem(scalable, Z, np.zeros(F, dtype=int))
+    state = State(Q, rng.uniform(0.8, 1.2, problem.n_theta), rng.normal(scale=0.02, size=(M, 3)))
+    lin = problem.linearize(state)
+    w = problem.row_weights()[..., None]
+
+    def e(s: State) -> np.ndarray:
+        return np.nan_to_num(problem.residuals(s)[0]) * w
+
+    np.testing.assert_allclose(e(state), lin.e, atol=1e-12)
+    h = 1e-6
+
+    def central(move) -> np.ndarray:
+        plus, minus = state.copy(), state.copy()
+        move(plus, h)
+        move(minus, -h)
+        return (e(plus) - e(minus)) / (2 * h)
+
+    scale = np.abs(lin.J).max()
+    for f in range(F):
+        for v in range(skeleton.model.nv):
+            def pose(s: State, step: float, f=f, v=v) -> None:
+                s.Q[f] = pin.integrate(skeleton.model, state.Q[f], step * np.eye(skeleton.model.nv)[v])
+            np.testing.assert_allclose(central(pose)[f], lin.J[f, :, :, v], atol=1e-6 * scale)
+    for k in range(problem.n_theta):
+        def factor(s: State, step: float, k=k) -> None:
+            s.theta[k] += step
+        np.testing.assert_allclose(central(factor), lin.Gs[..., k], atol=1e-6 * scale)
+    for m in range(M):
+        for c in range(3):
+            def offset(s: State, step: float, m=m, c=c) -> None:
+                s.offsets[m, c] += step
+            fd = central(offset)
+            np.testing.assert_allclose(fd[:, m], lin.Gd[:, m, :, c], atol=1e-6 * scale)
+            assert np.abs(np.delete(fd, m, axis=1)).max() < 1e-6 * scale
+
+
+def test_schur_step_is_the_dense_gauss_newton_step(leg) -> None:
+    """The Schur-complement step solves the full (poses + globals) damped normal equations."""
+    subject = Subject(leg, seed=1, offset_m=0.01)
+    sim = subject.trial(0.1, seed=4)
+    skeleton, marker_map = subject.generic
+    problem = CalibrationProblem(ScalableModel(skeleton, marker_map), sim.trial.positions,
+                                 np.zeros(len(sim.truth), dtype=int))
+    state = problem.initial_state(sim.truth)
+    ne = normal_equations(problem, problem.linearize(state))
+    F, nv, n_g = ne.B.shape
+    dense = np.zeros((F * nv + n_g, F * nv + n_g))
+    for f in range(F):
+        dense[f * nv:(f + 1) * nv, f * nv:(f + 1) * nv] = ne.H[f]
+        dense[f * nv:(f + 1) * nv, F * nv:] = ne.B[f]
+        dense[F * nv:, f * nv:(f + 1) * nv] = ne.B[f].T
+    dense[F * nv:, F * nv:] = ne.Hgg
+    g = np.concatenate([ne.gf.ravel(), ne.gg])
+    lam = 1e-3
+    d = np.diag(dense).copy()
+    d[: F * nv] = d[: F * nv] * (1 + lam) + 1e-9 * (1 + lam)
+    d[F * nv:] = d[F * nv:] * (1 + lam) + 1e-12
+    np.fill_diagonal(dense, d)
+    step = -np.linalg.solve(dense, g)
+    own, follow, dg = schur_solve(ne, lam)
+    np.testing.assert_allclose(np.concatenate([(own + follow).ravel(), dg]), step, rtol=1e-6,
+                               atol=1e-9 * np.abs(step).max())
+
+
+def test_scale_only_subject_recovers_factors_and_joint_accuracy(leg) -> None:
+    """(i) Markers at their scaled generic positions, the map saying so (``fixed: true``: nothing
+    to register but the scale): every factor within 1 %, joint RMS on a held-out trial within
+    1.1× of the fit with the true model."""
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    train, test = subject.trial(4.0, seed=1), subject.trial(2.0, seed=2)
+    skeleton, marker_map = subject.generic
+    fixed = MarkerMap(tuple(MarkerSpec(m.name, m.frame, m.position, m.weight, True)
+                            for m in marker_map.markers))
+    result = calibrate(skeleton, fixed, [train.trial], static=None)
+    for k, name in enumerate(subject.scalable.segments.names):
+        assert result.scales[name] == pytest.approx(subject.s[k], rel=0.01), name
+    assert not [h for h in result.held_by_prior if h.startswith("marker")]
+    truth_rms, _ = held_out(subject.skeleton, subject.map, test)
+    calibrated_rms, _ = held_out(result.skeleton(), result.marker_map, test)
+    assert calibrated_rms < 1.1 * truth_rms
+    assert result.trials[0].after_mm < 1.05 * np.sqrt(3) * NOISE * 1000
+
+
+def test_registered_markers_follow_the_true_ones(registered_subject) -> None:
+    """(ii) Markers moved 10 mm: the model markers on a held-out trial within 1.5× the noise of
+    the true trajectories, long-bone factors within 2 %."""
+    subject, result, test = registered_subject
+    _, markers = held_out(result.skeleton(), result.marker_map, test)
+    true_markers = subject.kin.marker_trajectory(test.truth)
+    rms = np.sqrt(np.mean(np.sum((markers - true_markers) ** 2, axis=2)))
+    assert rms < 1.5 * np.sqrt(3) * NOISE
+    for k, name in enumerate(subject.scalable.segments.names):
+        if name in ("femur_r", "tibia_r"):
+            assert result.scales[name] == pytest.approx(subject.s[k], rel=0.02), name
+
+
+def test_registered_joint_error_near_the_best_any_calibration_reaches(registered_subject,
+                                                                       tmp_path: Path) -> None:
+    """(ii) Joint RMS within 1.2× of a calibration that knows the true segment frames (the true
+    scaled model, only the markers registered)."""
+    subject, result, test = registered_subject
+    true_model = tmp_path / "true.urdf"
+    from recon3d.calibrate.urdf_writer import write_urdf
+
+    write_urdf(true_model, subject.scalable.urdf(subject.s))
+    skeleton = load_skeleton(true_model)
+    generic = subject.scalable.marker_positions(subject.s, np.zeros_like(subject.offsets))
+    known = MarkerMap(tuple(MarkerSpec(m.name, m.frame, p)
+                            for m, p in zip(subject.map.markers, generic, strict=True)))
+    train = subject.trial(4.0, seed=1)
+    best = calibrate(skeleton, known, [train.trial], static=None,
+                     options=CalibrationOptions(scale="none"))
+    best_rms, _ = held_out(best.skeleton(), best.marker_map, test)
+    calibrated_rms, _ = held_out(result.skeleton(), result.marker_map, test)
+    assert calibrated_rms < 1.2 * best_rms
+
+
+def test_static_and_dynamic_trials_together(leg) -> None:
+    """Static + dynamic: the static trial's residual falls to the noise, factors as (i)."""
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    static, walk = subject.trial(1.0, seed=5, static=True), subject.trial(2.0, seed=6)
+    result = calibrate(*subject.generic, [static.trial, walk.trial], static=0)
+    assert result.trials[0].static and len(result.trials) == 2
+    for t in result.trials:
+        assert t.after_mm < 1.1 * np.sqrt(3) * NOISE * 1000 < t.before_mm
+    for k, name in enumerate(subject.scalable.segments.names):
+        if name in ("femur_r", "tibia_r"):
+            assert result.scales[name] == pytest.approx(subject.s[k], rel=0.01), name
+
+
+def test_static_only_with_the_pose_prior(leg) -> None:
+    """A static trial alone, its pose given (--static-pose zero): it fits to the noise and the
+    factors stay plausible; the joint angles of the static frames stay near zero."""
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    static = subject.trial(1.0, seed=5, static=True)
+    result = calibrate(*subject.generic, [static.trial], static=0,
+                       options=CalibrationOptions(static_pose={}))
+    assert result.trials[0].after_mm < 1.1 * np.sqrt(3) * NOISE * 1000
+    angles = result.state.Q[:, 7:]
+    assert np.abs(angles).max() < np.radians(10)
+    assert all(0.8 < v < 1.2 for v in result.scales.values())
+
+
+def test_y_up_data_and_fixed_markers(leg) -> None:
+    """Y-up laboratory data give the same factors; a fixed marker keeps its (scaled) position."""
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    walk = subject.trial(2.0, seed=6)
+    R = pin.rpy.rpyToMatrix(-np.pi / 2, 0.0, 2.0)  # Z-up → Y-up, turned
+    y_up = Trial(walk.trial.labels, walk.trial.time, walk.trial.positions @ R.T, "y-up")
+    skeleton, marker_map = subject.generic
+    fixed = MarkerMap(tuple(MarkerSpec(m.name, m.frame, m.position, m.weight, m.name == "RKNE")
+                            for m in marker_map.markers))
+    a = calibrate(skeleton, fixed, [walk.trial], static=None)
+    b = calibrate(skeleton, fixed, [y_up], static=None)
+    for name in ("femur_r", "tibia_r"):
+        assert a.scales[name] == pytest.approx(b.scales[name], abs=2e-3)
+    k = marker_map.names.index("RKNE")
+    np.testing.assert_allclose(b.marker_map.markers[k].position,
+                               b.scales["femur_r"] * marker_map.markers[k].position, atol=1e-12)
+
+
+def test_outputs_and_fit_with_the_subject(registered_subject, tmp_path: Path) -> None:
+    """The written URDF + map fit a trial of the subject to the noise; the JSON has the keys."""
+    subject, result, test = registered_subject
+    paths = write_calibration(result, tmp_path, "me", mass=70.0,
+                              map_source=models_dir() / "leg.yaml")
+    report = json.loads(paths[2].read_text())
+    assert set(report) >= {"scales", "markers", "static_marker_rms_mm", "trials", "frames_used",
+                           "held_by_prior", "seconds"}
+    assert set(report["markers"]["RKNE"]) == {"moved_mm", "rms_mm", "max_mm"}
+    assert abs(report["markers"]["RKNE"]["moved_mm"] - 10.0) < 5.0
+    trial = tmp_path / "walk.c3d"
+    write_c3d(trial, test.trial.labels, test.trial.time, test.trial.positions)
+    assert main(["fit", "--urdf", str(paths[0]), "--markers", str(trial), "--quiet",
+                 "--report", str(tmp_path / "r.json")]) == 0
+    fitted = json.loads((tmp_path / "r.json").read_text())
+    assert fitted["failed_frames"] == 0
+    assert fitted["marker_rms_mm"] < 1.1 * np.sqrt(3) * NOISE * 1000
+
+
+def _bad(tmp_path: Path, capsys, *args: str) -> str:
+    out = tmp_path / "subject"
+    code = main(["calibrate", "--out-dir", str(out), "--quiet", *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: ")
+    assert not out.exists() or not any(out.iterdir())
+    return err[0]
+
+
+def test_bad_inputs_exit_2_and_leave_no_file(leg, tmp_path: Path, capsys) -> None:
+    """No common marker, a static trial with every marker missing, a segment without markers,
+    an unknown --scale: one error line, exit 2, no file."""
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    sim = subject.trial(0.3, seed=1)
+    urdf = str(models_dir() / "leg.urdf")
+    good = tmp_path / "walk.c3d"
+    write_c3d(good, sim.trial.labels, sim.trial.time, sim.trial.positions)
+    other = tmp_path / "other.c3d"
+    write_c3d(other, tuple(f"X{k}" for k in range(len(sim.trial.labels))), sim.trial.time,
+              sim.trial.positions)
+    assert "no marker in common" in _bad(tmp_path, capsys, "--urdf", urdf, "--markers", str(other))
+    empty = tmp_path / "empty.c3d"
+    write_c3d(empty, sim.trial.labels, sim.trial.time, np.full_like(sim.trial.positions, np.nan))
+    _bad(tmp_path, capsys, "--urdf", urdf, "--markers", str(empty))
+    no_foot = tmp_path / "no_foot.yaml"
+    text = (models_dir() / "leg.yaml").read_text().splitlines()
+    no_foot.write_text("\n".join(line for line in text if "calcn_r" not in line) + "\n")
+    assert "ankle_angle_r" in _bad(tmp_path, capsys, "--urdf", urdf, "--map", str(no_foot), "--markers",
+                             str(good))
+    assert "--scale" in _bad(tmp_path, capsys, "--urdf", urdf, "--markers", str(good),
+                             "--scale", "bones")
