@@ -37,7 +37,7 @@ class Priors:
     """Prior standard deviations: marker offsets [m], factors, joint angles [rad]."""
 
     marker: float = 0.015
-    scale: float = 0.3
+    scale: float = 0.1
     symmetry: float = 0.02
     height: float = 0.02
     pose: float = np.radians(3.0)

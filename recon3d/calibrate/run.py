@@ -77,9 +77,10 @@ class CalibrationOptions:
     max_frames: int | None = None
     static_frames: int = 10
     restarts: int = 6
-    noise_rounds: int = 3
+    noise_rounds: int = 2
     stage_frames: int = 150
-    lm_stage: LMSettings = field(default_factory=lambda: LMSettings(tolerance=1e-5, absolute=0.1))
+    lm_stage: LMSettings = field(default_factory=lambda: LMSettings(max_iterations=30, tolerance=1e-4,
+                                                                    absolute=0.5))
     lm: LMSettings = field(default_factory=lambda: LMSettings(max_iterations=30, absolute=0.1))
 
 
