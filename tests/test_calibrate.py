@@ -345,3 +345,27 @@ def test_bad_inputs_exit_2_and_leave_no_file(leg, tmp_path: Path, capsys) -> Non
                              str(good))
     assert "--scale" in _bad(tmp_path, capsys, "--urdf", urdf, "--markers", str(good),
                              "--scale", "bones")
+
+
+def test_start_reaches_the_basin_from_any_first_frame(leg) -> None:
+    """The start (root rigid fit, restarts) fits single frames in random poses and orientations
+    (a scaled subject, generic model) as well as a fit started at the truth does."""
+    subject = Subject(leg, seed=7, offset_m=0.01)
+    skeleton, marker_map = subject.generic
+    kin = Kinematics(skeleton, marker_map)
+    from recon3d.calibrate.start import PoseTracker
+    from recon3d.limits import JointLimits
+
+    limits = JointLimits.from_model(skeleton.model)
+    rng = np.random.default_rng(11)
+    tracker = PoseTracker(kin, marker_map.weights)
+    for _ in range(8):
+        q = pin.neutral(skeleton.model)
+        q[:3] = rng.uniform(-2, 2, 3)
+        q[3:7] = pin.Quaternion(pin.exp3(rng.normal(size=3) * 2.0)).coeffs()
+        u = rng.uniform(0.1, 0.9, len(limits.lower))
+        q[limits.q_index] = limits.lower + u * (limits.upper - limits.lower)
+        z = subject.kin.marker_positions(q)[None]
+        _, rms = tracker.track(z)
+        from_truth, best = tracker.solve_from([q], z[0], np.ones(len(z[0]), dtype=bool))
+        assert rms[0] < best + 1e-3, (rms[0], best)

@@ -81,7 +81,7 @@ class CalibrationOptions:
     stage_frames: int = 150
     lm_stage: LMSettings = field(default_factory=lambda: LMSettings(max_iterations=30, tolerance=1e-4,
                                                                     absolute=0.5))
-    lm: LMSettings = field(default_factory=lambda: LMSettings(max_iterations=30, absolute=0.1))
+    lm: LMSettings = field(default_factory=lambda: LMSettings(max_iterations=30, absolute=1.0))
 
 
 @dataclass
