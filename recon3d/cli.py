@@ -380,7 +380,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise Recon3dError(f"unknown --scale {args.scale!r} (use one of {', '.join(SCALE_MODES)})")
     if not args.name or Path(args.name).name != args.name:
         raise Recon3dError(f"--name {args.name!r} must be a plain file stem")
-    rrd = _check_output(args.rrd, "--rrd")
+    out_dir = Path(args.out_dir)
+    in_out_dir = args.rrd is not None and Path(args.rrd).parent.resolve() == out_dir.resolve()
+    rrd = Path(args.rrd) if in_out_dir else _check_output(args.rrd, "--rrd")
     options = CalibrationOptions(scale=args.scale, height=args.height, mass=args.mass,
                                  static_pose=_static_pose(args.static_pose))
     skeleton = load_skeleton(args.urdf, root=args.root)
@@ -388,7 +390,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     marker_map = load_marker_map(map_path, positions_required=False)
     marker_map.validate(skeleton.model)
     trials = [read_trial(path) for path in [args.markers, *args.trials]]
-    out_dir = Path(args.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise Recon3dError(f"--out-dir {out_dir}: not a folder")
     result = calibrate(skeleton, marker_map, trials, static=0, options=options)

@@ -34,10 +34,12 @@ SCALE_MODES = ("segments", "uniform", "none")
 
 @dataclass(frozen=True)
 class Priors:
-    """Prior standard deviations: marker offsets [m], factors, joint angles [rad]."""
+    """Prior standard deviations: marker offsets [m], factors (``unmarked``: of a segment that
+    carries no marker, whose factor only the chain through it shows), joint angles [rad]."""
 
     marker: float = 0.015
     scale: float = 0.1
+    unmarked: float = 0.03
     symmetry: float = 0.02
     height: float = 0.02
     pose: float = np.radians(3.0)
@@ -150,8 +152,10 @@ class CalibrationProblem:
 
         whole = self.n_theta - 1
         if self.mode == "segments":
+            marked = set(self.scalable.marker_segment.tolist())
             for k in range(self.K):
-                row({k: 1 / p.scale, whole: -1 / p.scale}, 0.0)
+                sigma = p.scale if k in marked else p.unmarked
+                row({k: 1 / sigma, whole: -1 / sigma}, 0.0)
             for a, b in self.scalable.segments.pairs():
                 row({a: 1 / p.symmetry, b: -1 / p.symmetry}, 0.0)
         if self.mode != "none" and height_factor is not None:

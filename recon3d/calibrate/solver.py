@@ -13,9 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import os
 from ..solvers.blas import one_blas_thread
-_DEBUG = os.environ.get("LMDEBUG")
 from .problem import CalibrationProblem, Linearization, State
 
 
@@ -170,7 +168,6 @@ def levenberg_marquardt(problem: CalibrationProblem, state: State,
             trial, new_cost = longer, longer_cost
             factor *= 2.0
         decrease = (cost - new_cost) / max(cost, 1e-300)
-        if _DEBUG: print(it, cost, new_cost, lam, factor, np.abs(dg[:nt]).max(initial=0), np.abs(dg[nt:]).max(initial=0), np.abs(dQ).max())
         if cost - new_cost < s.absolute or decrease < s.tolerance:
             return LMResult(trial, new_cost, it, True)
         state, cost = trial, new_cost
