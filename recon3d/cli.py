@@ -332,7 +332,8 @@ def _calibrate_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="scale the model and register the markers to one subject")
     _add_model_args(p)
     p.add_argument("--markers", required=True,
-                   help="static trial (.c3d or .trc); a dynamic trial also works")
+                   help="static trial (.c3d or .trc); a dynamic trial also works (a trial whose "
+                   "markers move is used as one)")
     p.add_argument("--trials", nargs="+", default=[], help="dynamic trials used as well")
     p.add_argument("--out-dir", required=True, help="folder for NAME.urdf, NAME.yaml, "
                    "NAME.calibration.json (created if needed)")
@@ -392,7 +393,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     trials = [read_trial(path) for path in [args.markers, *args.trials]]
     if out_dir.exists() and not out_dir.is_dir():
         raise Recon3dError(f"--out-dir {out_dir}: not a folder")
-    result = calibrate(skeleton, marker_map, trials, static=0, options=options)
+    from .calibrate.run import is_static
+
+    static = 0 if is_static(trials[0]) else None
+    if options.static_pose is not None and static is None:
+        raise Recon3dError(f"--static-pose: {args.markers} is not a static trial (its markers move)")
+    result = calibrate(skeleton, marker_map, trials, static=static, options=options)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -7,7 +7,6 @@ Cases (bundled full-body model ``human`` and its map):
 - pycgm (b) static + the first half of Movement_trial.c3d, fit the second half;
 - pycgm (c) motion only: the first half of Movement_trial.c3d, fit the second half;
 - kineticstoolkit tennis serve: its first half (motion only), fit the second half;
-- kineticstoolkit racing: kinematics_racing_static.c3d, fit kinematics_racing_propulsion.c3d.
 "Generic" is the fit with the bundled model and map as they are. Marker RMS: mean over frames of
 the per-frame RMS [mm]; failed: frames without a solution; seconds: the calibration's wall time.
 """
@@ -69,8 +68,6 @@ def main() -> None:
         ("pycgm (b) static + first half", [static, first], 0, second),
         ("pycgm (c) motion only (first half)", [first], None, second),
         ("tennis serve, first half (motion only)", [serve_first], None, serve_second),
-        ("racing static → propulsion", [read_trial(data / "kineticstoolkit/kinematics_racing_static.c3d")],
-         0, read_trial(data / "kineticstoolkit/kinematics_racing_propulsion.c3d")),
     ]
     lines = ["| case | fitted trial | generic: RMS mm (failed) | calibrated: RMS mm (failed) | "
              "calibration s |", "|---|---|---|---|---|"]

@@ -314,6 +314,21 @@ def test_outputs_and_fit_with_the_subject(registered_subject, tmp_path: Path) ->
     assert fitted["marker_rms_mm"] < 1.1 * np.sqrt(3) * NOISE * 1000
 
 
+def test_cli_dynamic_only_uses_every_frame(leg, tmp_path: Path, capsys) -> None:
+    """A moving trial given as --markers is calibrated as a dynamic trial (every frame), a
+    standing one as a static trial (ten frames); the summary says which."""
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    for sim, frames in ((subject.trial(1.0, seed=6), 100), (subject.trial(1.0, seed=5, static=True), 10)):
+        path = tmp_path / "trial.c3d"
+        write_c3d(path, sim.trial.labels, sim.trial.time, sim.trial.positions)
+        out = tmp_path / "me"
+        assert main(["calibrate", "--urdf", str(models_dir() / "leg.urdf"), "--markers", str(path),
+                     "--out-dir", str(out)]) == 0
+        report = json.loads((out / "subject.calibration.json").read_text())
+        assert report["frames_used"] == frames
+        assert ("(static)" in capsys.readouterr().out) == (frames == 10)
+
+
 def _bad(tmp_path: Path, capsys, *args: str) -> str:
     out = tmp_path / "subject"
     code = main(["calibrate", "--out-dir", str(out), "--quiet", *args])

@@ -17,7 +17,7 @@ factor (σ_scale), left toward right (σ_symmetry), the whole-body factor toward
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -30,6 +30,7 @@ from ..model import Skeleton
 from .scaling import ScalableModel
 
 SCALE_MODES = ("segments", "uniform", "none")
+COUPLING_STIFFNESS = 1e4  # couplings enter as stiff residuals 1e4·Φ (held to ~1e-4 rad per unit)
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ class Linearization(NamedTuple):
         Gs: ∂e/∂θ (F, M, 3, nθ).
         Gd: ∂e_m/∂d_m (F, M, 3, 3) (zero for fixed markers).
         pose: pose-prior residuals (F, nl) and their tangent columns are the limited joints'.
+        rows: per-frame coupling and coordinate-task residuals (F, k); ``rows_jacobian`` (F, k, nv).
         prior: global prior residuals (p,); ``prior_jacobian`` (p, nθ + 3M).
         cost: ½ of the squared norm of every residual.
     """
@@ -76,6 +78,8 @@ class Linearization(NamedTuple):
     Gs: np.ndarray
     Gd: np.ndarray
     pose: np.ndarray
+    rows: np.ndarray
+    rows_jacobian: np.ndarray
     prior: np.ndarray
     prior_jacobian: np.ndarray
     cost: float
@@ -120,6 +124,8 @@ class CalibrationProblem:
         self.sigma = np.full(self.n_trials, 0.01)
         self.weights = np.array([m.weight for m in markers])
         self.free = np.array([not m.fixed for m in markers])
+        base = scalable.marker_map
+        self.has_rows = bool(base.couplings or base.coordinates)
         self.marker_sigma = (np.full(self.M, self.priors.marker) if marker_sigma is None
                              else np.asarray(marker_sigma, dtype=float))
         self.limits = JointLimits.from_model(self.model)
@@ -182,7 +188,7 @@ class CalibrationProblem:
         base = self.scalable.marker_map
         specs = tuple(MarkerSpec(m.name, m.frame, p, m.weight, m.fixed)
                       for m, p in zip(base.markers, positions, strict=True))
-        return MarkerMap(specs, base.constraints, base.source)
+        return replace(base, markers=specs)
 
     def kinematics(self, state: State) -> Kinematics:
         """Kinematics of the scaled model with the registered markers."""
@@ -204,14 +210,30 @@ class CalibrationProblem:
         x = np.concatenate([state.theta, state.offsets.ravel()])
         return self.prior_A @ x - self.prior_b
 
+    def _frame_rows(self, kin: Kinematics, q: np.ndarray, ev: object = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Coupling (stiff) and coordinate-task residual rows of one frame and their Jacobian."""
+        if ev is None:
+            phi, phi_jac = kin.constraint_residual(q), None
+        else:
+            phi, phi_jac = ev.phi, ev.phi_jacobian
+        task, task_jac = kin.task_rows(q)
+        rows = np.concatenate([COUPLING_STIFFNESS * phi, task])
+        if phi_jac is None:
+            return rows, np.empty((0, kin.nv))
+        return rows, np.vstack([COUPLING_STIFFNESS * phi_jac, task_jac])
+
     def residuals(self, state: State) -> tuple[np.ndarray, float]:
         """Raw marker residuals x − z [m] (F, M, 3), NaN where not seen, and the cost."""
         kin = self.kinematics(state)
         x = kin.marker_positions_many(state.Q)
         raw = np.where(self.visible[..., None], x - self.z, np.nan)
         e = np.nan_to_num(raw) * self.row_weights()[..., None]
+        rows = 0.0
+        if self.has_rows:
+            rows = sum(_sq(self._frame_rows(kin, q)[0]) for q in state.Q)
         cost = 0.5 * (float(np.sum(e * e)) + _sq(self._pose_residual(state.Q))
-                      + _sq(self._prior_residual(state)))
+                      + _sq(self._prior_residual(state)) + rows)
         return raw, cost
 
     def linearize(self, state: State) -> Linearization:
@@ -221,10 +243,14 @@ class CalibrationProblem:
         X = np.empty((F, self.M, 3))
         J = np.empty((F, self.M, 3, nv))
         R = np.empty((F, nj, 3, 3))
+        n_rows = kin.n_phi + kin.n_tasks if self.has_rows else 0
+        rows, rows_jac = np.zeros((F, n_rows)), np.zeros((F, n_rows, nv))
         for f, q in enumerate(state.Q):
             ev = kin.evaluate(q)
             X[f], J[f] = ev.markers, ev.marker_jacobian
             R[f] = [M.rotation for M in kin.data.oMi]
+            if n_rows:
+                rows[f], rows_jac[f] = self._frame_rows(kin, q, ev)
         sc = self.scalable
         # Σ_i anc[m, i] R_parent(i) c_i  +  R_j ∂l/∂s, then through s = S θ.
         D = np.einsum("fiab,ibk->fiak", R[:, sc.parents], sc.joint_basis).reshape(F, nj, -1)
@@ -238,8 +264,8 @@ class CalibrationProblem:
         Gd = (Rm @ sc.marker_rotation) * (w * self.free[None, :, None])[..., None]
         pose = self._pose_residual(state.Q)
         prior = self._prior_residual(state)
-        cost = 0.5 * (float(np.sum(e * e)) + _sq(pose) + _sq(prior))
-        return Linearization(e, J, Gs, Gd, pose, prior, self.prior_A, cost)
+        cost = 0.5 * (float(np.sum(e * e)) + _sq(pose) + _sq(prior) + _sq(rows))
+        return Linearization(e, J, Gs, Gd, pose, rows, rows_jac, prior, self.prior_A, cost)
 
     def retract(self, state: State, dQ: np.ndarray, dtheta: np.ndarray, doffsets: np.ndarray) -> State:
         """The state moved by tangent steps ``dQ`` (F, nv) and global steps; joints kept in limits."""

@@ -9,7 +9,7 @@ by each trial's estimated noise until the noise estimates settle.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pinocchio as pin
@@ -154,6 +154,26 @@ def farthest_frames(Q: np.ndarray, count: int) -> np.ndarray:
     return np.sort(np.array(chosen))
 
 
+def is_static(trial: Trial, still: float = 0.1) -> bool:
+    """Whether a trial holds one pose: every marker's range of motion [m] (median over markers
+    of the largest coordinate range) below ``still``."""
+    seen = np.isfinite(trial.positions).all(axis=2).any(axis=0)
+    if not seen.any():
+        return True
+    P = trial.positions[:, seen]
+    ranges = np.nanmax(P, axis=0) - np.nanmin(P, axis=0)
+    finite = np.isfinite(ranges).all(axis=1)
+    return bool(finite.any() and np.median(ranges[finite].max(axis=1)) < still)
+
+
+def _static_rows(Z: np.ndarray, count: int) -> np.ndarray:
+    """``count`` frames of a static trial spread over its duration, among those with the most
+    visible markers."""
+    seen = np.isfinite(Z).all(axis=2).sum(axis=1)
+    rows = np.flatnonzero(seen == seen.max())
+    return rows[np.unique(np.linspace(0, len(rows) - 1, count).round().astype(int))]
+
+
 def model_height(kin: Kinematics) -> float:
     """Height [m] of a model: the extent of its frame origins and markers along its long axis in
     the neutral pose (the subject's height over it is the whole-body factor's prior)."""
@@ -163,10 +183,18 @@ def model_height(kin: Kinematics) -> float:
     return float(np.max(np.ptp(points, axis=0)))
 
 
-def _check_observable(scalable: ScalableModel, seen: np.ndarray) -> None:
-    """Every joint that moves must carry, on it or beyond it, a marker seen at least once."""
-    model = scalable.skeleton.model
-    covered = scalable.ancestors[seen].any(axis=0)
+def _check_observable(skeleton: Skeleton, marker_map: MarkerMap, seen: np.ndarray) -> None:
+    """Every joint that moves must carry, on it or beyond it, a marker seen at least once, or be
+    held by a coordinate task or a coupling."""
+    model = skeleton.model
+    covered = np.zeros(model.njoints, dtype=bool)
+    for spec in np.array(marker_map.markers, dtype=object)[seen]:
+        j = model.frames[int(model.getFrameId(spec.frame))].parentJoint
+        while j > 0:
+            covered[j] = True
+            j = model.parents[j]
+    for name in [t.joint for t in marker_map.coordinates] + [c.joint for c in marker_map.couplings]:
+        covered[model.getJointId(name)] = True
     for j in range(1, model.njoints):
         if model.joints[j].nv and not covered[j]:
             links = [f.name for f in model.frames
@@ -268,8 +296,8 @@ def calibrate(
         if value is not None and not (np.isfinite(value) and value > 0):
             raise Recon3dError(f"--{name} must be a positive number, got {value}")
     if marker_map.constraints:
-        raise Recon3dError(f"{marker_map.source}: calibration of maps with constraints is not "
-                           "supported yet")
+        raise Recon3dError(f"{marker_map.source}: calibration of maps with loop-closure "
+                           "constraints is not supported yet (couplings are)")
     if not trials:
         raise Recon3dError("calibrate needs a static trial or dynamic trials")
     measured = []
@@ -279,13 +307,19 @@ def calibrate(
         match = require_markers(match_markers(marker_map.names, trial), marker_map.source)
         measured.append(measured_in_map_order(trial, match))
 
+    seen = np.any([np.isfinite(Z).all(axis=2).any(axis=0) for Z in measured], axis=0)
+    _check_observable(skeleton, marker_map, seen & (marker_map.weights > 0))
     positioned = np.array([np.all(np.isfinite(m.position)) for m in marker_map.markers])
-    start_map = MarkerMap(
-        tuple(MarkerSpec(m.name, m.frame, np.nan_to_num(m.position), m.weight if ok else 0.0, m.fixed)
-              for m, ok in zip(marker_map.markers, positioned, strict=True)),
-        marker_map.constraints, marker_map.source)
+    start_map = replace(marker_map, markers=tuple(
+        MarkerSpec(m.name, m.frame, np.nan_to_num(m.position), m.weight if ok else 0.0, m.fixed)
+        for m, ok in zip(marker_map.markers, positioned, strict=True)))
     kin0 = Kinematics(skeleton, start_map)
     tracker = PoseTracker(kin0, start_map.weights, restarts=options.restarts)
+    # A static trial repeats one pose: its frames carry the information of a few, so only a few,
+    # spread over the trial, are used (otherwise its systematic errors count hundreds of times).
+    rows = [_static_rows(Z, options.static_frames) if t == static else np.arange(len(Z))
+            for t, Z in enumerate(measured)]
+    measured = [Z[r] for Z, r in zip(measured, rows, strict=True)]
     Qs, before = [], []
     for trial, Z in zip(trials, measured, strict=True):
         Q, _ = tracker.track(Z)
@@ -295,24 +329,19 @@ def calibrate(
         Qs.append(Q)
         before.append(_rms_mm(np.linalg.norm(kin0.marker_trajectory(Q) - Z, axis=2)[:, positioned]))
     markers = _place_unpositioned(kin0, list(marker_map.markers), Qs, measured)
-    registered_input = MarkerMap(tuple(markers), marker_map.constraints, marker_map.source)
+    registered_input = replace(marker_map, markers=tuple(markers))
     scalable = ScalableModel(skeleton, registered_input)
-    seen = np.any([np.isfinite(Z).all(axis=2).any(axis=0) for Z in measured], axis=0)
-    _check_observable(scalable, seen & (marker_map.weights > 0))
 
-    frames, rows, owner = [], [], []
+    frames, used, owner = [], [], []
     for t, (Q, Z) in enumerate(zip(Qs, measured, strict=True)):
         ok = np.flatnonzero(np.isfinite(Q).all(axis=1))
-        # A static trial repeats one pose: its frames carry the information of a few, so only a
-        # few, spread by the sway, are used (otherwise its systematic errors count hundreds of times).
-        limit = options.static_frames if t == static else options.max_frames
-        if limit is not None:
-            ok = ok[farthest_frames(Q[ok], limit)]
-        frames.append(ok)
-        rows.append((Q[ok], Z[ok]))
+        if options.max_frames is not None and t != static:
+            ok = ok[farthest_frames(Q[ok], options.max_frames)]
+        frames.append(rows[t][ok])
+        used.append((Q[ok], Z[ok]))
         owner.append(np.full(len(ok), t))
-    Q_all = np.concatenate([r[0] for r in rows])
-    Z_all = np.concatenate([r[1] for r in rows])
+    Q_all = np.concatenate([u[0] for u in used])
+    Z_all = np.concatenate([u[1] for u in used])
     trial_of_frame = np.concatenate(owner)
 
     height_factor = None

@@ -64,6 +64,10 @@ def normal_equations(problem: CalibrationProblem, lin: Linearization, priors: bo
     Jt = J.transpose(0, 2, 1)
     H = Jt @ J
     gf = (Jt @ lin.e.reshape(F, 3 * M, 1))[..., 0]
+    if lin.rows.shape[1]:
+        Jr = lin.rows_jacobian
+        H += Jr.transpose(0, 2, 1) @ Jr
+        gf += (Jr.transpose(0, 2, 1) @ lin.rows[..., None])[..., 0]
     if lin.pose.shape[1]:
         vl = problem.v_limited
         inv = np.isfinite(problem.pose_target) / problem.priors.pose
