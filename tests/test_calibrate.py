@@ -124,12 +124,12 @@ def test_human_urdf_meshes_and_inertias_scale() -> None:
     assert after.find("visual/geometry/mesh").get("filename").startswith("package://")
 
 
-def test_derivatives_match_finite_differences(leg) -> None:
-    """∂e/∂δ (poses), ∂e/∂θ (scales) and ∂e/∂d (offsets) against central differences."""
-    skeleton, marker_map, _ = leg
+def _check_derivatives(skeleton: Skeleton, marker_map: MarkerMap) -> None:
+    """Every Jacobian of the problem (markers; coupling and task rows) against central differences
+    through ``pin.integrate`` (poses), θ (scales) and the offsets."""
     scalable = ScalableModel(skeleton, marker_map)
     rng = np.random.default_rng(5)
-    F, M = 3, len(marker_map.markers)
+    F, M, nv = 3, len(marker_map.markers), skeleton.model.nv
     lo, hi = -np.ones(skeleton.model.nq), np.ones(skeleton.model.nq)
     Q = np.array([pin.randomConfiguration(skeleton.model, lo, hi) for _ in range(F)])
     Z = rng.normal(size=(F, M, 3))
@@ -139,35 +139,68 @@ def test_derivatives_match_finite_differences(leg) -> None:
     lin = problem.linearize(state)
     w = problem.row_weights()[..., None]
 
-    def e(s: State) -> np.ndarray:
-        return np.nan_to_num(problem.residuals(s)[0]) * w
+    def residuals(s: State) -> tuple[np.ndarray, np.ndarray]:
+        kin, scales = problem.kinematics(s), problem.scales(s)
+        rows = [problem._frame_rows(kin, q, scales)[0] for q in s.Q] if problem.has_rows else []
+        return np.nan_to_num(problem.residuals(s)[0]) * w, np.array(rows).reshape(F, -1)
 
-    np.testing.assert_allclose(e(state), lin.e, atol=1e-12)
+    e0, rows0 = residuals(state)
+    np.testing.assert_allclose(e0, lin.e, atol=1e-12)
+    np.testing.assert_allclose(rows0, lin.rows, atol=1e-9)
     h = 1e-6
 
-    def central(move) -> np.ndarray:
+    def central(move) -> tuple[np.ndarray, np.ndarray]:
         plus, minus = state.copy(), state.copy()
         move(plus, h)
         move(minus, -h)
-        return (e(plus) - e(minus)) / (2 * h)
+        (ep, rp), (em, rm) = residuals(plus), residuals(minus)
+        return (ep - em) / (2 * h), (rp - rm) / (2 * h)
 
     scale = np.abs(lin.J).max()
+    row_scale = max(np.abs(lin.rows_jacobian).max(initial=0.0), 1.0)
     for f in range(F):
-        for v in range(skeleton.model.nv):
+        for v in range(nv):
             def pose(s: State, step: float, f=f, v=v) -> None:
-                s.Q[f] = pin.integrate(skeleton.model, state.Q[f], step * np.eye(skeleton.model.nv)[v])
-            np.testing.assert_allclose(central(pose)[f], lin.J[f, :, :, v], atol=1e-6 * scale)
+                s.Q[f] = pin.integrate(skeleton.model, state.Q[f], step * np.eye(nv)[v])
+            fd, fd_rows = central(pose)
+            np.testing.assert_allclose(fd[f], lin.J[f, :, :, v], atol=1e-6 * scale)
+            np.testing.assert_allclose(fd_rows[f], lin.rows_jacobian[f, :, v], atol=1e-6 * row_scale)
     for k in range(problem.n_theta):
         def factor(s: State, step: float, k=k) -> None:
             s.theta[k] += step
-        np.testing.assert_allclose(central(factor), lin.Gs[..., k], atol=1e-6 * scale)
+        fd, fd_rows = central(factor)
+        np.testing.assert_allclose(fd, lin.Gs[..., k], atol=1e-6 * scale)
+        np.testing.assert_allclose(fd_rows, lin.rows_globals[..., k], atol=1e-6 * row_scale)
     for m in range(M):
         for c in range(3):
             def offset(s: State, step: float, m=m, c=c) -> None:
                 s.offsets[m, c] += step
-            fd = central(offset)
+            fd, _ = central(offset)
             np.testing.assert_allclose(fd[:, m], lin.Gd[:, m, :, c], atol=1e-6 * scale)
             assert np.abs(np.delete(fd, m, axis=1)).max() < 1e-6 * scale
+
+
+def test_derivatives_match_finite_differences(leg) -> None:
+    """∂e/∂δ (poses), ∂e/∂θ (scales) and ∂e/∂d (offsets) against central differences."""
+    _check_derivatives(*leg[:2])
+
+
+def test_derivatives_with_couplings_of_an_imported_opensim_model(tmp_path: Path) -> None:
+    """The same on an imported OpenSim leg: couplings (a knee whose translations follow its angle,
+    scaled with the thigh) and coordinate tasks, besides the markers."""
+    import osim_models as om
+
+    from recon3d.osim import import_osim
+
+    (tmp_path / "leg.osim").write_text(om.leg_model())
+    import_osim(tmp_path / "leg.osim", tmp_path / "out")
+    skeleton = load_skeleton(tmp_path / "out" / "leg.urdf")
+    marker_map = load_marker_map(tmp_path / "out" / "leg.yaml")
+    assert marker_map.couplings
+    problem = CalibrationProblem(ScalableModel(skeleton, marker_map),
+                                 np.zeros((1, len(marker_map.markers), 3)), np.zeros(1, dtype=int))
+    assert len(problem._translation_couplings())
+    _check_derivatives(skeleton, marker_map)
 
 
 def test_schur_step_is_the_dense_gauss_newton_step(leg) -> None:

@@ -66,10 +66,16 @@ def calibration_report(result: CalibrationResult, urdf: Path, yaml_path: Path) -
 
 def registered_map_text(result: CalibrationResult, source: Path | None) -> str:
     """The registered map as YAML: the input map's document with each marker's position replaced
-    (names, frames, weights, ``fixed``, constraints and any other keys kept)."""
+    (names, frames, weights, ``fixed``, constraints and any other keys kept); the function of a
+    coupling that drives a translation is multiplied by its segment's factor."""
     doc: dict = {}
     if source is not None and source.is_file():
         doc = yaml.safe_load(source.read_text()) or {}
+    factors = result.problem.coupling_factors(result.state)
+    for entry in doc.get("constraints") or []:
+        if isinstance(entry, dict) and entry.get("type") == "coupling" and entry.get("joint") in factors:
+            entry["function"] = {"multiplier": {"scale": round(factors[entry["joint"]], 9),
+                                                "function": entry["function"]}}
     entries = doc.setdefault("markers", {})
     for spec in result.marker_map.markers:
         entry = entries.setdefault(spec.name, {"frame": spec.frame})

@@ -68,7 +68,8 @@ class Linearization(NamedTuple):
         Gs: ∂e/∂θ (F, M, 3, nθ).
         Gd: ∂e_m/∂d_m (F, M, 3, 3) (zero for fixed markers).
         pose: pose-prior residuals (F, nl) and their tangent columns are the limited joints'.
-        rows: per-frame coupling and coordinate-task residuals (F, k); ``rows_jacobian`` (F, k, nv).
+        rows: per-frame coupling and coordinate-task residuals (F, k); ``rows_jacobian`` (F, k, nv),
+            ``rows_globals`` (F, k, nθ).
         prior: global prior residuals (p,); ``prior_jacobian`` (p, nθ + 3M).
         cost: ½ of the squared norm of every residual.
     """
@@ -80,6 +81,7 @@ class Linearization(NamedTuple):
     pose: np.ndarray
     rows: np.ndarray
     rows_jacobian: np.ndarray
+    rows_globals: np.ndarray
     prior: np.ndarray
     prior_jacobian: np.ndarray
     cost: float
@@ -126,6 +128,7 @@ class CalibrationProblem:
         self.free = np.array([not m.fixed for m in markers])
         base = scalable.marker_map
         self.has_rows = bool(base.couplings or base.coordinates)
+        self._scaled_couplings = self._translation_couplings()
         self.marker_sigma = (np.full(self.M, self.priors.marker) if marker_sigma is None
                              else np.asarray(marker_sigma, dtype=float))
         self.limits = JointLimits.from_model(self.model)
@@ -143,6 +146,27 @@ class CalibrationProblem:
         self.n_global = self.n_theta + 3 * self.M
         self._prior_matrix(height_factor)
         self._local_basis = scalable.local_basis()
+
+    def _translation_couplings(self) -> np.ndarray:
+        """(row of Φ, q index, v index, segment) of each coupling that drives a translation
+        joint: its function's value [m] is a length of the parent segment, scaled with it."""
+        parent = {j.get("name"): j.find("parent").get("link")
+                  for j in self.scalable.xml.iter("joint") if j.find("parent") is not None}
+        out = []
+        offset = 3 * len(self.scalable.marker_map.constraints)
+        for i, c in enumerate(self.scalable.marker_map.couplings):
+            joint = self.model.joints[self.model.getJointId(c.joint)]
+            if joint.nq == 1 and joint.shortname().startswith("JointModelP") and c.joint in parent:
+                k = self.scalable.segments.of_link[parent[c.joint]]
+                out.append((offset + i, joint.idx_q, joint.idx_v, k))
+        return np.array(out, dtype=int).reshape(-1, 4)
+
+    def coupling_factors(self, state: State) -> dict[str, float]:
+        """Factor applied to the function of each translation coupling, by coupled joint name."""
+        s = self.scales(state)
+        offset = 3 * len(self.scalable.marker_map.constraints)
+        couplings = self.scalable.marker_map.couplings
+        return {couplings[row - offset].joint: float(s[k]) for row, _, _, k in self._scaled_couplings}
 
     def _prior_matrix(self, height_factor: float | None) -> None:
         """The global priors r = A x − b (x = [θ, offsets])."""
@@ -210,18 +234,28 @@ class CalibrationProblem:
         x = np.concatenate([state.theta, state.offsets.ravel()])
         return self.prior_A @ x - self.prior_b
 
-    def _frame_rows(self, kin: Kinematics, q: np.ndarray, ev: object = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Coupling (stiff) and coordinate-task residual rows of one frame and their Jacobian."""
+    def _frame_rows(self, kin: Kinematics, q: np.ndarray, s: np.ndarray, ev: object = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Coupling (stiff) and coordinate-task residual rows of one frame and their Jacobians
+        with respect to the pose (k, nv) and to the scale parameters (k, nθ). A translation
+        coupling q_j = f(q_of) becomes q_j = s_k f(q_of) (``_translation_couplings``)."""
         if ev is None:
-            phi, phi_jac = kin.constraint_residual(q), None
+            phi, phi_jac = kin.constraint_residual(q), np.zeros((kin.n_phi, kin.nv))
         else:
-            phi, phi_jac = ev.phi, ev.phi_jacobian
+            phi, phi_jac = ev.phi.copy(), ev.phi_jacobian.copy()
+        dphi_ds = np.zeros((len(phi), self.K))
+        for row, iq, iv, k in self._scaled_couplings:
+            f = q[iq] - phi[row]
+            phi[row] = q[iq] - s[k] * f
+            phi_jac[row] *= s[k]
+            phi_jac[row, iv] += 1.0 - s[k]
+            dphi_ds[row, k] = -f
         task, task_jac = kin.task_rows(q)
         rows = np.concatenate([COUPLING_STIFFNESS * phi, task])
-        if phi_jac is None:
-            return rows, np.empty((0, kin.nv))
-        return rows, np.vstack([COUPLING_STIFFNESS * phi_jac, task_jac])
+        jac = np.vstack([COUPLING_STIFFNESS * phi_jac, task_jac])
+        globals_jac = np.vstack([COUPLING_STIFFNESS * dphi_ds @ self.S,
+                                 np.zeros((len(task), self.n_theta))])
+        return rows, jac, globals_jac
 
     def residuals(self, state: State) -> tuple[np.ndarray, float]:
         """Raw marker residuals x − z [m] (F, M, 3), NaN where not seen, and the cost."""
@@ -231,7 +265,8 @@ class CalibrationProblem:
         e = np.nan_to_num(raw) * self.row_weights()[..., None]
         rows = 0.0
         if self.has_rows:
-            rows = sum(_sq(self._frame_rows(kin, q)[0]) for q in state.Q)
+            scales = self.scales(state)
+            rows = sum(_sq(self._frame_rows(kin, q, scales)[0]) for q in state.Q)
         cost = 0.5 * (float(np.sum(e * e)) + _sq(self._pose_residual(state.Q))
                       + _sq(self._prior_residual(state)) + rows)
         return raw, cost
@@ -245,12 +280,14 @@ class CalibrationProblem:
         R = np.empty((F, nj, 3, 3))
         n_rows = kin.n_phi + kin.n_tasks if self.has_rows else 0
         rows, rows_jac = np.zeros((F, n_rows)), np.zeros((F, n_rows, nv))
+        rows_globals = np.zeros((F, n_rows, self.n_theta))
+        scales = self.scales(state)
         for f, q in enumerate(state.Q):
             ev = kin.evaluate(q)
             X[f], J[f] = ev.markers, ev.marker_jacobian
             R[f] = [M.rotation for M in kin.data.oMi]
             if n_rows:
-                rows[f], rows_jac[f] = self._frame_rows(kin, q, ev)
+                rows[f], rows_jac[f], rows_globals[f] = self._frame_rows(kin, q, scales, ev)
         sc = self.scalable
         # Σ_i anc[m, i] R_parent(i) c_i  +  R_j ∂l/∂s, then through s = S θ.
         D = np.einsum("fiab,ibk->fiak", R[:, sc.parents], sc.joint_basis).reshape(F, nj, -1)
@@ -265,7 +302,8 @@ class CalibrationProblem:
         pose = self._pose_residual(state.Q)
         prior = self._prior_residual(state)
         cost = 0.5 * (float(np.sum(e * e)) + _sq(pose) + _sq(prior) + _sq(rows))
-        return Linearization(e, J, Gs, Gd, pose, rows, rows_jac, prior, self.prior_A, cost)
+        return Linearization(e, J, Gs, Gd, pose, rows, rows_jac, rows_globals, prior, self.prior_A,
+                             cost)
 
     def retract(self, state: State, dQ: np.ndarray, dtheta: np.ndarray, doffsets: np.ndarray) -> State:
         """The state moved by tangent steps ``dQ`` (F, nv) and global steps; joints kept in limits."""

@@ -64,10 +64,6 @@ def normal_equations(problem: CalibrationProblem, lin: Linearization, priors: bo
     Jt = J.transpose(0, 2, 1)
     H = Jt @ J
     gf = (Jt @ lin.e.reshape(F, 3 * M, 1))[..., 0]
-    if lin.rows.shape[1]:
-        Jr = lin.rows_jacobian
-        H += Jr.transpose(0, 2, 1) @ Jr
-        gf += (Jr.transpose(0, 2, 1) @ lin.rows[..., None])[..., 0]
     if lin.pose.shape[1]:
         vl = problem.v_limited
         inv = np.isfinite(problem.pose_target) / problem.priors.pose
@@ -91,6 +87,14 @@ def normal_equations(problem: CalibrationProblem, lin: Linearization, priors: bo
     for m in range(M):  # block diagonal: one 3 × 3 block per marker
         Hgg[nt + 3 * m : nt + 3 * m + 3, nt + 3 * m : nt + 3 * m + 3] = dd[m]
     gg = np.concatenate([Gs.T @ lin.e.ravel(), (Gd_m.transpose(0, 2, 1) @ e_m).ravel()])
+    if lin.rows.shape[1]:  # couplings and coordinate tasks: pose rows, scale columns
+        Jrt, Gr = lin.rows_jacobian.transpose(0, 2, 1), lin.rows_globals
+        H += Jrt @ lin.rows_jacobian
+        gf += (Jrt @ lin.rows[..., None])[..., 0]
+        B[:, :, :nt] += Jrt @ Gr
+        Grf = Gr.reshape(-1, nt)
+        Hgg[:nt, :nt] += Grf.T @ Grf
+        gg[:nt] += Grf.T @ lin.rows.ravel()
     if priors:
         A = lin.prior_jacobian
         Hgg += A.T @ A
