@@ -60,13 +60,12 @@ class CalibrationOptions:
         static_pose: joint angle [rad] per joint name for the static trial's frames ({} = all
             zero), or None (no prior).
         priors: prior standard deviations.
-        max_frames: at most this many frames per dynamic trial (evenly spread), or None.
+        max_frames: at most this many frames per trial (farthest-point in joint space), or None.
         static_frames: at most this many frames of the static trial.
         restarts: random restarts of a start frame in a bad basin.
         noise_rounds: re-weightings by the estimated trial noise.
-        stage_frames: dynamic frames of the first stage (spread over each trial; the start poses
-            them with the generic model, and the noise is estimated there); then every frame is
-            posed with the first stage's model and all are solved together.
+        stage_frames: frames of the first stage (spread in joint space; the noise is estimated
+            there), before every frame is solved together.
         lm_stage, lm: the solver settings of the two stages.
     """
 
@@ -139,13 +138,6 @@ class CalibrationResult:
 def _rms_mm(values: np.ndarray) -> float:
     finite = values[np.isfinite(values)]
     return float(1000 * np.sqrt(np.mean(finite**2))) if finite.size else float("nan")
-
-
-def _spread(n: int, count: int | None) -> np.ndarray:
-    """``count`` indices spread evenly over ``range(n)`` (all of them when None or ≥ n)."""
-    if count is None or count >= n:
-        return np.arange(n)
-    return np.unique(np.linspace(0, n - 1, count).round().astype(int))
 
 
 def farthest_frames(Q: np.ndarray, count: int) -> np.ndarray:
@@ -325,49 +317,52 @@ def calibrate(
     tracker = PoseTracker(kin0, start_map.weights, restarts=options.restarts)
     # A static trial repeats one pose: its frames carry the information of a few, so only a few,
     # spread over the trial, are used (otherwise its systematic errors count hundreds of times).
-    rows = [_static_rows(Z, options.static_frames) if t == static
-            else _spread(len(Z), options.max_frames) for t, Z in enumerate(measured)]
+    rows = [_static_rows(Z, options.static_frames) if t == static else np.arange(len(Z))
+            for t, Z in enumerate(measured)]
     measured = [Z[r] for Z, r in zip(measured, rows, strict=True)]
-    # Stage 1 takes frames spread over each trial (all the static ones), ≈ stage_frames in all.
-    dynamic = sum(len(Z) for t, Z in enumerate(measured) if t != static)
-    stage = [np.arange(len(Z)) if t == static else
-             _spread(len(Z), max(1, round(options.stage_frames * len(Z) / max(dynamic, 1))))
-             for t, Z in enumerate(measured)]
     Qs, before = [], []
-    for trial, Z, idx in zip(trials, measured, stage, strict=True):
-        Q, _ = tracker.track(Z[idx])
+    for trial, Z in zip(trials, measured, strict=True):
+        Q, _ = tracker.track(Z)
         if not np.isfinite(Q).all(axis=1).any():
             raise Recon3dError(f"{trial.source}: no frame has enough visible markers of map "
                                f"{marker_map.source}")
         Qs.append(Q)
-        before.append(_rms_mm(np.linalg.norm(kin0.marker_trajectory(Q) - Z[idx], axis=2)[:, positioned]))
-    markers = _place_unpositioned(kin0, list(marker_map.markers), Qs,
-                                  [Z[idx] for Z, idx in zip(measured, stage, strict=True)])
+        before.append(_rms_mm(np.linalg.norm(kin0.marker_trajectory(Q) - Z, axis=2)[:, positioned]))
+    markers = _place_unpositioned(kin0, list(marker_map.markers), Qs, measured)
     registered_input = replace(marker_map, markers=tuple(markers))
     scalable = ScalableModel(skeleton, registered_input)
+
+    frames, used, owner = [], [], []
+    for t, (Q, Z) in enumerate(zip(Qs, measured, strict=True)):
+        ok = np.flatnonzero(np.isfinite(Q).all(axis=1))
+        if options.max_frames is not None and t != static:
+            ok = ok[farthest_frames(Q[ok], options.max_frames)]
+        frames.append(rows[t][ok])
+        used.append((Q[ok], Z[ok]))
+        owner.append(np.full(len(ok), t))
+    Q_all = np.concatenate([u[0] for u in used])
+    Z_all = np.concatenate([u[1] for u in used])
+    trial_of_frame = np.concatenate(owner)
+
     height_factor = None
     if options.height is not None:
         height_factor = options.height / model_height(Kinematics(skeleton, registered_input))
     limits_names = JointLimits.from_model(skeleton.model).names
-    target = None
+    pose_target = None
     if options.static_pose is not None and static is not None:
         target = _pose_target(limits_names, options.static_pose)
+        pose_target = np.where((trial_of_frame == static)[:, None], target[None, :], np.nan)
     marker_sigma = np.where(positioned, options.priors.marker, 1.0)
 
-    def problem_of(Qs: list[np.ndarray], frames: list[np.ndarray]) -> tuple[CalibrationProblem, np.ndarray]:
-        """The problem over ``frames`` (per trial, indices into ``measured``) solved in ``Qs``."""
-        ok = [np.isfinite(Q).all(axis=1) for Q in Qs]
-        owner = np.concatenate([np.full(k.sum(), t) for t, k in enumerate(ok)])
-        Z = np.concatenate([measured[t][f[k]] for t, (f, k) in enumerate(zip(frames, ok, strict=True))])
-        pose = None
-        if target is not None:
-            pose = np.where((owner == static)[:, None], target[None, :], np.nan)
-        problem = CalibrationProblem(scalable, Z, owner, options.scale, options.priors,
-                                     height_factor, pose, marker_sigma)
-        return problem, np.concatenate([Q[k] for Q, k in zip(Qs, ok, strict=True)])
+    def problem_of(rows: np.ndarray) -> CalibrationProblem:
+        target = None if pose_target is None else pose_target[rows]
+        return CalibrationProblem(scalable, Z_all[rows], trial_of_frame[rows], options.scale,
+                                  options.priors, height_factor, target, marker_sigma)
 
-    problem, Q_stage = problem_of(Qs, stage)
-    state = problem.initial_state(Q_stage, height_factor)
+    # Stage 1: the frames most spread in joint space, with the noise of each trial estimated.
+    sub = farthest_frames(Q_all, options.stage_frames)
+    problem = problem_of(sub)
+    state = problem.initial_state(Q_all[sub], height_factor)
     iterations = 0
     for _ in range(options.noise_rounds):
         solution = levenberg_marquardt(problem, state, options.lm_stage)
@@ -375,17 +370,14 @@ def calibrate(
         changed = _estimate_noise(problem, state)
         if changed < 0.1:
             break
-    # Stage 2: every frame, posed with the stage-1 model, with the stage-1 noise estimates.
-    every = [np.arange(len(Z)) for Z in measured]
-    if any(len(idx) < len(f) for idx, f in zip(stage, every, strict=True)):
+    # Stage 2: every frame, from the stage-1 parameters, with the stage-1 noise estimates.
+    if len(sub) < len(Q_all):
         sigma = problem.sigma
-        tracker = PoseTracker(problem.kinematics(state), marker_map.weights, restarts=options.restarts)
-        Qs = [tracker.track(Z)[0] for Z in measured]
-        problem, Q_every = problem_of(Qs, every)
+        problem = problem_of(np.arange(len(Q_all)))
         problem.sigma = sigma
-        state = State(Q_every, state.theta, state.offsets)
-    else:
-        every = stage
+        Q_start = Q_all.copy()
+        Q_start[sub] = state.Q
+        state = State(Q_start, state.theta, state.offsets)
     solution = levenberg_marquardt(problem, state, options.lm)
     state, iterations = solution.state, iterations + solution.iterations
     scales = problem.scales(state)
@@ -396,8 +388,6 @@ def calibrate(
     residuals = np.linalg.norm(raw, axis=2)
     registered = problem.marker_map(state)
     moved = np.where(positioned, np.linalg.norm(state.offsets, axis=1), np.nan)
-    trial_of_frame = problem.trial_of_frame
-    frames = [rows[t][every[t][np.isfinite(Q).all(axis=1)]] for t, Q in enumerate(Qs)]
     fits = [TrialFit(trial.source, idx, b, _rms_mm(residuals[trial_of_frame == t]), t == static)
             for t, (trial, idx, b) in enumerate(zip(trials, frames, before, strict=True))]
     return CalibrationResult(
