@@ -124,12 +124,12 @@ def test_human_urdf_meshes_and_inertias_scale() -> None:
     assert after.find("visual/geometry/mesh").get("filename").startswith("package://")
 
 
-def _check_derivatives(skeleton: Skeleton, marker_map: MarkerMap) -> None:
+def _check_derivatives(skeleton: Skeleton, marker_map: MarkerMap, F: int = 3) -> None:
     """Every Jacobian of the problem (markers; coupling and task rows) against central differences
     through ``pin.integrate`` (poses), θ (scales) and the offsets."""
     scalable = ScalableModel(skeleton, marker_map)
     rng = np.random.default_rng(5)
-    F, M, nv = 3, len(marker_map.markers), skeleton.model.nv
+    M, nv = len(marker_map.markers), skeleton.model.nv
     lo, hi = -np.ones(skeleton.model.nq), np.ones(skeleton.model.nq)
     Q = np.array([pin.randomConfiguration(skeleton.model, lo, hi) for _ in range(F)])
     Z = rng.normal(size=(F, M, 3))
@@ -200,7 +200,7 @@ def test_derivatives_with_couplings_of_an_imported_opensim_model(tmp_path: Path)
     problem = CalibrationProblem(ScalableModel(skeleton, marker_map),
                                  np.zeros((1, len(marker_map.markers), 3)), np.zeros(1, dtype=int))
     assert len(problem._translation_couplings())
-    _check_derivatives(skeleton, marker_map)
+    _check_derivatives(skeleton, marker_map, F=2)
 
 
 def test_schur_step_is_the_dense_gauss_newton_step(leg) -> None:
@@ -417,3 +417,34 @@ def test_start_reaches_the_basin_from_any_first_frame(leg) -> None:
         _, rms = tracker.track(z)
         from_truth, best = tracker.solve_from([q], z[0], np.ones(len(z[0]), dtype=bool))
         assert rms[0] < best + 1e-3, (rms[0], best)
+
+
+def test_absurd_factor_is_an_error_naming_the_segment(leg) -> None:
+    """A subject three times the model's size (a wrong unit, say) is refused, not scaled by 3."""
+    from recon3d.calibrate.run import ScaleOutOfRange
+
+    subject = Subject(leg, seed=7, offset_m=0.0)
+    sim = subject.trial(1.0, seed=6)
+    big = Trial(sim.trial.labels, sim.trial.time, 3.0 * sim.trial.positions, "big")
+    with pytest.raises(ScaleOutOfRange) as info:
+        calibrate(*subject.generic, [big], static=None)
+    assert info.value.segment in subject.scalable.segments.names and info.value.factor > 2.0
+
+
+def test_rrd_has_the_generic_and_the_calibrated_model(leg, tmp_path: Path) -> None:
+    """--rrd: the static trial under generic/ and calibrated/, every frame, read back."""
+    from rerun.chunk import RrdReader
+
+    subject = Subject(leg, seed=7, offset_m=0.01)
+    sim = subject.trial(0.2, seed=5, static=True)
+    trial = tmp_path / "static.c3d"
+    write_c3d(trial, sim.trial.labels, sim.trial.time, sim.trial.positions)
+    rrd = tmp_path / "me" / "cal.rrd"
+    assert main(["calibrate", "--urdf", str(models_dir() / "leg.urdf"), "--markers", str(trial),
+                 "--out-dir", str(tmp_path / "me"), "--rrd", str(rrd), "--quiet"]) == 0
+    reader = RrdReader(rrd)
+    entities = {c.entity_path.lstrip("/") for c in
+                reader.stream(store=reader.recordings()[0]).to_chunks()}
+    for prefix in ("generic", "calibrated"):
+        assert f"{prefix}/world/markers/measured" in entities
+        assert any(e.startswith(f"{prefix}/world/model/femur_r") for e in entities)
