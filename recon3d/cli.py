@@ -372,9 +372,9 @@ def _static_pose(value: str | None) -> dict[str, float] | None:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``recon3d calibrate``: scale factors, registered markers; writes the subject's files."""
-    from .calibrate.output import summary, write_calibration
+    from .calibrate.output import calibration_outputs, summary, write_calibration
     from .calibrate.problem import SCALE_MODES
-    from .calibrate.run import CalibrationOptions, calibrate
+    from .calibrate.run import CalibrationOptions, calibrate, is_static
     from .io import read_trial
 
     if args.scale not in SCALE_MODES:
@@ -382,19 +382,22 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if not args.name or Path(args.name).name != args.name:
         raise Recon3dError(f"--name {args.name!r} must be a plain file stem")
     out_dir = Path(args.out_dir)
-    in_out_dir = args.rrd is not None and Path(args.rrd).parent.resolve() == out_dir.resolve()
-    rrd = Path(args.rrd) if in_out_dir else _check_output(args.rrd, "--rrd")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise Recon3dError(f"--out-dir {out_dir}: not a folder")
+    inputs = {"--markers": args.markers, **{f"--trials {t}": t for t in args.trials},
+              **_model_inputs(args)}
+    rrd = Path(args.rrd) if args.rrd else None
+    if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
+        OutputSet(inputs, calibration_outputs(out_dir, args.name, rrd))
+    elif rrd is not None and rrd.parent.resolve() != out_dir.resolve():
+        OutputSet(inputs, {"--rrd": rrd})
     options = CalibrationOptions(scale=args.scale, height=args.height, mass=args.mass,
                                  static_pose=_static_pose(args.static_pose))
     skeleton = load_skeleton(args.urdf, root=args.root)
-    map_path = Path(args.map) if args.map else default_map_path(resolve_urdf(args.urdf), args.urdf)
+    map_path = _map_path(args)
     marker_map = load_marker_map(map_path, positions_required=False)
     marker_map.validate(skeleton.model)
     trials = [read_trial(path) for path in [args.markers, *args.trials]]
-    if out_dir.exists() and not out_dir.is_dir():
-        raise Recon3dError(f"--out-dir {out_dir}: not a folder")
-    from .calibrate.run import is_static
-
     static = 0 if is_static(trials[0]) else None
     if options.static_pose is not None and static is None:
         raise Recon3dError(f"--static-pose: {args.markers} is not a static trial (its markers move)")
@@ -403,17 +406,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise Recon3dError(f"--out-dir {out_dir}: cannot create it ({exc.strerror})") from None
-    written = write_calibration(result, out_dir, args.name, mass=args.mass, map_source=map_path)
-    if rrd is not None:
-        from .calibrate.record import record_calibration
-
-        try:
-            record_calibration(result, trials[0], written[0], rrd)
-        except Recon3dError:
-            for path in written:  # all or nothing
-                path.unlink(missing_ok=True)
-            raise
-        written.append(rrd)
+    written = write_calibration(result, out_dir, args.name, mass=args.mass, map_source=map_path,
+                                inputs=inputs, rrd=rrd, static=trials[0])
     _say(args, f"{summary(result)}\nwrote {', '.join(map(str, written))}\n"
                f"next: recon3d fit --urdf {written[0]} --markers TRIAL.c3d")
     return 0

@@ -3,7 +3,6 @@ NAME.calibration.json (scales, marker registration, residuals, what the priors h
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 from pathlib import Path
@@ -12,7 +11,8 @@ import numpy as np
 import yaml
 
 from ..exceptions import Recon3dError
-from ..io.atomic import atomic_path
+from ..io.outputs import OutputSet
+from ..trial import Trial
 from .run import CalibrationResult
 from .urdf_writer import absolute_mesh_paths, write_urdf
 
@@ -90,28 +90,39 @@ def registered_map_text(result: CalibrationResult, source: Path | None) -> str:
     return header + "\n".join(lines) + "\n" + tail
 
 
-def write_calibration(result: CalibrationResult, out_dir: Path, name: str, *,
-                      mass: float | None = None, map_source: Path | None = None) -> list[Path]:
-    """Write OUT_DIR/NAME.urdf, NAME.yaml and NAME.calibration.json; on any failure none is left.
+def calibration_outputs(out_dir: Path, name: str, rrd: Path | None = None) -> dict[str, Path | None]:
+    """Option → path of every file ``calibrate`` writes."""
+    return {f"--out-dir {name}.urdf": out_dir / f"{name}.urdf",
+            f"--out-dir {name}.yaml": out_dir / f"{name}.yaml",
+            f"--out-dir {name}.calibration.json": out_dir / f"{name}.calibration.json",
+            "--rrd": rrd}
 
-    Returns the three paths."""
+
+def write_calibration(result: CalibrationResult, out_dir: Path, name: str, *,
+                      mass: float | None = None, map_source: Path | None = None,
+                      inputs: dict[str, Path | None] | None = None, rrd: Path | None = None,
+                      static: Trial | None = None) -> list[Path]:
+    """Write OUT_DIR/NAME.urdf, NAME.yaml, NAME.calibration.json (and the ``rrd`` recording of
+    the ``static`` trial); on any failure none is left. Returns the paths written."""
+    outputs = OutputSet(inputs or {}, calibration_outputs(out_dir, name, rrd))
+    urdf_key, yaml_key, json_key = (f"--out-dir {name}{s}" for s in (".urdf", ".yaml", ".calibration.json"))
     urdf, yaml_path = out_dir / f"{name}.urdf", out_dir / f"{name}.yaml"
-    report = out_dir / f"{name}.calibration.json"
     root = result.scalable.urdf(np.array(list(result.scales.values())), mass)
     absolute_mesh_paths(root, Path(result.scalable.skeleton.urdf).resolve().parent)
     text = registered_map_text(result, map_source)
     content = json.dumps(calibration_report(result, urdf, yaml_path), indent=2)
-    with contextlib.ExitStack() as stack:
-        tmp_urdf = stack.enter_context(atomic_path(urdf))
-        tmp_yaml = stack.enter_context(atomic_path(yaml_path))
-        tmp_json = stack.enter_context(atomic_path(report))
+    with outputs.commit() as tmp:
         try:
-            write_urdf(tmp_urdf, root)
-            tmp_yaml.write_text(text)
-            tmp_json.write_text(content + "\n")
+            write_urdf(tmp[urdf_key], root)
+            tmp[yaml_key].write_text(text)
+            tmp[json_key].write_text(content + "\n")
         except OSError as exc:
             raise Recon3dError(f"{out_dir}: cannot write ({exc.strerror or exc})") from None
-    return [urdf, yaml_path, report]
+        if "--rrd" in tmp:
+            from .record import record_calibration
+
+            record_calibration(result, static, tmp[urdf_key], tmp["--rrd"])
+    return outputs.paths()
 
 
 def summary(result: CalibrationResult, most: int = 5) -> str:

@@ -10,7 +10,6 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ..exceptions import Recon3dError
-from ..io.atomic import atomic_path
 from ..kinematics import Kinematics
 from ..model import Skeleton, load_skeleton
 from ..pipeline import measured_in_map_order
@@ -35,27 +34,26 @@ class _Prefixed:
 
 
 def record_calibration(result: CalibrationResult, static: Trial, urdf: Path, rrd: Path) -> None:
-    """Write ``rrd``: ``static`` fitted with the generic model (left) and the calibrated model
-    written at ``urdf`` (right), every frame of the trial."""
+    """Write ``rrd`` (the caller makes it atomic): ``static`` fitted with the generic model (left)
+    and the calibrated model written at ``urdf`` (right), every frame of the trial."""
     generic = result.scalable.skeleton
     calibrated = load_skeleton(urdf, root=generic.root)
     views = []
     rec = rr.RecordingStream(APPLICATION_ID)
     try:
-        with atomic_path(rrd) as tmp:
-            rec.save(tmp)
-            rec.send_recording_name(f"{Path(static.source).stem} calibration")
-            for prefix, skeleton, marker_map in (
-                    ("generic", generic, result.scalable.marker_map),
-                    ("calibrated", calibrated, result.marker_map)):
-                kin = Kinematics(Skeleton(skeleton.model, skeleton.urdf, skeleton.root), marker_map)
-                measured = measured_in_map_order(static, match_markers(marker_map.names, static))
-                Q, _ = PoseTracker(kin, marker_map.weights, restarts=2).track(measured)
-                log_reconstruction(_Prefixed(rec, prefix), kin, load_geometry(skeleton.urdf),
-                                   static.time, measured, np.asarray(Q))
-                views.append(rrb.Spatial3DView(origin=f"{prefix}/world", name=f"{prefix} model"))
-            rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(*views)))
-            rec.flush()
-            rec.disconnect()
+        rec.save(rrd)
+        rec.send_recording_name(f"{Path(static.source).stem} calibration")
+        for prefix, skeleton, marker_map in (
+                ("generic", generic, result.scalable.marker_map),
+                ("calibrated", calibrated, result.marker_map)):
+            kin = Kinematics(Skeleton(skeleton.model, skeleton.urdf, skeleton.root), marker_map)
+            measured = measured_in_map_order(static, match_markers(marker_map.names, static))
+            Q, _ = PoseTracker(kin, marker_map.weights, restarts=2).track(measured)
+            log_reconstruction(_Prefixed(rec, prefix), kin, load_geometry(skeleton.urdf),
+                               static.time, measured, np.asarray(Q))
+            views.append(rrb.Spatial3DView(origin=f"{prefix}/world", name=f"{prefix} model"))
+        rec.send_blueprint(rrb.Blueprint(rrb.Horizontal(*views)))
+        rec.flush()
+        rec.disconnect()
     except (RuntimeError, OSError) as exc:
         raise Recon3dError(f"rerun could not record ({exc})") from None
