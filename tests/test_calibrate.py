@@ -203,6 +203,46 @@ def test_derivatives_with_couplings_of_an_imported_opensim_model(tmp_path: Path)
     _check_derivatives(skeleton, marker_map, F=2)
 
 
+def test_imported_model_calibrated_result_keeps_its_couplings(tmp_path: Path) -> None:
+    """An imported OpenSim leg seen 10 % larger (every length, the knee's coupled translations
+    too): the factor is found, and the result's map (in memory and written) carries the scaled
+    couplings, so its kinematics meet Φ = 0 at the calibrated poses and fit the trial."""
+    import osim_models as om
+
+    from recon3d.osim import import_osim
+
+    (tmp_path / "leg.osim").write_text(om.leg_model())
+    import_osim(tmp_path / "leg.osim", tmp_path / "out")
+    skeleton = load_skeleton(tmp_path / "out" / "leg.urdf")
+    marker_map = load_marker_map(tmp_path / "out" / "leg.yaml")
+    model, kin = skeleton.model, Kinematics(skeleton, marker_map)
+    rng = np.random.default_rng(4)
+    Q = np.array([pin.neutral(model) for _ in range(40)])
+    Q[:, 7:] = rng.uniform(-0.5, 0.1, (40, model.nq - 7))
+    Q[:, :3] = rng.uniform(-0.2, 0.2, (40, 3)) + [0.0, 0.0, 1.0]
+    for _ in range(2):  # the coupled joints follow their leaders (a leader may be coupled too)
+        for c in marker_map.couplings:
+            j, of = (model.joints[model.getJointId(n)].idx_q for n in (c.joint, c.of))
+            Q[:, j] = [c.function.value(x) for x in Q[:, of]]
+    assert max(np.abs(kin.constraint_residual(q)).max() for q in Q) < 1e-12
+    sim = simulate(kin, Q, RATE, noise_m=0.001, seed=6)
+    trial = Trial(sim.trial.labels, sim.trial.time, 1.1 * sim.trial.positions, "big")
+    result = calibrate(skeleton, marker_map, [trial], static=None,
+                       options=CalibrationOptions(scale="uniform"))
+    assert all(abs(s - 1.1) < 0.01 for s in result.scales.values())
+    phi = [np.abs(result.kinematics().constraint_residual(q)).max() for q in result.state.Q]
+    assert max(phi) < 1e-4  # the generic couplings would leave 10 % of each coupled translation
+    written = load_marker_map(write_calibration(result, tmp_path / "out", "me",
+                                                map_source=tmp_path / "out" / "leg.yaml")[1])
+    x = rng.uniform(-1.0, 0.1, 5)
+    for mine, theirs in zip(result.marker_map.couplings, written.couplings, strict=True):
+        np.testing.assert_allclose([mine.function.value(v) for v in x],
+                                   [theirs.function.value(v) for v in x], atol=1e-8)
+    fit = run_fit(result.skeleton(), result.marker_map, trial)
+    assert len(fit.failed) == 0
+    assert np.sqrt(np.nanmean(fit.residuals**2)) < 1.2 * np.sqrt(3) * 0.0011
+
+
 def test_schur_step_is_the_dense_gauss_newton_step(leg) -> None:
     """The Schur-complement step solves the full (poses + globals) damped normal equations."""
     subject = Subject(leg, seed=1, offset_m=0.01)

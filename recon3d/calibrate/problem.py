@@ -27,6 +27,7 @@ from ..kinematics import Kinematics
 from ..limits import JointLimits
 from ..markers import MarkerMap, MarkerSpec
 from ..model import Skeleton
+from ..osim.functions import Multiplier
 from .scaling import ScalableModel
 
 SCALE_MODES = ("segments", "uniform", "none")
@@ -213,6 +214,15 @@ class CalibrationProblem:
         specs = tuple(MarkerSpec(m.name, m.frame, p, m.weight, m.fixed)
                       for m, p in zip(base.markers, positions, strict=True))
         return replace(base, markers=specs)
+
+    def registered_map(self, state: State) -> MarkerMap:
+        """The map the calibrated model is fitted with: ``marker_map(state)`` with the function of
+        each translation coupling multiplied by its segment's factor (as the written map has it)."""
+        factors = self.coupling_factors(state)
+        base = self.marker_map(state)
+        couplings = tuple(replace(c, function=Multiplier(factors[c.joint], c.function))
+                          if c.joint in factors else c for c in base.couplings)
+        return replace(base, couplings=couplings)
 
     def kinematics(self, state: State) -> Kinematics:
         """Kinematics of the scaled model with the registered markers."""

@@ -103,7 +103,8 @@ class CalibrationResult:
         scalable: the generic model as a function of the factors.
         problem: the joint problem solved; ``state`` its solution.
         scales: factor of every segment.
-        marker_map: the registered map (positions [m] in the map frames).
+        marker_map: the registered map (positions [m] in the map frames; translation couplings
+            multiplied by their segment's factor).
         trials: per trial, the frames used and the marker RMS before/after.
         residuals: |model − measured marker| [m] of the frames used (F, M), NaN = unseen.
         moved: distance [m] of each registered marker from its map position scaled with its
@@ -127,8 +128,8 @@ class CalibrationResult:
     seconds: float = 0.0
 
     def kinematics(self) -> Kinematics:
-        """Kinematics of the calibrated model and map."""
-        return self.problem.kinematics(self.state)
+        """Kinematics of the calibrated model and map (translation couplings scaled)."""
+        return Kinematics(self.problem.kinematics(self.state).skeleton, self.marker_map)
 
     def skeleton(self) -> Skeleton:
         """The calibrated model."""
@@ -386,7 +387,7 @@ def calibrate(
             raise ScaleOutOfRange(name, float(s))
     raw, _ = problem.residuals(state)
     residuals = np.linalg.norm(raw, axis=2)
-    registered = problem.marker_map(state)
+    registered = problem.registered_map(state)
     moved = np.where(positioned, np.linalg.norm(state.offsets, axis=1), np.nan)
     fits = [TrialFit(trial.source, idx, b, _rms_mm(residuals[trial_of_frame == t]), t == static)
             for t, (trial, idx, b) in enumerate(zip(trials, frames, before, strict=True))]
