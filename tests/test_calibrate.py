@@ -241,6 +241,25 @@ def test_imported_model_calibrated_result_keeps_its_couplings(tmp_path: Path) ->
     fit = run_fit(result.skeleton(), result.marker_map, trial)
     assert len(fit.failed) == 0
     assert np.sqrt(np.nanmean(fit.residuals**2)) < 1.2 * np.sqrt(3) * 0.0011
+    # Markers only (no factor column) with the coupling rows: factors 1, couplings held.
+    none = calibrate(skeleton, marker_map, [trial], static=None, options=CalibrationOptions(scale="none"))
+    assert set(none.scales.values()) == {1.0}
+    assert max(np.abs(none.kinematics().constraint_residual(q)).max() for q in none.state.Q) < 1e-4
+
+
+def test_only_the_ratios_of_the_marker_weights_count(leg) -> None:
+    """All weights × 10 (an OpenSim IK setup's 10 and 1) leave the calibration unchanged: the
+    priors are not weakened."""
+    subject = Subject(leg, seed=7, offset_m=0.010)
+    train = subject.trial(1.0, seed=8)
+    skeleton, marker_map = subject.generic
+    heavy = MarkerMap(tuple(MarkerSpec(m.name, m.frame, m.position, 10.0 * m.weight)
+                            for m in marker_map.markers))
+    options = CalibrationOptions(stage_frames=40)
+    one = calibrate(skeleton, marker_map, [train.trial], static=None, options=options)
+    ten = calibrate(skeleton, heavy, [train.trial], static=None, options=options)
+    np.testing.assert_allclose(list(ten.scales.values()), list(one.scales.values()), atol=1e-6)
+    np.testing.assert_allclose(ten.moved, one.moved, atol=1e-7)
 
 
 def test_schur_step_is_the_dense_gauss_newton_step(leg) -> None:

@@ -28,6 +28,7 @@ from ..limits import JointLimits
 from ..markers import MarkerMap, MarkerSpec
 from ..model import Skeleton
 from ..osim.functions import Multiplier
+from ..solvers.gauss_newton import weight_scale
 from .scaling import ScalableModel
 
 SCALE_MODES = ("segments", "uniform", "none")
@@ -125,7 +126,10 @@ class CalibrationProblem:
         self.trial_of_frame = np.asarray(trial_of_frame, dtype=int)
         self.n_trials = int(self.trial_of_frame.max(initial=0)) + 1
         self.sigma = np.full(self.n_trials, 0.01)
+        # Only the weights' ratios count (as in the fit): the priors keep their meaning for a map
+        # whose weights are 10 or 1000 (OpenSim IK setups).
         self.weights = np.array([m.weight for m in markers])
+        self.weights = self.weights * weight_scale(self.weights)
         self.free = np.array([not m.fixed for m in markers])
         base = scalable.marker_map
         self.has_rows = bool(base.couplings or base.coordinates)

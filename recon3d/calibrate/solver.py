@@ -92,7 +92,7 @@ def normal_equations(problem: CalibrationProblem, lin: Linearization, priors: bo
         H += Jrt @ lin.rows_jacobian
         gf += (Jrt @ lin.rows[..., None])[..., 0]
         B[:, :, :nt] += Jrt @ Gr
-        Grf = Gr.reshape(-1, nt)
+        Grf = Gr.reshape(lin.rows.size, nt)  # (not -1: nt is 0 with --scale none)
         Hgg[:nt, :nt] += Grf.T @ Grf
         gg[:nt] += Grf.T @ lin.rows.ravel()
     if priors:
