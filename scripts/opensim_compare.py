@@ -74,6 +74,33 @@ def read_table(path: Path) -> tuple[list[str], np.ndarray]:
     return names, np.array([row[: len(names)] for row in rows])
 
 
+def marker_rms_per_frame(residuals: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """OpenSim's per-frame marker RMS [mm] over the weighted markers (unweighted distances)."""
+    return 1000 * np.sqrt(np.nanmean(residuals[:, weights > 0] ** 2, axis=1))
+
+
+def coordinate_series(
+    info: dict, q_names: list[str], Q: np.ndarray, time: np.ndarray, reference: Path
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, str]]:
+    """Per OpenSim coordinate of the reference .mot: (recon3d, OpenSim, difference, unit) at the
+    frames of ``time`` inside the reference's time range; degrees for rotations, mm otherwise."""
+    names, values, rotational = opensim_coordinates(info, q_names, Q)
+    ref_names, ref = read_table(reference)
+    inside = (time >= ref[0, 0] - 1e-3) & (time <= ref[-1, 0] + 1e-3)
+    rows = [int(np.argmin(np.abs(ref[:, 0] - t))) for t in time[inside]]
+    ref = ref[rows]
+    assert np.abs(ref[:, 0] - time[inside]).max() < 2e-3, "reference rows do not match the trial"
+    out = {}
+    for i, coord in enumerate(names):
+        if coord not in ref_names:
+            continue
+        unit = 1.0 if rotational[i] else 1000.0
+        mine = (np.degrees(values[inside, i]) if rotational[i] else 1000 * values[inside, i])
+        theirs = ref[:, ref_names.index(coord)] * unit
+        out[coord] = (mine, theirs, mine - theirs, "deg" if rotational[i] else "mm")
+    return out
+
+
 def time_range(setup: Path) -> tuple[float, float]:
     text = next(ET.parse(setup).getroot().iter("time_range")).text
     lo, hi = (float(v) for v in text.split())
@@ -92,25 +119,12 @@ def compare(name: str, data: Path, out: Path, opensim_python: str | None) -> dic
     t0 = time.perf_counter()
     fit = run_fit(skeleton, marker_map, trial)
     wall = time.perf_counter() - t0
-    names, values, rotational = opensim_coordinates(result.info, skeleton.q_names, fit.q)
-    ref_names, ref = read_table(reference)
-    rows = [int(np.argmin(np.abs(ref[:, 0] - t))) for t in trial.time]
-    ref = ref[rows]
-    assert np.abs(ref[:, 0] - trial.time).max() < 2e-3, "reference rows do not match the trial"
-    coordinates = {}
-    for i, coord in enumerate(names):
-        if coord not in ref_names:
-            continue
-        mine = np.degrees(values[:, i]) if rotational[i] else 1000 * values[:, i]
-        theirs = ref[:, ref_names.index(coord)] * (1.0 if rotational[i] else 1000.0)
-        diff = mine - theirs
-        coordinates[coord] = {
-            "rms": float(np.sqrt(np.mean(diff**2))),
-            "max": float(np.abs(diff).max()),
-            "unit": "deg" if rotational[i] else "mm",
-        }
-    weighted = fit.residuals[:, marker_map.weights > 0]
-    ours = 1000 * np.sqrt(np.nanmean(weighted**2, axis=1))
+    coordinates = {
+        c: {"rms": float(np.sqrt(np.mean(d**2))), "max": float(np.abs(d).max()), "unit": unit}
+        for c, (_, _, d, unit) in coordinate_series(result.info, skeleton.q_names, fit.q, trial.time,
+                                                    reference).items()
+    }
+    ours = marker_rms_per_frame(fit.residuals, marker_map.weights)
     err_names, errors = read_table(rerun / "subject01_ik_marker_errors.sto")
     theirs = 1000 * errors[:, err_names.index("marker_error_RMS")]
     report = {
