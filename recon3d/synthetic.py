@@ -222,3 +222,44 @@ def crank_slider_motion(
     Q[:, model.idx_qs[coupler] : model.idx_qs[coupler] + 2] = np.c_[np.cos(phi3 - phi2), np.sin(phi3 - phi2)]
     Q[:, model.idx_qs[slider]] = tip_x + length * np.cos(phi3 + offset) - pin_at_zero[0]
     return Q
+
+
+def closest_markers(kin: Kinematics, q: np.ndarray) -> tuple[int, int]:
+    """The two markers (map indices) closest to each other at ``q``: the likeliest label swap."""
+    x = kin.marker_positions(q)
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    d[np.diag_indices_from(d)] = np.inf
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    return int(min(i, j)), int(max(i, j))
+
+
+def swap_labels(positions: np.ndarray, i: int, j: int, frames: slice) -> np.ndarray:
+    """Exchange markers i and j over ``frames`` in place; returns the faulty samples (n, m) bool."""
+    positions[frames, [i, j]] = positions[frames, [j, i]]
+    faulty = np.zeros(positions.shape[:2], dtype=bool)
+    faulty[frames, [i, j]] = True
+    return faulty & np.isfinite(positions).all(axis=2)
+
+
+def add_spikes(
+    positions: np.ndarray, fraction: float, low: float, high: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Move a ``fraction`` of the samples, each for one frame, by a random direction times a length
+    uniform in [``low``, ``high``] [m], in place; returns the faulty samples (n, m) bool."""
+    faulty = (rng.random(positions.shape[:2]) < fraction) & np.isfinite(positions).all(axis=2)
+    k = int(faulty.sum())
+    direction = rng.standard_normal((k, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    positions[faulty] += direction * rng.uniform(low, high, (k, 1))
+    return faulty
+
+
+def add_ghost(positions: np.ndarray, marker: int, frames: slice, distance: float,
+              rng: np.random.Generator) -> np.ndarray:
+    """Replace a marker over ``frames`` by a point ``distance`` [m] away in a fixed random direction
+    (a reflection taking its label), in place; returns the faulty samples (n, m) bool."""
+    direction = rng.standard_normal(3)
+    positions[frames, marker] += distance * direction / np.linalg.norm(direction)
+    faulty = np.zeros(positions.shape[:2], dtype=bool)
+    faulty[frames, marker] = True
+    return faulty & np.isfinite(positions).all(axis=2)

@@ -15,6 +15,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -23,6 +24,9 @@ from proxsuite import proxqp
 from ..kinematics import Kinematics
 from ..limits import JointLimits
 from .blas import one_blas_thread
+
+if TYPE_CHECKING:
+    from .robust import RobustSettings
 
 CONVERGED = "converged"
 _UNSATISFIABLE = "constraints cannot be satisfied"
@@ -79,6 +83,8 @@ class TrajectoryFit:
         at_limit: per frame, the joints at a limit.
         jumps: sudden changes detected and re-solved (frame, coordinate, size, resolved).
         solve_seconds: wall time of the solve alone [s].
+        outliers: marker samples left out (``robust.Outlier``); their residuals are NaN.
+        swaps: label exchanges undone (``robust.Swap``).
     """
 
     q: np.ndarray
@@ -88,6 +94,8 @@ class TrajectoryFit:
     at_limit: list[list[str]]
     jumps: list[dict] = field(default_factory=list)
     solve_seconds: float = 0.0
+    outliers: list = field(default_factory=list)
+    swaps: list = field(default_factory=list)
 
     @property
     def failed(self) -> np.ndarray:
@@ -330,6 +338,7 @@ def fit_trajectory(
     weights: np.ndarray,
     settings: GNSettings | None = None,
     progress: Callable[[int], None] | None = None,
+    robust: RobustSettings | None = None,
 ) -> TrajectoryFit:
     """Reconstruct every frame of a trial.
 
@@ -339,13 +348,18 @@ def fit_trajectory(
         weights: marker weights (m,).
         settings: solver options.
         progress: called with the number of frames done, now and then.
+        robust: outlier and swap handling (``robust.RobustSettings``; on by default).
 
     A frame with too few visible markers, or that does not converge, is a NaN row with its reason in
     ``status``; the next frame starts afresh. Each frame starts from the previous solution (a
     constant-velocity prediction would amplify the previous frames' noise and cost iterations).
     """
+    from .robust import RobustGate, RobustSettings
+
     settings = settings or GNSettings()
     solver = FrameSolver(kin, weights, settings)
+    robust = robust or RobustSettings()
+    gate = RobustGate(solver, robust) if robust.enabled else None
     model = kin.model
     n, m = positions.shape[:2]
     visible = np.all(np.isfinite(positions), axis=2) & (np.asarray(weights) > 0)[None, :]
@@ -359,6 +373,7 @@ def fit_trajectory(
     settled = 0
     prev = None
     t0 = time.perf_counter()
+    solve = gate.solve if gate else solver.solve
     for k in range(n):
         z, vis = positions[k], visible[k]
         if not enough[k] or (
@@ -367,18 +382,20 @@ def fit_trajectory(
             sol = FrameSolution(Q[k], 0, "too few visible markers", residuals[k], np.inf)
         elif prev is None:
             solver.reset()
-            sol = solver.solve(initial, z, vis)
+            sol = solve(initial, z, vis)
         else:
-            sol = solver.solve(prev, z, vis)
+            sol = solve(prev, z, vis)
             if sol.status == CONVERGED and not solver.observable(sol.q, vis):
                 sol.status = "too few visible markers"
         if sol.status == CONVERGED and prev is not None:
             step = np.abs(pin.difference(model, prev, sol.q))
             bad = step > np.maximum(settings.jump_factor * scale, settings.jump_floor)
             if settled >= 5 and bad.any():
-                sol, step = _resolve_jump(solver, sol, prev, z, vis, step, bad, k, jumps)
+                sol, step = _resolve_jump(solver, solve, sol, prev, z, vis, step, bad, k, jumps)
             scale += 0.1 * (step - scale) if settled >= 5 else (step - scale) / (settled + 1)
             settled += 1
+        if gate:
+            gate.accept(k, sol)
         status.append(sol.status)
         iterations[k] = sol.iterations
         if sol.status == CONVERGED:
@@ -392,13 +409,17 @@ def fit_trajectory(
         if progress is not None and (k % 256 == 255 or k == n - 1):
             progress(k + 1)
     seconds = time.perf_counter() - t0
-    return TrajectoryFit(
+    fit = TrajectoryFit(
         Q, status, iterations, residuals, solver.limits.at_limit_trajectory(Q), jumps, seconds
     )
+    if gate:
+        fit.outliers, fit.swaps = gate.outliers, gate.swaps
+    return fit
 
 
 def _resolve_jump(
     solver: FrameSolver,
+    solve: Callable[[np.ndarray, np.ndarray, np.ndarray], FrameSolution],
     sol: FrameSolution,
     prev: np.ndarray,
     z: np.ndarray,
@@ -409,7 +430,7 @@ def _resolve_jump(
     jumps: list[dict],
 ) -> tuple[FrameSolution, np.ndarray]:
     """Re-solve a frame whose solution jumped away from the previous one; keep the better fit."""
-    retry = solver.solve(prev, z, vis)
+    retry = solve(prev, z, vis)
     resolved = retry.status == CONVERGED and retry.cost < sol.cost - 1e-12
     if resolved:
         sol = retry

@@ -1,0 +1,328 @@
+"""Robust per-frame reconstruction: marker samples that do not fit the model are left out, swapped
+labels are exchanged back, and every decision is recorded.
+
+After a frame converges, each used marker i gets the leave-one-out statistic
+
+    t_i = ẽ_iᵀ (I₃ − H_ii)⁺ ẽ_i / σ²,    ẽ_i = √w_i e_i,
+
+with e_i = z_i − x_i(q) its residual [m], w_i its weight, σ the noise of a unit-weight marker and
+H_ii the 3×3 diagonal block of the hat matrix A (AᵀA)⁻¹ Aᵀ of the weighted marker Jacobian A = W^½ J N
+(N: the directions the loop closures allow). t_i is the squared distance between the measured marker
+and where the other markers put it, in units of its standard deviation: χ²(3) for a Gaussian sample.
+A marker left out is tested the same way with I₃ + H_ii (its predicted residual). The worst marker
+above K² (K = ``outlier_sigma``) is left out and the frame solved again from the same start, while
+the frame stays observable; when the two worst both exceed K², their labels are exchanged first and
+the exchange kept if both then fit. Exchanges and left-out markers carry over to the next frame, where
+they are tested again (a swap ends when the exchanged pair stops fitting and the original fits).
+
+σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
+accepted so far (the degrees-of-freedom correction of ``uncertainty.estimate_marker_noise``); before
+``MIN_DOF`` degrees of freedom are pooled, the frame's own median statistic over the median of χ²(3).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from ..kinematics import Kinematics
+from ..uncertainty import constraint_rank, loop_dimension, null_space
+from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
+
+OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
+MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
+MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
+# A converged frame passes without its Jacobian when every ẽ_iᵀ M_i ẽ_i is below SCREEN K² σ², M_i
+# measured at most REFRESH frames ago with the same markers (the margin covers its drift along the
+# motion); first from the residual norms alone (|ẽ_i|² λ_max(M_i)), then from the residual vectors.
+SCREEN = 0.8
+REFRESH = 50
+CHI2_3_MEDIAN = float(chi2.median(3))
+UNTESTABLE = 1e-6  # eigenvalues of I − H_ii below this: directions only marker i determines
+
+
+@dataclass(frozen=True)
+class RobustSettings:
+    """Outlier and swap handling of the Gauss–Newton fit (and the filters' innovation gate).
+
+    Attributes:
+        enabled: False restores plain least squares.
+        outlier_sigma: K, the threshold on the normalised residual √t (χ²(3) per marker).
+        marker_noise: σ [m] of a unit-weight marker; estimated from the trial when None.
+    """
+
+    enabled: bool = True
+    outlier_sigma: float = OUTLIER_SIGMA
+    marker_noise: float | None = None
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A marker sample left out: frame, marker index (map order), residual [m] and √t [σ]."""
+
+    frame: int
+    marker: int
+    residual_m: float
+    residual_sigma: float
+
+
+@dataclass
+class Swap:
+    """Two markers (map order) whose labels were exchanged from frame ``first`` to ``last``."""
+
+    markers: tuple[int, int]
+    first: int
+    last: int
+
+
+@dataclass(frozen=True)
+class FrameDecision:
+    """How a frame's solution used the measurements: ``labels`` (m,) measured row per map marker
+    (the identity without swaps), ``used`` (m,) markers in the solution, ``statistics`` (m,) t."""
+
+    labels: np.ndarray
+    used: np.ndarray
+    statistics: np.ndarray
+    residuals: np.ndarray
+
+
+def marker_statistics(
+    kin: Kinematics,
+    q: np.ndarray,
+    z: np.ndarray,
+    used: np.ndarray,
+    tested: np.ndarray,
+    sqrt_w: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unnormalised statistics σ² t (m,) [m²] and residual norms (m,) [m] at ``q``: leave-one-out for
+    the ``used`` markers, predicted residual for the ``tested`` ones left out; NaN elsewhere. Also
+    the matrices M_i = (I₃ ∓ H_ii)⁺ (m, 3, 3) of the statistic σ² t_i = ẽ_iᵀ M_i ẽ_i.
+
+    Args:
+        kin: kinematics of the model and marker map.
+        q: the frame's solution (nq,).
+        z: measured markers [m], world frame, (m, 3).
+        used: (m,) bool, markers the solution used.
+        tested: (m,) bool, markers left out to be tested.
+        sqrt_w: √ of the marker weights (m,).
+    """
+    ev = kin.evaluate(q)
+    e = (z - ev.markers) * sqrt_w[:, None]
+    J = ev.marker_jacobian * sqrt_w[:, None, None]
+    if len(ev.phi):
+        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
+        J = J @ N
+    A = J[used].reshape(-1, J.shape[2])
+    hat = (J @ np.linalg.inv(A.T @ A)) @ J.transpose(0, 2, 1)  # H_ii = J_i (AᵀA)⁻¹ J_iᵀ
+    hat[used] *= -1.0
+    hat[~(used | tested)] = 0.0
+    hat += np.eye(3)
+    values, vectors = np.linalg.eigh(hat)
+    inverse = np.where(values > UNTESTABLE, 1.0 / np.maximum(values, UNTESTABLE), 0.0)
+    M = (vectors * inverse[:, None, :]) @ vectors.transpose(0, 2, 1)
+    stat = np.einsum("ij,ijk,ik->i", e, M, e)
+    considered = used | tested
+    stat[~considered] = np.nan
+    residuals = np.linalg.norm(z - ev.markers, axis=1)
+    residuals[~considered] = np.nan
+    return stat, residuals, M
+
+
+class RobustGate:
+    """Per-frame gating around a ``FrameSolver``. ``solve`` is pure (it starts from the labels and
+    left-out markers of the last accepted frame, so a frame may be solved more than once);
+    ``accept`` commits the solution frame k keeps, records it and carries it to the next frame."""
+
+    def __init__(self, solver: FrameSolver, settings: RobustSettings) -> None:
+        self.solver = solver
+        self.settings = settings
+        self.kin = solver.kin
+        m = self.kin.n_markers
+        self.outliers: list[Outlier] = []
+        self.swaps: list[Swap] = []
+        self.identity = np.arange(m)
+        self.labels = self.identity
+        self.left_out = np.zeros(m, dtype=bool)
+        self.threshold = settings.outlier_sigma**2
+        self.max_left_out = max(2, m // 4)
+        self.weights = solver.sqrt_w**2
+        self._sum = 0.0  # pooled Σ w|e|² [m²]
+        self._dof = 0  # pooled degrees of freedom
+        self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
+        self._open: dict[tuple[int, int], Swap] = {}
+        self._dimension: int | None = None
+        self._screen: dict[bytes, tuple[int, np.ndarray, np.ndarray]] = {}
+        self._frame = 0
+        self._visible = np.zeros(m, dtype=bool)
+
+    def _sigma2(self, stat: np.ndarray | None = None, used: np.ndarray | None = None) -> float:
+        """σ² [m²] for the frame: given, pooled, or (``stat`` in m²) the frame's median statistic."""
+        if self.settings.marker_noise is not None:
+            return self.settings.marker_noise**2
+        if self._dof >= MIN_DOF or stat is None:
+            sigma2 = self._sum / max(self._dof, 1)
+        else:
+            sigma2 = float(np.median(stat[used])) / CHI2_3_MEDIAN if used.any() else 0.0
+        return max(sigma2, MIN_SIGMA**2)
+
+    def _statistics(
+        self, q: np.ndarray, z: np.ndarray, used: np.ndarray, tested: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Statistics t (m,) in units of σ² and residual norms [m]; the matrices of a frame without
+        left-out markers are kept for the screen."""
+        stat, res, M = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        if not tested.any():
+            factor = self.weights / (SCREEN * self.threshold)
+            largest = np.where(used, np.linalg.eigvalsh(M)[:, -1], 0.0) * factor
+            self._screen[used.tobytes()] = (self._frame, largest, M * factor[:, None, None])
+        return stat / self._sigma2(stat, used), res
+
+    def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
+        """Whether a converged frame without left-out markers has no t above K², from its residuals
+        and recent statistic matrices (no Jacobian)."""
+        if self.settings.marker_noise is None and self._dof < MIN_DOF:
+            return False
+        cached = self._screen.get(used.tobytes())
+        if cached is None or self._frame - cached[0] > REFRESH:
+            return False
+        sigma2 = self._sigma2()
+        if np.fmax.reduce(sol.residuals**2 * cached[1]) <= sigma2:  # NaN (unused) are skipped
+            return True
+        e = np.where(used[:, None], z - self.kin.marker_positions(sol.q), 0.0)
+        return bool(np.einsum("ij,ijk,ik->i", e, cached[2], e).max() <= sigma2)
+
+    def _can_leave_out(self, q0: np.ndarray, used: np.ndarray, i: int) -> bool:
+        """Whether marker i may be left out too: within the per-frame limit and still observable."""
+        trial = used.copy()
+        trial[i] = False
+        return int((self._visible & ~trial).sum()) <= self.max_left_out and self.solver.observable(q0, trial)
+
+    def solve(self, q0: np.ndarray, z: np.ndarray, visible: np.ndarray) -> FrameSolution:
+        """Solve one frame from ``q0`` with the measured ``z`` (m, 3) [m] and ``visible`` (m,),
+        leaving out and exchanging markers as described in the module's docstring."""
+        solver = self.solver
+        if self.labels is self.identity and not self.left_out.any():
+            self._visible = visible
+            sol = solver.solve(q0, z, visible)
+            if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
+                return self._decided(sol, None)  # the cheap path: one solve, no Jacobian
+            return self._robust(q0, z, visible, self.labels.copy(), visible.copy(), sol)
+        labels = self.labels.copy()
+        self._visible = visible[labels]
+        zl, used = z[labels], self._visible & ~self.left_out
+        if not solver.observable(q0, used):
+            used = self._visible.copy()
+        return self._robust(q0, zl, visible, labels, used, solver.solve(q0, zl, used))
+
+    def _robust(
+        self,
+        q0: np.ndarray,
+        zl: np.ndarray,
+        visible: np.ndarray,
+        labels: np.ndarray,
+        used: np.ndarray,
+        sol: FrameSolution,
+    ) -> FrameSolution:
+        """The gating loop from a first solution ``sol`` with ``used`` markers of ``zl`` (measured
+        rows in map order by ``labels``)."""
+        solver, K2 = self.solver, self.threshold
+        rejected = np.zeros_like(used)  # left out in this frame: not re-admitted in it
+        stat = np.full(len(zl), np.nan)
+        res = sol.residuals
+        for _ in range(2 * self.max_left_out + 2):
+            if sol.status != CONVERGED:
+                # Not converged: leave out the marker farthest from the model at the start.
+                far = np.linalg.norm(zl - self.kin.marker_positions(q0), axis=1)
+                far = np.where(used, far * solver.sqrt_w, -1.0)
+                i = int(np.argmax(far))
+                if far[i] < 0 or not self._can_leave_out(q0, used, i):
+                    break
+                used[i], rejected[i] = False, True
+                sol = solver.solve(q0, zl, used)
+                continue
+            left = self._visible & ~used
+            stat, res = self._statistics(sol.q, zl, used, left)
+            inside = np.where(used, stat, -np.inf)
+            order = np.argsort(inside)[::-1]
+            worst, second = int(order[0]), int(order[1])
+            if inside[worst] > K2:
+                if inside[second] > K2:
+                    swapped = self._try_exchange(q0, zl, used, worst, second)
+                    if swapped is not None:
+                        sol, zl = swapped
+                        labels[[worst, second]] = labels[[second, worst]]
+                        continue
+                if not self._can_leave_out(q0, used, worst):
+                    break
+                used[worst], rejected[worst] = False, True
+                sol = solver.solve(q0, zl, used)
+                continue
+            back = left & ~rejected & (np.nan_to_num(stat, nan=np.inf) <= K2)
+            if not back.any():
+                break
+            used |= back
+            sol = solver.solve(q0, zl, used)
+        sol.residuals = np.where(used, sol.residuals, np.nan)
+        return self._decided(sol, FrameDecision(labels, used, stat, res))
+
+    def _decided(self, sol: FrameSolution, decision: FrameDecision | None) -> FrameSolution:
+        self._decisions[id(sol)] = (sol, decision)
+        return sol
+
+    def _try_exchange(
+        self, q0: np.ndarray, zl: np.ndarray, used: np.ndarray, i: int, j: int
+    ) -> tuple[FrameSolution, np.ndarray] | None:
+        """The solution with the labels of markers i and j exchanged, when both then fit."""
+        zs = zl.copy()
+        zs[[i, j]] = zs[[j, i]]
+        sol = self.solver.solve(q0, zs, used)
+        if sol.status != CONVERGED:
+            return None
+        stat, _ = self._statistics(sol.q, zs, used, np.zeros_like(used))
+        return (sol, zs) if max(stat[i], stat[j]) <= self.threshold else None
+
+    def accept(self, k: int, sol: FrameSolution) -> None:
+        """Frame k keeps ``sol`` (one of this frame's ``solve`` results): record its left-out markers
+        and exchanges, carry them to the next frame, pool its residuals into σ."""
+        kept = self._decisions.get(id(sol))
+        self._decisions.clear()
+        self._frame = k + 1
+        if kept is None or sol.status != CONVERGED:
+            self.left_out[:] = False
+            return
+        decision = kept[1]
+        if decision is None:
+            used = self._visible
+        else:
+            used = decision.used
+            self.left_out = self._visible & ~used
+            for i in np.flatnonzero(self.left_out):
+                t = decision.statistics[i]
+                sigmas = float(np.sqrt(t)) if np.isfinite(t) else math.nan
+                self.outliers.append(Outlier(k, int(i), float(decision.residuals[i]), sigmas))
+            self._record_swaps(k, decision.labels)
+        if self.settings.marker_noise is None:
+            if self._dimension is None:
+                self._dimension = loop_dimension(self.kin, sol.q)
+            dof = 3 * int(used.sum()) - self._dimension
+            if dof > 0:
+                self._sum += float(self.weights[used] @ sol.residuals[used] ** 2)
+                self._dof += dof
+
+    def _record_swaps(self, k: int, labels: np.ndarray) -> None:
+        """Open a swap for every exchanged pair of ``labels``, close the ones that ended."""
+        changed = np.flatnonzero(labels != self.identity)
+        pairs = {(int(i), int(labels[i])) for i in changed if i < labels[i]}
+        for pair in list(self._open):
+            if pair not in pairs:
+                del self._open[pair]
+        for pair in pairs:
+            if pair in self._open:
+                self._open[pair].last = k
+            else:
+                self._open[pair] = swap = Swap(pair, k, k)
+                self.swaps.append(swap)
+        self.labels = labels if len(changed) else self.identity
