@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -14,6 +15,7 @@ from .model import Skeleton
 from .plausibility import check_units, check_weights, mask_implausible
 from .preflight import MarkerMatch, match_markers, require_markers
 from .solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
+from .solvers.robust import Outlier, RobustSettings, Swap, clean_positions
 from .trial import Trial
 
 METHODS = ("gn", "ukf", "smooth")
@@ -36,6 +38,8 @@ class FitResult:
         solve_seconds: time of the solve alone [s] (Gauss–Newton plus filter, no file IO).
         std: tangent-space standard deviations (n, nv) for ukf/smooth (GN: see ``uncertainty``).
         filter: the filter's result for ukf/smooth (noise values, diagnostics).
+        outliers: marker samples left out, by Gauss–Newton and (ukf/smooth) the innovation gate.
+        swaps: label exchanges undone.
     """
 
     method: str
@@ -50,6 +54,8 @@ class FitResult:
     solve_seconds: float
     std: np.ndarray | None = None
     filter: object | None = field(default=None, repr=False)
+    outliers: list[Outlier] = field(default_factory=list)
+    swaps: list[Swap] = field(default_factory=list)
 
     @property
     def skeleton(self) -> Skeleton:
@@ -102,6 +108,7 @@ def run_fit(
     settings: GNSettings | None = None,
     progress: Callable[[int], None] | None = None,
     match: MarkerMatch | None = None,
+    robust: RobustSettings | None = None,
 ) -> FitResult:
     """Reconstruct ``trial`` with ``method``.
 
@@ -115,6 +122,7 @@ def run_fit(
         settings: Gauss–Newton options.
         progress: called with the number of Gauss–Newton frames done.
         match: the map's markers matched to the trial, when already computed (pre-flight report).
+        robust: outlier and swap handling (on by default; σ from ``marker_noise`` when given).
 
     Unless ``trial.meta`` says it was done (``implausible``), the trial is checked first
     (``check_trial``) and coordinates that are non-finite or beyond any laboratory become missing
@@ -136,22 +144,28 @@ def run_fit(
     match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
     measured = measured_in_map_order(trial, match)
     weights = marker_map.weights
-    gn = fit_trajectory(kin, measured, weights, settings, progress)
+    robust = robust or RobustSettings()
+    if robust.marker_noise is None and marker_noise is not None:
+        robust = dataclasses.replace(robust, marker_noise=marker_noise)
+    gn = fit_trajectory(kin, measured, weights, settings, progress, robust)
     if len(gn.failed) == trial.n_frames:
         reasons = sorted(set(gn.status))
         raise Recon3dError(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})")
     if method == "gn":
         return FitResult(
-            method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn, gn.solve_seconds
+            method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn, gn.solve_seconds,
+            outliers=list(gn.outliers), swaps=list(gn.swaps),
         )
     from .solvers.ukf import run_filter
 
     rate = trial.rate
     if rate <= 0:
         raise Recon3dError(f"{trial.source}: the filters need at least two frames")
+    # The filter measures what Gauss–Newton kept (swaps undone, left-out samples removed).
+    used = clean_positions(measured, gn.swaps, gn.outliers)
     fr = run_filter(
         kin,
-        measured,
+        used,
         weights,
         rate,
         gn,
@@ -159,6 +173,7 @@ def run_fit(
         marker_noise=marker_noise,
         process_noise=process_noise,
         sample_times=trial.time,
+        outlier_sigma=robust.outlier_sigma if robust.enabled else None,
     )
     # Frames before the filter could start (no three solved Gauss–Newton frames yet) are NaN rows.
     status = [CONVERGED if np.isfinite(row).all() else "filter not started" for row in fr.q]
@@ -170,9 +185,11 @@ def run_fit(
         measured,
         fr.q,
         status,
-        marker_residuals(kin, fr.q, measured),
+        marker_residuals(kin, fr.q, clean_positions(used, [], list(fr.outliers))),
         gn,
         gn.solve_seconds + fr.solve_seconds,
         std=fr.std,
         filter=fr,
+        outliers=sorted([*gn.outliers, *fr.outliers], key=lambda o: (o.frame, o.marker)),
+        swaps=list(gn.swaps),
     )

@@ -61,12 +61,14 @@ class RobustSettings:
 
 @dataclass(frozen=True)
 class Outlier:
-    """A marker sample left out: frame, marker index (map order), residual [m] and √t [σ]."""
+    """A marker sample left out: frame, marker index (map order), residual [m], √t [σ], and the
+    ``stage`` that left it out (``gn``, or ``filter`` for the innovation gate)."""
 
     frame: int
     marker: int
     residual_m: float
     residual_sigma: float
+    stage: str = "gn"
 
 
 @dataclass
@@ -326,3 +328,21 @@ class RobustGate:
                 self._open[pair] = swap = Swap(pair, k, k)
                 self.swaps.append(swap)
         self.labels = labels if len(changed) else self.identity
+
+
+def undo_swaps(positions: np.ndarray, swaps: list[Swap]) -> np.ndarray:
+    """A copy of ``positions`` (n, m, 3) with each swap's two markers exchanged back over its frames."""
+    out = positions.copy()
+    for swap in swaps:
+        i, j = swap.markers
+        frames = slice(swap.first, swap.last + 1)
+        out[frames, [i, j]] = out[frames, [j, i]]
+    return out
+
+
+def clean_positions(positions: np.ndarray, swaps: list[Swap], outliers: list[Outlier]) -> np.ndarray:
+    """``positions`` (n, m, 3) [m] as the fit used them: swaps undone, left-out samples NaN."""
+    out = undo_swaps(positions, swaps)
+    if outliers:
+        out[[o.frame for o in outliers], [o.marker for o in outliers]] = np.nan
+    return out

@@ -52,6 +52,7 @@ from ..kinematics import Evaluation, Kinematics
 from ..uncertainty import estimate_marker_noise, frame_covariance, loop_dimension, null_space
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, GNSettings, TrajectoryFit
+from .robust import OUTLIER_SIGMA, Outlier
 from .smoother import ForwardTrack, smooth_track, tangent_std
 
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
@@ -100,6 +101,8 @@ class FilterResult:
         restarts: frames where the filter restarted from the Gauss–Newton fit (inconsistent
             innovation).
         tuning_seconds: the part of ``solve_seconds`` spent choosing s [s].
+        outliers: marker samples the innovation gate kept out of the update (``residual_m`` the
+            innovation [m], ``residual_sigma`` its normalised size √(νᵀS⁻¹ν)).
     """
 
     q: np.ndarray
@@ -114,6 +117,7 @@ class FilterResult:
     process_noise_estimated: bool = False
     restarts: tuple[int, ...] = ()
     tuning_seconds: float = 0.0
+    outliers: tuple[Outlier, ...] = ()
 
     @property
     def nis_ratio(self) -> float:
@@ -206,6 +210,7 @@ class ForwardPass:
     log_likelihood: float = 0.0
     restarts: list[int] = field(default_factory=list)
     track: ForwardTrack | None = None
+    outliers: list[Outlier] = field(default_factory=list)
 
 
 def _cholesky(P: np.ndarray) -> np.ndarray:
@@ -281,6 +286,7 @@ class ManifoldUKF:
         marker_noise: float,
         dimension: int,
         sample_times: np.ndarray | None = None,
+        outlier_sigma: float | None = OUTLIER_SIGMA,
     ) -> None:
         self.kin = kin
         self.model = kin.model
@@ -295,7 +301,11 @@ class ManifoldUKF:
         self.positions = positions
         self.weights = np.asarray(weights, dtype=float)
         self.visible = np.all(np.isfinite(positions), axis=2) & (self.weights > 0)[None, :]
+        self.gn_used = self.visible & np.isfinite(gn.residuals)  # what each GN solution used
         self.sigma = marker_noise
+        self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
+        self.max_gated = max(2, kin.n_markers // 4)
+        self._gated: list[Outlier] = []
         self.gn = gn
         self.solved = np.array([s == CONVERGED for s in gn.status])
         padded = np.r_[self.solved, False, False]
@@ -308,7 +318,7 @@ class ManifoldUKF:
         """Gauss–Newton covariance of frame k in local coordinates (d, d), cached."""
         if k not in self._covariances:
             self._covariances[k] = frame_covariance(
-                self.kin, self.gn.q[k], self.visible[k], self.weights, self.sigma, self.d
+                self.kin, self.gn.q[k], self.gn_used[k], self.weights, self.sigma, self.d
             )
         return basis.T @ self._covariances[k] @ basis
 
@@ -434,10 +444,32 @@ class ManifoldUKF:
         S[np.diag_indices_from(S)] += variance
         cross = (POINT_WEIGHT * SPREAD) * chol[:, :d] @ (dZ[:d] - dZ[d:])  # (3d, rows)
         innovation = measured - z_mean
+        if self.gate_threshold is not None:
+            keep = self._gate(S, innovation, k, np.flatnonzero(vis))
+            if keep is not None:
+                S, cross, innovation = S[np.ix_(keep, keep)], cross[:, keep], innovation[keep]
         correction, cov, nis, log_det = _kalman(pred.cov, cross, innovation, S)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis, rows, log_likelihood
+
+    def _gate(self, S: np.ndarray, innovation: np.ndarray, k: int, markers: np.ndarray) -> np.ndarray | None:
+        """Innovation gate per marker: χ² of its 3-D innovation ν_i against its block S_ii of the
+        predicted innovation covariance. Returns the measurement rows to keep, or None to keep all
+        (none above K², or more than ``max_gated`` markers above it: then the frame as a whole is
+        implausible and the restart test decides)."""
+        m = len(markers)  # the marker rows come first; coordinate-task rows are never gated
+        nu = innovation[: 3 * m].reshape(m, 3)
+        blocks = S[: 3 * m, : 3 * m].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :]
+        t = np.einsum("ij,ij->i", nu, np.linalg.solve(blocks, nu[:, :, None])[:, :, 0])
+        out = t > self.gate_threshold
+        if not out.any() or out.sum() > self.max_gated:
+            return None
+        for i in np.flatnonzero(out):
+            self._gated.append(
+                Outlier(k, int(markers[i]), float(np.linalg.norm(nu[i])), float(np.sqrt(t[i])), "filter")
+            )
+        return np.r_[np.repeat(~out, 3), np.ones(len(innovation) - 3 * m, dtype=bool)]
 
     def gn_update(self, pred: Estimate, k: int) -> tuple[Estimate, float, int, float]:
         """Update with frame k's Gauss–Newton solution as a measurement of q with covariance
@@ -450,7 +482,7 @@ class ManifoldUKF:
         correction, cov, nis, log_det = _kalman(
             pred.cov, pred.cov[:, :d], innovation, pred.cov[:d, :d] + gn_cov
         )
-        vis = self.visible[k]
+        vis = self.gn_used[k]
         variance = self._variance[vis]
         residual_chi2 = float(np.sum(self.gn.residuals[k][vis] ** 2 / variance))
         rows = 3 * int(vis.sum())
@@ -482,6 +514,7 @@ class ManifoldUKF:
         process = jerk_density * self.dt**5 * np.kron(JERK_COVARIANCE, np.eye(d))
         est: Estimate | None = None
         predicted_until = -1
+        self._gated = out.outliers
 
         def record(k: int, e: Estimate) -> None:
             out.q[k] = e.q
@@ -501,12 +534,14 @@ class ManifoldUKF:
             chol = _cholesky(pred.cov)
             new = pred
             if k > predicted_until and self.visible[k].any() and (self.solved[k] or not through_gn):
+                gated_before = len(out.outliers)
                 if through_gn:
                     new, nis, rows, log_likelihood = self.gn_update(pred, k)
                 else:
                     new, nis, rows, log_likelihood = self.update(pred, chol, k)
                 out.log_likelihood += log_likelihood
                 if nis > self.gate[rows // 3] and self.can_start[k]:
+                    del out.outliers[gated_before:]  # the restart replaces this update
                     out.restarts.append(k)
                     est, predicted_until = self.start(k), k + 2
                     record(k, est)
@@ -579,6 +614,7 @@ def run_filter(
     marker_noise: float | None = None,
     process_noise: float | None = None,
     sample_times: np.ndarray | None = None,
+    outlier_sigma: float | None = OUTLIER_SIGMA,
 ) -> FilterResult:
     """Filter (``smooth=False``: ``--method ukf``) or smooth (``--method smooth``) a trial.
 
@@ -594,6 +630,8 @@ def run_filter(
             innovation likelihood when None.
         sample_times: times [s] (n,); each prediction then spans its real time step (gaps).
             None: uniform steps of 1 / ``rate``.
+        outlier_sigma: K of the per-marker innovation gate (χ²(3) > K² stays out of the update);
+            None: every sample enters.
 
     Raises:
         Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
@@ -622,7 +660,7 @@ def run_filter(
         if marker_noise is not None
         else estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
     )
-    filt = ManifoldUKF(kin, positions, weights, rate, gn, sigma, dimension, sample_times)
+    filt = ManifoldUKF(kin, positions, weights, rate, gn, sigma, dimension, sample_times, outlier_sigma)
     if not filt.can_start.any():
         raise Recon3dError(
             "the filter needs three consecutive frames solved by Gauss–Newton to start; there are none"
@@ -646,4 +684,5 @@ def run_filter(
         estimated[1],
         tuple(forward.restarts),
         tuning_seconds,
+        tuple(forward.outliers),
     )
