@@ -91,6 +91,7 @@ def _fit_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--marker-noise", type=float, help="marker noise σ [m] for ukf/smooth")
     p.add_argument("--process-noise", type=float, help="process noise for ukf/smooth")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    _add_robust_args(p)
     p.set_defaults(func=cmd_fit)
 
 
@@ -100,9 +101,31 @@ def _fit_outputs(args: argparse.Namespace) -> OutputSet:
     return OutputSet(
         {"--markers": args.markers, **_model_inputs(args)},
         {"--out": out, "--report": args.report, "--mot": args.mot,
-         "--markers-out": args.markers_out, "--std-out": args.std_out, "--rrd": args.rrd},
-        suffixes={"--markers-out": (".c3d",)},
+         "--markers-out": args.markers_out, "--std-out": args.std_out, "--rrd": args.rrd,
+         "--corrected-out": args.corrected_out},
+        suffixes={"--markers-out": (".c3d",), "--corrected-out": (".c3d",)},
     )
+
+
+def _add_robust_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robust", choices=("on", "off"), default="on",
+                   help="leave out samples that do not fit and undo label swaps (default on); "
+                        "off: plain least squares")
+    p.add_argument("--outlier-sigma", type=float, default=None, metavar="K",
+                   help="threshold on a marker's normalised residual, in σ (default 4.5)")
+    p.add_argument("--corrected-out",
+                   help="C3D of the measured markers with swaps undone and left-out samples "
+                        "replaced by the model's markers")
+
+
+def _robust_settings(args: argparse.Namespace):
+    """The ``RobustSettings`` of ``--robust`` and ``--outlier-sigma``."""
+    from .solvers.robust import OUTLIER_SIGMA, RobustSettings
+
+    k = OUTLIER_SIGMA if args.outlier_sigma is None else args.outlier_sigma
+    if not (np.isfinite(k) and k > 0):
+        raise Recon3dError(f"--outlier-sigma must be a positive number, got {k}")
+    return RobustSettings(enabled=args.robust == "on", outlier_sigma=k)
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
@@ -121,6 +144,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
         require_display()  # before the fit, not after it
     check_noise_options(args.marker_noise, args.process_noise)
+    robust = _robust_settings(args)
     outputs = _fit_outputs(args)
     skeleton, marker_map = _load_model_and_map(args)
     kin = Kinematics(skeleton, marker_map)
@@ -134,7 +158,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     progress = Progress(trial.n_frames, "fit", not args.quiet)
     result = run_fit(skeleton, marker_map, trial, method=args.method,
                      marker_noise=args.marker_noise, process_noise=args.process_noise,
-                     progress=progress, match=match)
+                     progress=progress, match=match, robust=robust)
     std = result.std
     if "--std-out" in outputs and std is None:
         from .uncertainty import gn_std
@@ -151,6 +175,12 @@ def cmd_fit(args: argparse.Namespace) -> int:
                       result.kin.marker_trajectory(result.q))
         if "--std-out" in tmp:
             write_result_csv(tmp["--std-out"], trial.time, std, skeleton.v_names)
+        if "--corrected-out" in tmp:
+            from .solvers.robust import corrected_markers
+
+            write_c3d(tmp["--corrected-out"], marker_map.names, trial.time,
+                      corrected_markers(result.measured, result.swaps, result.outliers,
+                                        result.kin.marker_trajectory(result.q)))
         if "--rrd" in tmp or args.view:
             from .viz import record_fit
 

@@ -34,6 +34,37 @@ def _clean(value: object) -> object:
     return value
 
 
+def _outliers(result: FitResult) -> list[dict]:
+    """The left-out samples: frame, time [s], marker, residual [mm] and [σ], the stage."""
+    names, time = result.kin.marker_map.names, result.trial.time
+    return [
+        {
+            "frame": o.frame,
+            "time": float(time[o.frame]),
+            "marker": names[o.marker],
+            "residual_mm": 1000 * o.residual_m,
+            "residual_sigma": o.residual_sigma,
+            "stage": o.stage,
+        }
+        for o in result.outliers
+    ]
+
+
+def _swaps(result: FitResult) -> list[dict]:
+    """The label exchanges undone: the two markers, first and last frame and their times [s]."""
+    names, time = result.kin.marker_map.names, result.trial.time
+    return [
+        {
+            "markers": [names[s.markers[0]], names[s.markers[1]]],
+            "first": s.first,
+            "last": s.last,
+            "first_time": float(time[s.first]),
+            "last_time": float(time[s.last]),
+        }
+        for s in result.swaps
+    ]
+
+
 def build_report(result: FitResult) -> dict:
     """The report's content (see DESIGN.md): per-marker and per-frame residuals, status, timing."""
     res = result.residuals
@@ -72,6 +103,8 @@ def build_report(result: FitResult) -> dict:
         "solve_seconds": result.solve_seconds,
         "frames_per_second": n / result.solve_seconds if result.solve_seconds > 0 else None,
         "jumps": [dict(j, coordinate=v_names[j["coordinate"]]) for j in result.gn.jumps],
+        "outliers": _outliers(result),
+        "swaps": _swaps(result),
         "per_frame": {
             "time": time.tolist(),
             "marker_rms_mm": [_mm(row) for row in res],
@@ -144,5 +177,23 @@ def summary(result: FitResult) -> str:
         rows.insert(
             3, ("jumps", f"{len(result.gn.jumps)} detected, {fixed} re-solved (see report)")
         )
+    rows[3:3] = _robust_rows(result)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _robust_rows(result: FitResult) -> list[tuple[str, str]]:
+    """Summary lines of the left-out samples (count, share, the three worst) and of the swaps."""
+    names = result.kin.marker_map.names
+    rows = []
+    if result.outliers:
+        samples = int(np.isfinite(result.measured).all(axis=2).sum())
+        worst = sorted(result.outliers, key=lambda o: -o.residual_m)[:3]
+        text = ", ".join(f"{names[o.marker]} {1000 * o.residual_m:.0f} mm at frame {o.frame}" for o in worst)
+        rows.append(("outliers", f"{len(result.outliers)} samples left out "
+                                 f"({100 * len(result.outliers) / max(samples, 1):.2f} %); worst {text}"))
+    if result.swaps:
+        text = ", ".join(f"{names[s.markers[0]]}<->{names[s.markers[1]]} frames {s.first}-{s.last}"
+                         for s in sorted(result.swaps, key=lambda s: s.first - s.last)[:3])
+        rows.append(("swaps", f"{len(result.swaps)} undone: {text}"))
+    return rows

@@ -10,6 +10,8 @@ coordinates of ``world``; timelines ``time`` [s] from the trial and ``frame``):
 - ``world/markers/measured`` (labelled; only the markers visible in that frame),
   ``world/markers/model`` and ``world/markers/residuals`` (measured → model segment coloured by its
   length, green at 0 mm to red at ``RESIDUAL_RED_M`` and beyond);
+- ``world/markers/rejected`` (``fit --rrd``): the measured samples left out of the fit, in red
+  (only when there are any);
 - ``plots/coordinates/<chain>/<unit>/<joint>[/<component>]``, ``<chain>`` a limb
   (``viz_layout.limb_chains``) and ``<unit>`` ``deg`` (revolute joints), ``m`` (prismatic joints,
   free-flyer positions), ``quaternion`` or ``other``; value, −2σ, +2σ when standard deviations are
@@ -64,6 +66,7 @@ APPLICATION_ID = "recon3d"
 RESIDUAL_RED_M = 0.02
 _MEASURED_STYLE = {"colors": [255, 200, 0], "radii": 0.009}
 _MODEL_STYLE = {"colors": [40, 140, 255], "radii": 0.007}
+_REJECTED_STYLE = {"colors": [230, 30, 30], "radii": 0.012}  # samples left out of the fit
 _RESIDUAL_RADIUS = 0.002
 _BONE_STYLE = {"colors": [225, 225, 225], "radii": 0.012}
 _MESH_RGBA = (190, 190, 200, 255)
@@ -512,7 +515,8 @@ def require_display() -> None:
 
 def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarray, *,
            std: np.ndarray | None = None, status: Sequence[str] | None = None,
-           rrd: Path | None = None, spawn: bool = False, name: str = APPLICATION_ID) -> None:
+           rrd: Path | None = None, spawn: bool = False, name: str = APPLICATION_ID,
+           rejected: np.ndarray | None = None) -> None:
     """Write a rerun recording of a reconstruction to ``rrd`` (atomically) or stream it to a
     spawned viewer (``spawn``). Arguments as in ``log_reconstruction``; ``name`` names it.
 
@@ -537,32 +541,49 @@ def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarra
     try:
         if rrd is None:
             rec.spawn(default_blueprint=layout)
-            _write(rec, name, kin, geometry, time, measured, q, std, status)
+            _write(rec, name, kin, geometry, time, measured, q, std, status, rejected=rejected)
             return
         with atomic_path(rrd) as tmp:
             rec.save(tmp, default_blueprint=layout)
-            _write(rec, name, kin, geometry, time, measured, q, std, status)
+            _write(rec, name, kin, geometry, time, measured, q, std, status, rejected=rejected)
     except (RuntimeError, OSError) as exc:  # gRPC or file sink failures of the rerun SDK
         raise Recon3dError(f"rerun could not record ({exc})") from None
 
 
-def _write(rec: rr.RecordingStream, name: str, *args: object) -> None:
-    """Log into ``rec`` (``log_reconstruction(rec, *args)``), then flush and close it: a file is
-    only complete, with its footer, after ``disconnect``."""
+def _write(rec: rr.RecordingStream, name: str, *args: object,
+           rejected: np.ndarray | None = None) -> None:
+    """Log into ``rec`` (``log_reconstruction(rec, *args)``, and the ``rejected`` samples), then
+    flush and close it: a file is only complete, with its footer, after ``disconnect``."""
     try:
         rec.send_recording_name(name)
         log_reconstruction(rec, *args)
+        if rejected is not None and rejected.any():  # never an empty column (the viewer)
+            _log_rejected(rec, args[2], args[3], rejected)
         rec.flush()
     finally:
         rec.disconnect()
 
 
+def _log_rejected(rec: rr.RecordingStream, time: np.ndarray, measured: np.ndarray,
+                  rejected: np.ndarray) -> None:
+    """``world/markers/rejected``: the measured samples left out of the fit (n, m) bool, in red."""
+    rec.log("world/markers/rejected", rr.Points3D.from_fields(**_REJECTED_STYLE), static=True)
+    rec.send_columns("world/markers/rejected", indexes=_times(time, np.arange(len(time))),
+                     columns=rr.Points3D.columns(positions=measured[rejected]).partition(
+                         lengths=rejected.sum(axis=1)))
+
+
 def record_fit(result: FitResult, rrd: Path | None = None, spawn: bool = False) -> None:
-    """Record a fit of ``recon3d.pipeline.run_fit`` (with the ±2σ bands of ukf/smooth); see
-    ``record``."""
-    record(result.kin, result.trial.time, result.measured, result.q, std=result.std,
-           status=result.status, rrd=rrd, spawn=spawn,
-           name=Path(result.trial.source).stem or APPLICATION_ID)
+    """Record a fit of ``recon3d.pipeline.run_fit`` (with the ±2σ bands of ukf/smooth), the
+    measured markers with swaps undone and the left-out samples in red; see ``record``."""
+    from .solvers.robust import undo_swaps
+
+    rejected = np.zeros(result.measured.shape[:2], dtype=bool)
+    for o in result.outliers:
+        rejected[o.frame, o.marker] = True
+    record(result.kin, result.trial.time, undo_swaps(result.measured, result.swaps), result.q,
+           std=result.std, status=result.status, rrd=rrd, spawn=spawn,
+           name=Path(result.trial.source).stem or APPLICATION_ID, rejected=rejected)
 
 
 def record_result(skeleton: Skeleton, marker_map: MarkerMap, trial: Trial, time: np.ndarray,

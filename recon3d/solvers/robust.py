@@ -346,3 +346,15 @@ def clean_positions(positions: np.ndarray, swaps: list[Swap], outliers: list[Out
     if outliers:
         out[[o.frame for o in outliers], [o.marker for o in outliers]] = np.nan
     return out
+
+
+def corrected_markers(
+    positions: np.ndarray, swaps: list[Swap], outliers: list[Outlier], model_markers: np.ndarray
+) -> np.ndarray:
+    """The measured markers (n, m, 3) [m] corrected: swaps undone and each left-out sample replaced
+    by the model's marker ``model_markers`` (n, m, 3) at the solution (NaN where unsolved)."""
+    out = undo_swaps(positions, swaps)
+    if outliers:
+        frames, markers = [o.frame for o in outliers], [o.marker for o in outliers]
+        out[frames, markers] = model_markers[frames, markers]
+    return out
