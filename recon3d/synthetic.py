@@ -224,11 +224,14 @@ def crank_slider_motion(
     return Q
 
 
-def closest_markers(kin: Kinematics, q: np.ndarray) -> tuple[int, int]:
-    """The two markers (map indices) closest to each other at ``q``: the likeliest label swap."""
+def closest_markers(kin: Kinematics, q: np.ndarray, different_segments: bool = False) -> tuple[int, int]:
+    """The two markers (map indices) closest to each other at ``q``: the likeliest label swap
+    (with ``different_segments``, among pairs on different links)."""
     x = kin.marker_positions(q)
     d = np.linalg.norm(x[:, None] - x[None], axis=2)
     d[np.diag_indices_from(d)] = np.inf
+    if different_segments:
+        d[kin.marker_joints[:, None] == kin.marker_joints[None]] = np.inf
     i, j = np.unravel_index(int(np.argmin(d)), d.shape)
     return int(min(i, j)), int(max(i, j))
 

@@ -61,9 +61,14 @@ def test_error_matches_cramer_rao_bound(leg, walk, sigma: float) -> None:
     bound = crlb_std(kin, sim.truth, sim.trial.positions, sigma)
     ratio = rms / bound
     assert np.all(np.abs(ratio - 1.0) < 0.05), ratio.round(3)
-    # Missing markers never count: residual statistics only where the marker was measured.
+    # Missing and left-out markers never count: residual statistics only where a marker was
+    # measured and used (clean Gaussian data: fewer than 0.5 % left out).
     missing = ~np.isfinite(sim.trial.positions).all(axis=2)
-    assert np.all(np.isnan(fit.residuals[missing])) and np.all(np.isfinite(fit.residuals[~missing]))
+    left_out = np.zeros_like(missing)
+    left_out[[o.frame for o in fit.outliers], [o.marker for o in fit.outliers]] = True
+    assert left_out.sum() < 0.005 * (~missing).sum()
+    unused = missing | left_out
+    assert np.all(np.isnan(fit.residuals[unused])) and np.all(np.isfinite(fit.residuals[~unused]))
     assert abs(np.sqrt(np.nanmean(fit.residuals**2)) / sigma - np.sqrt(3 * (45 - 12) / 45)) < 0.05
 
 

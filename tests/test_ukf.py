@@ -104,7 +104,13 @@ def test_innovations_are_consistent(walk) -> None:
     r = walk.result
     used = np.isfinite(r.nis)
     visible = np.all(np.isfinite(walk.positions), axis=2).sum(axis=1)
-    np.testing.assert_array_equal(r.nis_dof[used], 3 * visible[used])
+    gated = np.bincount([o.frame for o in r.outliers], minlength=len(visible))
+    gn_left_out = np.bincount([o.frame for o in walk.gn.outliers], minlength=len(visible))
+    # Rows of the visible markers minus those the gate (or, through its solution, GN) left out.
+    full = gn_left_out == 0
+    np.testing.assert_array_equal(r.nis_dof[used & full], 3 * (visible - gated)[used & full])
+    assert np.all(r.nis_dof[used] >= 3 * (visible - gated - gn_left_out)[used])
+    assert gated.sum() + gn_left_out.sum() < 0.005 * visible.sum()
     assert used[3:].all() and not used[:3].any()  # frames 1-2 are in the Gauss–Newton start
     assert 0.9 <= r.nis_ratio <= 1.1
 

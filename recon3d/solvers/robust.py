@@ -245,6 +245,8 @@ class RobustGate:
                 used[i], rejected[i] = False, True
                 sol = solver.solve(q0, zl, used)
                 continue
+            if not solver.observable(sol.q, used):
+                break  # the caller reports the frame; nothing can be tested
             left = self._visible & ~used
             stat, res = self._statistics(sol.q, zl, used, left)
             inside = np.where(used, stat, -np.inf)

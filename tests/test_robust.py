@@ -1,0 +1,246 @@
+"""Robust reconstruction on synthetic trials with known faults: two neighbouring markers swapped for
+1 s, single-frame spikes of 5–50 cm on 1 % of the samples, a ghost 20 cm away for 0.5 s. Every
+method (gn, ukf, smooth) stays within 1.1× its joint-angle RMS error on the same trial without
+faults, flags ≥ 95 % of the faulty samples, and flags < 0.5 % of the samples of a clean trial; the
+leave-one-out statistic is χ²(3) on clean data and agrees with an explicit leave-one-out fit."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import crlb_std, tangent_errors
+from test_viz import Recording
+
+from recon3d.cli import main
+from recon3d.io import read_trial, write_c3d
+from recon3d.kinematics import Kinematics
+from recon3d.markers import load_marker_map
+from recon3d.model import load_skeleton, models_dir
+from recon3d.pipeline import FitResult, run_fit
+from recon3d.solvers.gauss_newton import CONVERGED, FrameSolver, fit_trajectory
+from recon3d.solvers.robust import RobustSettings, marker_statistics
+from recon3d.synthetic import (
+    add_ghost,
+    add_spikes,
+    closest_markers,
+    simulate,
+    swap_labels,
+    walking_motion,
+)
+from recon3d.trial import Trial
+
+RATE = 100.0  # [Hz]
+SIGMA = 0.002  # [m]
+SECONDS = 2.5
+METHODS = ("gn", "ukf", "smooth")
+FAULTS = ("swap", "spikes", "ghost")
+PROCESS_NOISE = 300.0  # fixed white-jerk density for the filters (no tuning: a faster suite)
+
+
+@dataclass
+class Scene:
+    """A clean trial of one model, its truth and its fits by every method."""
+
+    name: str
+    skeleton: object
+    marker_map: object
+    kin: Kinematics
+    truth: np.ndarray
+    trial: Trial
+    clean: dict[str, FitResult]
+
+
+def _fit(scene: Scene, positions: np.ndarray, method: str, **robust) -> FitResult:
+    trial = Trial(scene.trial.labels, scene.trial.time, positions, source="synthetic")
+    return run_fit(scene.skeleton, scene.marker_map, trial, method=method,
+                   process_noise=PROCESS_NOISE, robust=RobustSettings(**robust))
+
+
+def _joint_rms(scene: Scene, q: np.ndarray) -> float:
+    """RMS error of the joint angles (tangent coordinates after the root's 6) [rad]."""
+    return float(np.sqrt(np.mean(tangent_errors(scene.kin.model, scene.truth, q)[:, 6:] ** 2)))
+
+
+def _flagged(result: FitResult) -> np.ndarray:
+    """Samples (n, m) left out or relabelled by a fit."""
+    flagged = np.zeros(result.measured.shape[:2], dtype=bool)
+    for o in result.outliers:
+        flagged[o.frame, o.marker] = True
+    for s in result.swaps:
+        flagged[s.first : s.last + 1, list(s.markers)] = True
+    return flagged
+
+
+@pytest.fixture(scope="module", params=["leg", "human"])
+def scene(request) -> Scene:
+    if request.param == "leg":
+        skeleton = load_skeleton(models_dir() / "leg.urdf")
+        marker_map = load_marker_map(models_dir() / "leg.yaml")
+    else:
+        skeleton = load_skeleton("human")
+        marker_map = load_marker_map(models_dir() / "human.yaml")
+    kin = Kinematics(skeleton, marker_map)
+    truth = walking_motion(skeleton, SECONDS, RATE, seed=1)
+    trial = simulate(kin, truth, RATE, noise_m=SIGMA, seed=2).trial
+    scene = Scene(request.param, skeleton, marker_map, kin, truth, trial, {})
+    scene.clean = {m: _fit(scene, trial.positions, m) for m in METHODS}
+    return scene
+
+
+def _faulty(scene: Scene, fault: str) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's positions with ``fault`` injected, and the faulty samples (n, m)."""
+    positions = scene.trial.positions.copy()
+    n, rng = len(positions), np.random.default_rng(7)
+    if fault == "swap":  # the two closest markers on different segments, for 1 s
+        i, j = closest_markers(scene.kin, scene.truth[n // 4], different_segments=True)
+        return positions, swap_labels(positions, i, j, slice(n // 4, n // 4 + int(RATE)))
+    if fault == "spikes":
+        return positions, add_spikes(positions, 0.01, 0.05, 0.5, rng)
+    return positions, add_ghost(positions, 4, slice(n // 2, n // 2 + int(0.5 * RATE)), 0.2, rng)
+
+
+def test_clean_trial_is_barely_flagged(scene) -> None:
+    """Clean Gaussian data: every frame solved, < 0.5 % of the samples flagged by each method,
+    no swap, and plain least squares gives the same Gauss–Newton error within 2 %."""
+    samples = np.isfinite(scene.trial.positions).all(axis=2).sum()
+    for method, result in scene.clean.items():
+        assert len(result.failed) == 0, method
+        assert _flagged(result).sum() < 0.005 * samples, (method, len(result.outliers))
+        assert not result.swaps
+    plain = _fit(scene, scene.trial.positions, "gn", enabled=False)
+    assert abs(_joint_rms(scene, scene.clean["gn"].q) / _joint_rms(scene, plain.q) - 1.0) < 0.02
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_faults_are_flagged_and_left_out(scene, fault: str) -> None:
+    """With the fault injected, every method flags ≥ 95 % of the faulty samples, solves every
+    frame, and keeps the joint-angle RMS error within 1.1× that of the clean trial; plain least
+    squares (``robust`` off) is far worse, which shows the fault matters."""
+    positions, faulty = _faulty(scene, fault)
+    for method in METHODS:
+        result = _fit(scene, positions, method)
+        flagged = _flagged(result)
+        assert (flagged & faulty).sum() >= 0.95 * faulty.sum(), (method, flagged.sum(), faulty.sum())
+        assert (flagged & ~faulty).sum() < 0.005 * faulty.size, method
+        assert len(result.failed) == 0, method
+        ratio = _joint_rms(scene, result.q) / _joint_rms(scene, scene.clean[method].q)
+        assert ratio <= 1.1, (method, ratio)
+        if fault == "swap":
+            assert len(result.swaps) == 1, result.swaps
+    plain = _fit(scene, positions, "gn", enabled=False)
+    assert _joint_rms(scene, plain.q) > 1.5 * _joint_rms(scene, scene.clean["gn"].q)
+
+
+def test_innovation_gate_alone_keeps_spikes_out(scene) -> None:
+    """The filter's own per-marker innovation gate, given the spiked samples (and a start and σ
+    from a robust Gauss–Newton fit): ≥ 95 % of them are gated and the smoother's joint error stays
+    within 1.1× the clean one; without the gate it is more than 1.5× worse."""
+    from recon3d.solvers.ukf import run_filter
+
+    positions, faulty = _faulty(scene, "spikes")
+    weights = scene.marker_map.weights
+    gn = fit_trajectory(scene.kin, positions, weights)
+    errors = {}
+    for gate in (4.5, None):
+        r = run_filter(scene.kin, positions, weights, RATE, gn, smooth=True,
+                       process_noise=PROCESS_NOISE, outlier_sigma=gate)
+        errors[gate] = _joint_rms(scene, r.q)
+        if gate is not None:
+            gated = np.zeros_like(faulty)
+            gated[[o.frame for o in r.outliers], [o.marker for o in r.outliers]] = True
+            assert (gated & faulty).sum() >= 0.95 * faulty.sum()
+            assert abs(r.marker_noise_m / SIGMA - 1.0) < 0.05  # σ from the clean samples
+    clean = _joint_rms(scene, scene.clean["smooth"].q)
+    assert errors[4.5] <= 1.1 * clean and errors[None] > 1.5 * clean
+
+
+def test_statistic_is_chi2_3_and_equals_leave_one_out(leg) -> None:
+    """On clean frames solved with all markers, t_i = ẽ_iᵀ(I − H_ii)⁺ẽ_i / σ² has mean 3 and the
+    χ²(3) tail beyond 2.5² (3 % within 8 %); and for one marker it equals the predicted-residual
+    statistic ẽᵀ(I + H)⁻¹ẽ / σ² of the fit without that marker (to 1 %: only the nonlinearity)."""
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 4.0, RATE, seed=3)
+    positions = simulate(kin, truth, RATE, noise_m=SIGMA, seed=4).trial.positions
+    fit = fit_trajectory(kin, positions, marker_map.weights, robust=RobustSettings(enabled=False))
+    sqrt_w = np.sqrt(marker_map.weights)
+    everyone, nobody = np.ones(kin.n_markers, bool), np.zeros(kin.n_markers, bool)
+    stats = np.array([marker_statistics(kin, q, z, everyone, nobody, sqrt_w)[0]
+                      for q, z in zip(fit.q, positions, strict=True)]) / SIGMA**2
+    assert abs(stats.mean() / 3.0 - 1.0) < 0.03
+    from scipy.stats import chi2
+
+    assert abs(np.mean(stats > 2.5**2) / chi2.sf(2.5**2, 3) - 1.0) < 0.08
+    solver = FrameSolver(kin, marker_map.weights)
+    for k, i in ((50, 6), (200, 12)):
+        without = everyone.copy()
+        without[i] = False
+        sol = solver.solve(fit.q[k], positions[k], without)
+        assert sol.status == CONVERGED
+        tested = ~without
+        predicted = marker_statistics(kin, sol.q, positions[k], without, tested, sqrt_w)[0][i]
+        assert abs(predicted / SIGMA**2 / stats[k, i] - 1.0) < 0.01
+
+
+def test_cramer_rao_ratio_unchanged_by_the_gate(leg) -> None:
+    """10 s of clean leg walking with an occlusion: per coordinate, the RMS error over the
+    Cramér–Rao bound with the gate on equals that of plain least squares within 2 %."""
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 10.0, RATE, seed=5)
+    sim = simulate(kin, truth, RATE, noise_m=SIGMA, gaps=True, dropout=0.005, seed=6)
+    bound = crlb_std(kin, truth, sim.trial.positions, SIGMA)
+    ratios = []
+    for enabled in (True, False):
+        fit = fit_trajectory(kin, sim.trial.positions, marker_map.weights,
+                             robust=RobustSettings(enabled=enabled))
+        rms = np.sqrt(np.mean(tangent_errors(skeleton.model, truth, fit.q) ** 2, axis=0))
+        ratios.append(rms / bound)
+    assert np.all(np.abs(ratios[0] / ratios[1] - 1.0) < 0.02), (ratios[0] / ratios[1]).round(4)
+    assert np.all(np.abs(ratios[0] - 1.0) < 0.05)
+
+
+def test_cli_reports_corrects_and_draws_the_faults(leg, tmp_path: Path) -> None:
+    """``recon3d fit`` on a C3D with a swap and a spike: the report names the swap (markers, first
+    and last frame) and the spike (frame, marker, residual in mm and σ); ``--corrected-out`` gives
+    the trial's clean markers back where they were swapped, the model's marker at the spike; the
+    recording shows the spike in ``world/markers/rejected`` at its frame only; ``--robust off``
+    reports nothing; a bad ``--outlier-sigma`` is exit 2."""
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 2.0, RATE, seed=8)
+    clean = simulate(kin, truth, RATE, noise_m=SIGMA, seed=9).trial
+    positions = clean.positions.copy()
+    i, j = marker_map.names.index("RTHI"), marker_map.names.index("RTIB")
+    swap_labels(positions, i, j, slice(60, 120))
+    spike = positions[150, 2].copy()
+    positions[150, 2] += [0.3, 0.0, 0.0]
+    trial, out = tmp_path / "faulty.c3d", tmp_path / "r.csv"
+    report, corrected, rrd = tmp_path / "r.json", tmp_path / "c.c3d", tmp_path / "r.rrd"
+    write_c3d(trial, list(clean.labels), clean.time, positions)
+    urdf = str(models_dir() / "leg.urdf")
+    assert main(["fit", "--urdf", urdf, "--markers", str(trial), "--out", str(out), "--report",
+                 str(report), "--corrected-out", str(corrected), "--rrd", str(rrd), "--quiet"]) == 0
+    r = json.loads(report.read_text())
+    assert r["swaps"] == [{"markers": ["RTHI", "RTIB"], "first": 60, "last": 119,
+                           "first_time": 0.6, "last_time": 1.19}]
+    spikes = [o for o in r["outliers"] if o["frame"] == 150]
+    assert [o["marker"] for o in spikes] == ["RPSI"]
+    assert abs(spikes[0]["residual_mm"] - 300) < 10 and spikes[0]["residual_sigma"] > 50
+    assert len(r["outliers"]) <= 2
+    fixed = read_trial(corrected).positions
+    others = np.ones(fixed.shape[:2], bool)
+    others[[o["frame"] for o in r["outliers"]], [marker_map.names.index(o["marker"])
+                                                 for o in r["outliers"]]] = False
+    assert np.abs(fixed[others] - clean.positions[others]).max() < 1e-5  # float32 in the C3D
+    assert np.linalg.norm(fixed[150, 2] - spike) < 4 * SIGMA
+    frames, _, values = Recording(rrd).temporal("world/markers/rejected", "Points3D:positions")
+    shown = {int(f) for f, v in zip(frames, values, strict=True) if v}
+    assert 150 in shown and shown <= {o["frame"] for o in r["outliers"]}
+    assert main(["fit", "--urdf", urdf, "--markers", str(trial), "--out", str(out), "--report",
+                 str(report), "--robust", "off", "--quiet"]) == 0
+    r = json.loads(report.read_text())
+    assert r["outliers"] == [] and r["swaps"] == []
+    assert main(["fit", "--urdf", urdf, "--markers", str(trial), "--out", str(out),
+                 "--outlier-sigma", "-1", "--quiet"]) == 2
