@@ -103,6 +103,8 @@ class FilterResult:
         tuning_seconds: the part of ``solve_seconds`` spent choosing s [s].
         outliers: marker samples the innovation gate kept out of the update (``residual_m`` the
             innovation [m], ``residual_sigma`` its normalised size √(νᵀS⁻¹ν)).
+        filtered: for ``smooth``, the forward pass's configurations (n, nq): the ``ukf`` estimate
+            with the same noise values and gate decisions; None for ``ukf``.
     """
 
     q: np.ndarray
@@ -118,6 +120,7 @@ class FilterResult:
     restarts: tuple[int, ...] = ()
     tuning_seconds: float = 0.0
     outliers: tuple[Outlier, ...] = ()
+    filtered: np.ndarray | None = None
 
     @property
     def nis_ratio(self) -> float:
@@ -685,4 +688,5 @@ def run_filter(
         tuple(forward.restarts),
         tuning_seconds,
         tuple(forward.outliers),
+        forward.q if smooth else None,
     )
