@@ -215,9 +215,13 @@ class RobustGate:
         labels = self.labels.copy()
         self._visible = visible[labels]
         zl, used = z[labels], self._visible & ~self.left_out
-        if not solver.observable(q0, used):
-            used = self._visible.copy()
-        return self._robust(q0, zl, visible, labels, used, solver.solve(q0, zl, used))
+        sol = solver.solve(q0, zl, used) if solver.observable(q0, used) else None
+        if sol is None or sol.status != CONVERGED:
+            # What the previous frame carried does not fit this one: start from the trial's labels.
+            labels, zl, self._visible = self.identity.copy(), z, visible
+            used = visible.copy()
+            sol = solver.solve(q0, z, used)
+        return self._robust(q0, zl, visible, labels, used, sol)
 
     def _robust(
         self,
@@ -295,7 +299,9 @@ class RobustGate:
         self._decisions.clear()
         self._frame = k + 1
         if kept is None or sol.status != CONVERGED:
+            # A frame without a solution ends every swap and left-out marker carried so far.
             self.left_out[:] = False
+            self._record_swaps(k - 1, self.identity)
             return
         decision = kept[1]
         if decision is None:
