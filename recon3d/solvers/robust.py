@@ -39,9 +39,10 @@ MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence erro
 # measured at most REFRESH frames ago with the same markers (the margin covers its drift along the
 # motion); first from the residual norms alone (|ẽ_i|² λ_max(M_i)), then from the residual vectors.
 SCREEN = 0.8
-REFRESH = 50
+REFRESH = 100
+POOL_EVERY = 25  # accepted frames between updates of the pooled σ
 CHI2_3_MEDIAN = float(chi2.median(3))
-UNTESTABLE = 1e-6  # eigenvalues of I − H_ii below this: directions only marker i determines
+UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i determines weigh 1/ε
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,41 @@ class FrameDecision:
     residuals: np.ndarray
 
 
+def weighted_jacobian(kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Model markers (m, 3) [m] and the weighted marker Jacobian W^½ J N (m, 3, d) at ``q`` (N: the
+    directions the loop closures allow; the identity without loops)."""
+    ev = kin.evaluate(q)
+    J = ev.marker_jacobian * sqrt_w[:, None, None]
+    if len(ev.phi):
+        J = J @ null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
+    return ev.markers, J
+
+
+def _inverse3(S: np.ndarray) -> np.ndarray:
+    """Inverses of symmetric 3×3 matrices (k, 3, 3), by cofactors."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inverse = np.stack([A, B, C, B, D, E, C, E, F], axis=1).reshape(-1, 3, 3)
+    return inverse / (a * A + b * B + c * C)[:, None, None]
+
+
+def statistic_matrices(J: np.ndarray, used: np.ndarray, tested: np.ndarray) -> np.ndarray:
+    """M_i (m, 3, 3) of the statistics σ² t_i = ẽ_iᵀ M_i ẽ_i: (I₃ − H_ii + εI₃)⁻¹ for the ``used``
+    markers (ε = ``UNTESTABLE`` bounds the weight of a direction only marker i determines, where its
+    residual is zero), (I₃ + H_ii)⁻¹ for the ``tested`` ones left out, 0 elsewhere; H_ii =
+    J_i (AᵀA)⁻¹ J_iᵀ with A the used rows of the weighted Jacobian ``J`` (m, 3, d)."""
+    A = J[used].reshape(-1, J.shape[2])
+    hat = (J @ np.linalg.inv(A.T @ A)) @ J.transpose(0, 2, 1)
+    hat[used] *= -1.0
+    hat[used] += UNTESTABLE * np.eye(3)
+    hat += np.eye(3)
+    M = _inverse3(hat)
+    M[~(used | tested)] = 0.0
+    return M
+
+
 def marker_statistics(
     kin: Kinematics,
     q: np.ndarray,
@@ -98,10 +134,10 @@ def marker_statistics(
     used: np.ndarray,
     tested: np.ndarray,
     sqrt_w: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Unnormalised statistics σ² t (m,) [m²] and residual norms (m,) [m] at ``q``: leave-one-out for
     the ``used`` markers, predicted residual for the ``tested`` ones left out; NaN elsewhere. Also
-    the matrices M_i = (I₃ ∓ H_ii)⁺ (m, 3, 3) of the statistic σ² t_i = ẽ_iᵀ M_i ẽ_i.
+    their matrices M (m, 3, 3) (``statistic_matrices``) and the weighted Jacobian (m, 3, d).
 
     Args:
         kin: kinematics of the model and marker map.
@@ -111,26 +147,15 @@ def marker_statistics(
         tested: (m,) bool, markers left out to be tested.
         sqrt_w: √ of the marker weights (m,).
     """
-    ev = kin.evaluate(q)
-    e = (z - ev.markers) * sqrt_w[:, None]
-    J = ev.marker_jacobian * sqrt_w[:, None, None]
-    if len(ev.phi):
-        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
-        J = J @ N
-    A = J[used].reshape(-1, J.shape[2])
-    hat = (J @ np.linalg.inv(A.T @ A)) @ J.transpose(0, 2, 1)  # H_ii = J_i (AᵀA)⁻¹ J_iᵀ
-    hat[used] *= -1.0
-    hat[~(used | tested)] = 0.0
-    hat += np.eye(3)
-    values, vectors = np.linalg.eigh(hat)
-    inverse = np.where(values > UNTESTABLE, 1.0 / np.maximum(values, UNTESTABLE), 0.0)
-    M = (vectors * inverse[:, None, :]) @ vectors.transpose(0, 2, 1)
+    markers, J = weighted_jacobian(kin, q, sqrt_w)
+    M = statistic_matrices(J, used, tested)
+    e = (z - markers) * sqrt_w[:, None]
     stat = np.einsum("ij,ijk,ik->i", e, M, e)
     considered = used | tested
     stat[~considered] = np.nan
-    residuals = np.linalg.norm(z - ev.markers, axis=1)
+    residuals = np.linalg.norm(z - markers, axis=1)
     residuals[~considered] = np.nan
-    return stat, residuals, M
+    return stat, residuals, M, J
 
 
 class RobustGate:
@@ -157,8 +182,13 @@ class RobustGate:
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, tuple[int, np.ndarray, np.ndarray]] = {}
+        self._jacobian: tuple[int, np.ndarray] | None = None
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
+        self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
+        self._carried = False  # a swap or a left-out marker carries over to the next frame
+        # σ² once it no longer depends on the frame (given, or pooled over MIN_DOF), else None.
+        self._settled_sigma2 = None if settings.marker_noise is None else self._sigma2()
 
     def _sigma2(self, stat: np.ndarray | None = None, used: np.ndarray | None = None) -> float:
         """σ² [m²] for the frame: given, pooled, or (``stat`` in m²) the frame's median statistic."""
@@ -173,28 +203,41 @@ class RobustGate:
     def _statistics(
         self, q: np.ndarray, z: np.ndarray, used: np.ndarray, tested: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Statistics t (m,) in units of σ² and residual norms [m]; the matrices of a frame without
-        left-out markers are kept for the screen."""
-        stat, res, M = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
+        of a frame without left-out markers, are kept for the screen."""
+        stat, res, M, J = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        self._jacobian = (self._frame, J)
         if not tested.any():
-            factor = self.weights / (SCREEN * self.threshold)
-            largest = np.where(used, np.linalg.eigvalsh(M)[:, -1], 0.0) * factor
-            self._screen[used.tobytes()] = (self._frame, largest, M * factor[:, None, None])
+            self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
+
+    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        factor = self.weights / (SCREEN * self.threshold)
+        largest = np.where(used, np.linalg.eigvalsh(M)[:, -1], 0.0) * factor
+        entry = (frame, largest, M * factor[:, None, None])
+        self._screen[used.tobytes()] = entry
+        return entry
+
+    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """The screen's matrices for ``used``: kept, or from the last Jacobian (no evaluation)."""
+        entry = self._screen.get(used.tobytes())
+        if entry is not None and self._frame - entry[0] <= REFRESH:
+            return entry
+        if self._jacobian is None or self._frame - self._jacobian[0] > REFRESH:
+            return None
+        return self._keep_screen(used, statistic_matrices(self._jacobian[1], used, np.zeros_like(used)), self._jacobian[0])
 
     def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
         """Whether a converged frame without left-out markers has no t above K², from its residuals
-        and recent statistic matrices (no Jacobian)."""
-        if self.settings.marker_noise is None and self._dof < MIN_DOF:
+        and recent statistic matrices (no Jacobian at the solution)."""
+        sigma2 = self._settled_sigma2
+        entry = None if sigma2 is None else self._screen_for(used)
+        if entry is None:
             return False
-        cached = self._screen.get(used.tobytes())
-        if cached is None or self._frame - cached[0] > REFRESH:
-            return False
-        sigma2 = self._sigma2()
-        if np.fmax.reduce(sol.residuals**2 * cached[1]) <= sigma2:  # NaN (unused) are skipped
+        if np.fmax.reduce(sol.residuals**2 * entry[1]) <= sigma2:  # NaN (unused) are skipped
             return True
         e = np.where(used[:, None], z - self.kin.marker_positions(sol.q), 0.0)
-        return bool(np.einsum("ij,ijk,ik->i", e, cached[2], e).max() <= sigma2)
+        return bool(np.einsum("ij,ijk,ik->i", e, entry[2], e).max() <= sigma2)
 
     def _can_leave_out(self, q0: np.ndarray, used: np.ndarray, i: int) -> bool:
         """Whether marker i may be left out too: within the per-frame limit and still observable."""
@@ -206,7 +249,7 @@ class RobustGate:
         """Solve one frame from ``q0`` with the measured ``z`` (m, 3) [m] and ``visible`` (m,),
         leaving out and exchanging markers as described in the module's docstring."""
         solver = self.solver
-        if self.labels is self.identity and not self.left_out.any():
+        if not self._carried:
             self._visible = visible
             sol = solver.solve(q0, z, visible)
             if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
@@ -300,8 +343,9 @@ class RobustGate:
         self._frame = k + 1
         if kept is None or sol.status != CONVERGED:
             # A frame without a solution ends every swap and left-out marker carried so far.
-            self.left_out[:] = False
-            self._record_swaps(k - 1, self.identity)
+            if self._carried:
+                self.left_out[:] = False
+                self._record_swaps(k - 1, self.identity)
             return
         decision = kept[1]
         if decision is None:
@@ -315,12 +359,23 @@ class RobustGate:
                 self.outliers.append(Outlier(k, int(i), float(decision.residuals[i]), sigmas))
             self._record_swaps(k, decision.labels)
         if self.settings.marker_noise is None:
-            if self._dimension is None:
-                self._dimension = loop_dimension(self.kin, sol.q)
-            dof = 3 * int(used.sum()) - self._dimension
-            if dof > 0:
-                self._sum += float(self.weights[used] @ sol.residuals[used] ** 2)
-                self._dof += dof
+            self._pending.append(sol.residuals)  # NaN where unused
+            if self._dof < MIN_DOF or len(self._pending) >= POOL_EVERY:
+                self._pool(sol.q)
+
+    def _pool(self, q: np.ndarray) -> None:
+        """Add the pending frames' residuals to the pooled Σ w|e|² and degrees of freedom."""
+        if self._dimension is None:
+            self._dimension = loop_dimension(self.kin, q)
+        squares = np.array(self._pending) ** 2
+        self._pending.clear()
+        used = np.isfinite(squares)
+        dof = 3 * used.sum(axis=1) - self._dimension
+        counted = dof > 0
+        self._sum += float(np.nansum(squares[counted] * self.weights))
+        self._dof += int(dof[counted].sum())
+        if self._dof >= MIN_DOF:
+            self._settled_sigma2 = self._sigma2()
 
     def _record_swaps(self, k: int, labels: np.ndarray) -> None:
         """Open a swap for every exchanged pair of ``labels``, close the ones that ended."""
@@ -336,6 +391,7 @@ class RobustGate:
                 self._open[pair] = swap = Swap(pair, k, k)
                 self.swaps.append(swap)
         self.labels = labels if len(changed) else self.identity
+        self._carried = bool(len(changed)) or bool(self.left_out.any())
 
 
 def undo_swaps(positions: np.ndarray, swaps: list[Swap]) -> np.ndarray:
