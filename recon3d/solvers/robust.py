@@ -92,14 +92,19 @@ class FrameDecision:
     residuals: np.ndarray
 
 
-def weighted_jacobian(kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Model markers (m, 3) [m] and the weighted marker Jacobian W^½ J N (m, 3, d) at ``q`` (N: the
-    directions the loop closures allow; the identity without loops)."""
+def weighted_jacobian(
+    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Model markers (m, 3) [m], the weighted marker Jacobian W^½ J N (m, 3, d) and the
+    coordinate-task rows J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
+    identity without them)."""
     ev = kin.evaluate(q)
     J = ev.marker_jacobian * sqrt_w[:, None, None]
+    tasks = kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
     if len(ev.phi):
-        J = J @ null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
-    return ev.markers, J
+        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
+        J, tasks = J @ N, tasks @ N
+    return ev.markers, J, tasks
 
 
 def _inverse3(S: np.ndarray) -> np.ndarray:
@@ -112,13 +117,16 @@ def _inverse3(S: np.ndarray) -> np.ndarray:
     return inverse / (a * A + b * B + c * C)[:, None, None]
 
 
-def statistic_matrices(J: np.ndarray, used: np.ndarray, tested: np.ndarray) -> np.ndarray:
+def statistic_matrices(
+    J: np.ndarray, tasks: np.ndarray, used: np.ndarray, tested: np.ndarray
+) -> np.ndarray:
     """M_i (m, 3, 3) of the statistics σ² t_i = ẽ_iᵀ M_i ẽ_i: (I₃ − H_ii + εI₃)⁻¹ for the ``used``
     markers (ε = ``UNTESTABLE`` bounds the weight of a direction only marker i determines, where its
     residual is zero), (I₃ + H_ii)⁻¹ for the ``tested`` ones left out, 0 elsewhere; H_ii =
-    J_i (AᵀA)⁻¹ J_iᵀ with A the used rows of the weighted Jacobian ``J`` (m, 3, d)."""
+    J_i (AᵀA)⁻¹ J_iᵀ with A the used rows of the weighted Jacobian ``J`` (m, 3, d) and the
+    coordinate-task rows ``tasks`` (t, d)."""
     A = J[used].reshape(-1, J.shape[2])
-    hat = (J @ np.linalg.inv(A.T @ A)) @ J.transpose(0, 2, 1)
+    hat = (J @ np.linalg.inv(A.T @ A + tasks.T @ tasks)) @ J.transpose(0, 2, 1)
     hat[used] *= -1.0
     hat[used] += UNTESTABLE * np.eye(3)
     hat += np.eye(3)
@@ -137,7 +145,7 @@ def marker_statistics(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Unnormalised statistics σ² t (m,) [m²] and residual norms (m,) [m] at ``q``: leave-one-out for
     the ``used`` markers, predicted residual for the ``tested`` ones left out; NaN elsewhere. Also
-    their matrices M (m, 3, 3) (``statistic_matrices``) and the weighted Jacobian (m, 3, d).
+    their matrices M (m, 3, 3) (``statistic_matrices``) and the weighted Jacobian with the task rows.
 
     Args:
         kin: kinematics of the model and marker map.
@@ -147,15 +155,15 @@ def marker_statistics(
         tested: (m,) bool, markers left out to be tested.
         sqrt_w: √ of the marker weights (m,).
     """
-    markers, J = weighted_jacobian(kin, q, sqrt_w)
-    M = statistic_matrices(J, used, tested)
+    markers, J, tasks = weighted_jacobian(kin, q, sqrt_w)
+    M = statistic_matrices(J, tasks, used, tested)
     e = (z - markers) * sqrt_w[:, None]
     stat = np.einsum("ij,ijk,ik->i", e, M, e)
     considered = used | tested
     stat[~considered] = np.nan
     residuals = np.linalg.norm(z - markers, axis=1)
     residuals[~considered] = np.nan
-    return stat, residuals, M, J
+    return stat, residuals, M, (J, tasks)
 
 
 class RobustGate:
@@ -182,7 +190,7 @@ class RobustGate:
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, tuple[int, np.ndarray, np.ndarray]] = {}
-        self._jacobian: tuple[int, np.ndarray] | None = None
+        self._jacobian: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
         self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
@@ -205,8 +213,8 @@ class RobustGate:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
         of a frame without left-out markers, are kept for the screen."""
-        stat, res, M, J = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
-        self._jacobian = (self._frame, J)
+        stat, res, M, jacobian = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        self._jacobian = (self._frame, jacobian)
         if not tested.any():
             self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
@@ -225,7 +233,8 @@ class RobustGate:
             return entry
         if self._jacobian is None or self._frame - self._jacobian[0] > REFRESH:
             return None
-        return self._keep_screen(used, statistic_matrices(self._jacobian[1], used, np.zeros_like(used)), self._jacobian[0])
+        frame, (J, tasks) = self._jacobian
+        return self._keep_screen(used, statistic_matrices(J, tasks, used, np.zeros_like(used)), frame)
 
     def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
         """Whether a converged frame without left-out markers has no t above K², from its residuals
