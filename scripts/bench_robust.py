@@ -10,7 +10,6 @@ time: other processes on the machine do not count), their ratio, and the samples
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np

@@ -3,17 +3,27 @@ labels are exchanged back, and every decision is recorded.
 
 After a frame converges, each used marker i gets the leave-one-out statistic
 
-    t_i = ẽ_iᵀ (I₃ − H_ii)⁺ ẽ_i / σ²,    ẽ_i = √w_i e_i,
+    t_i = ẽ_iᵀ (I₃ − H_ii)⁻¹ ẽ_i / σ²,    ẽ_i = √w_i e_i,
 
 with e_i = z_i − x_i(q) its residual [m], w_i its weight, σ the noise of a unit-weight marker and
 H_ii the 3×3 diagonal block of the hat matrix A (AᵀA)⁻¹ Aᵀ of the weighted marker Jacobian A = W^½ J N
-(N: the directions the loop closures allow). t_i is the squared distance between the measured marker
-and where the other markers put it, in units of its standard deviation: χ²(3) for a Gaussian sample.
-A marker left out is tested the same way with I₃ + H_ii (its predicted residual). The worst marker
-above K² (K = ``outlier_sigma``) is left out and the frame solved again from the same start, while
-the frame stays observable; when the two worst both exceed K², their labels are exchanged first and
-the exchange kept if both then fit. Exchanges and left-out markers carry over to the next frame, where
-they are tested again (a swap ends when the exchanged pair stops fitting and the original fits).
+(N: the directions the constraints allow; coordinate-task rows count in AᵀA). t_i is the squared
+distance between the measured marker and where the other markers put it, in units of its standard
+deviation: χ²(3) for a Gaussian sample. A marker left out is tested the same way with I₃ + H_ii (its
+predicted residual). The worst marker above K² (K = ``outlier_sigma``) is left out and the frame
+solved again from the same start, while the frame stays observable; when the two worst both exceed
+K², their labels are exchanged first and the exchange kept if both then fit. A frame that does not
+converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
+carry over to the next frame, where they are tested again: a left-out marker that fits is taken
+back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
+frame cannot be solved with them).
+
+The cheap path of a clean frame is one solve and a screen without a Jacobian: the statistic
+matrices M_i of the same markers, from a Jacobian at most ``REFRESH`` frames old, applied to the
+residuals with a margin (``SCREEN``); only a frame that fails it gets the exact statistics. (The
+matrices drift with the posture: in low-redundancy directions by up to a factor of about 4 over
+25 frames of walking, so a sample a few times beyond K² in such a direction can pass; the faults
+this gate is for are hundreds of σ² away.)
 
 σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
 accepted so far (the degrees-of-freedom correction of ``uncertainty.estimate_marker_noise``); before
@@ -37,7 +47,7 @@ MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per
 MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
 # A converged frame passes without its Jacobian when every ẽ_iᵀ M_i ẽ_i is below SCREEN K² σ², M_i
 # measured at most REFRESH frames ago with the same markers (the margin covers its drift along the
-# motion); first from the residual norms alone (|ẽ_i|² λ_max(M_i)), then from the residual vectors.
+# motion); first from the residual norms alone (|ẽ_i|² tr M_i), then from the residual vectors.
 SCREEN = 0.8
 REFRESH = 100
 POOL_EVERY = 25  # accepted frames between updates of the pooled σ
@@ -117,20 +127,37 @@ def _inverse3(S: np.ndarray) -> np.ndarray:
     return inverse / (a * A + b * B + c * C)[:, None, None]
 
 
-def statistic_matrices(
-    J: np.ndarray, tasks: np.ndarray, used: np.ndarray, tested: np.ndarray
-) -> np.ndarray:
-    """M_i (m, 3, 3) of the statistics σ² t_i = ẽ_iᵀ M_i ẽ_i: (I₃ − H_ii + εI₃)⁻¹ for the ``used``
-    markers (ε = ``UNTESTABLE`` bounds the weight of a direction only marker i determines, where its
-    residual is zero), (I₃ + H_ii)⁻¹ for the ``tested`` ones left out, 0 elsewhere; H_ii =
-    J_i (AᵀA)⁻¹ J_iᵀ with A the used rows of the weighted Jacobian ``J`` (m, 3, d) and the
-    coordinate-task rows ``tasks`` (t, d)."""
-    A = J[used].reshape(-1, J.shape[2])
-    hat = (J @ np.linalg.inv(A.T @ A + tasks.T @ tasks)) @ J.transpose(0, 2, 1)
-    hat[used] *= -1.0
-    hat[used] += UNTESTABLE * np.eye(3)
-    hat += np.eye(3)
-    M = _inverse3(hat)
+class Leverage:
+    """Diagonal blocks H_ii = J_i (AᵀA)⁻¹ J_iᵀ (m, 3, 3) of the hat matrix of a weighted Jacobian
+    ``J`` (m, 3, d) with coordinate-task rows ``tasks`` (t, d), A the rows of the ``used`` markers
+    and the tasks; for a marker outside A, the same form gives its predicted-residual block. With
+    fewer markers, ``blocks`` downdates them (Woodbury) instead of inverting AᵀA again."""
+
+    def __init__(self, J: np.ndarray, tasks: np.ndarray, used: np.ndarray) -> None:
+        A = J[used].reshape(-1, J.shape[2])
+        self.J, self.tasks, self.used = J, tasks, used
+        self.JC = J @ np.linalg.inv(A.T @ A + tasks.T @ tasks)
+        self.hat = self.JC @ J.transpose(0, 2, 1)
+
+    def blocks(self, used: np.ndarray) -> np.ndarray:
+        """H_ii (m, 3, 3) with only the ``used`` markers (a subset of this one's) in A:
+        H' = H + H_·R (I − H_RR)⁻¹ H_R·, R the markers taken out."""
+        out = self.used & ~used
+        if not out.any():
+            return self.hat
+        d = self.J.shape[2]
+        X = (self.JC.reshape(-1, d) @ self.J[out].reshape(-1, d).T).reshape(len(used), 3, -1)
+        G = np.linalg.inv(np.eye(X.shape[2]) - X[out].reshape(X.shape[2], -1))
+        return self.hat + (X @ G) @ X.transpose(0, 2, 1)
+
+
+def statistic_matrices(hat: np.ndarray, used: np.ndarray, tested: np.ndarray) -> np.ndarray:
+    """M_i (m, 3, 3) of the statistics σ² t_i = ẽ_iᵀ M_i ẽ_i from the hat blocks H_ii: (I₃ − H_ii +
+    εI₃)⁻¹ for the ``used`` markers (ε = ``UNTESTABLE`` bounds the weight of a direction only marker
+    i determines, where its residual is zero), (I₃ + H_ii)⁻¹ for the ``tested`` ones left out, 0
+    elsewhere."""
+    sign = np.where(used, -1.0, 1.0)[:, None, None]
+    M = _inverse3(sign * hat + (1.0 + UNTESTABLE * used)[:, None, None] * np.eye(3))
     M[~(used | tested)] = 0.0
     return M
 
@@ -142,10 +169,10 @@ def marker_statistics(
     used: np.ndarray,
     tested: np.ndarray,
     sqrt_w: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Leverage]:
     """Unnormalised statistics σ² t (m,) [m²] and residual norms (m,) [m] at ``q``: leave-one-out for
     the ``used`` markers, predicted residual for the ``tested`` ones left out; NaN elsewhere. Also
-    their matrices M (m, 3, 3) (``statistic_matrices``) and the weighted Jacobian with the task rows.
+    their matrices M (m, 3, 3) (``statistic_matrices``) and the ``Leverage`` of the frame.
 
     Args:
         kin: kinematics of the model and marker map.
@@ -156,14 +183,15 @@ def marker_statistics(
         sqrt_w: √ of the marker weights (m,).
     """
     markers, J, tasks = weighted_jacobian(kin, q, sqrt_w)
-    M = statistic_matrices(J, tasks, used, tested)
+    leverage = Leverage(J, tasks, used)
+    M = statistic_matrices(leverage.hat, used, tested)
     e = (z - markers) * sqrt_w[:, None]
     stat = np.einsum("ij,ijk,ik->i", e, M, e)
     considered = used | tested
     stat[~considered] = np.nan
     residuals = np.linalg.norm(z - markers, axis=1)
     residuals[~considered] = np.nan
-    return stat, residuals, M, (J, tasks)
+    return stat, residuals, M, leverage
 
 
 class RobustGate:
@@ -190,7 +218,7 @@ class RobustGate:
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, tuple[int, np.ndarray, np.ndarray]] = {}
-        self._jacobian: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
+        self._leverage: tuple[int, Leverage] | None = None  # of the last exact statistics
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
         self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
@@ -213,15 +241,15 @@ class RobustGate:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
         of a frame without left-out markers, are kept for the screen."""
-        stat, res, M, jacobian = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
-        self._jacobian = (self._frame, jacobian)
+        stat, res, M, leverage = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        self._leverage = (self._frame, leverage)
         if not tested.any():
             self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
 
     def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
         factor = self.weights / (SCREEN * self.threshold)
-        largest = np.where(used, np.linalg.eigvalsh(M)[:, -1], 0.0) * factor
+        largest = np.where(used, np.trace(M, axis1=1, axis2=2), 0.0) * factor  # ≥ λ_max(M_i)
         entry = (frame, largest, M * factor[:, None, None])
         self._screen[used.tobytes()] = entry
         return entry
@@ -231,10 +259,12 @@ class RobustGate:
         entry = self._screen.get(used.tobytes())
         if entry is not None and self._frame - entry[0] <= REFRESH:
             return entry
-        if self._jacobian is None or self._frame - self._jacobian[0] > REFRESH:
+        if self._leverage is None or self._frame - self._leverage[0] > REFRESH:
             return None
-        frame, (J, tasks) = self._jacobian
-        return self._keep_screen(used, statistic_matrices(J, tasks, used, np.zeros_like(used)), frame)
+        frame, leverage = self._leverage
+        if np.any(used & ~leverage.used):  # a marker the last Jacobian's fit did not have
+            leverage = Leverage(leverage.J, leverage.tasks, used)
+        return self._keep_screen(used, statistic_matrices(leverage.blocks(used), used, np.zeros_like(used)), frame)
 
     def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
         """Whether a converged frame without left-out markers has no t above K², from its residuals
@@ -263,7 +293,7 @@ class RobustGate:
             sol = solver.solve(q0, z, visible)
             if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
                 return self._decided(sol, None)  # the cheap path: one solve, no Jacobian
-            return self._robust(q0, z, visible, self.labels.copy(), visible.copy(), sol)
+            return self._robust(q0, z, self.labels.copy(), visible.copy(), sol)
         labels = self.labels.copy()
         self._visible = visible[labels]
         zl, used = z[labels], self._visible & ~self.left_out
@@ -273,13 +303,12 @@ class RobustGate:
             labels, zl, self._visible = self.identity.copy(), z, visible
             used = visible.copy()
             sol = solver.solve(q0, z, used)
-        return self._robust(q0, zl, visible, labels, used, sol)
+        return self._robust(q0, zl, labels, used, sol)
 
     def _robust(
         self,
         q0: np.ndarray,
         zl: np.ndarray,
-        visible: np.ndarray,
         labels: np.ndarray,
         used: np.ndarray,
         sol: FrameSolution,
