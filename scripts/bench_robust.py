@@ -3,13 +3,15 @@
     python scripts/bench_robust.py [--model leg|human] [--seconds 20] [--runs 5]
 
 A synthetic walking trial (2 mm noise, an occlusion, 0.5 % drop-outs; no fault) is fitted ``--runs``
-times with the gate on and off, alternately; the table gives the least CPU time of each (process
-time: other processes on the machine do not count), their ratio, and the samples left out.
+times with the gate on and off, alternately; the table gives the median CPU time (process time) of
+each, the median of the ratios of the adjacent on/off pairs (the pair shares the machine's load of
+the moment), and the samples left out.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import numpy as np
@@ -43,11 +45,12 @@ def main() -> None:
             fit = fit_trajectory(kin, positions, marker_map.weights, robust=RobustSettings(enabled))
             seconds[enabled].append(time.process_time() - t0)
             flagged = len(fit.outliers) if enabled else flagged
-    on, off = min(seconds[True]), min(seconds[False])
+    on, off = statistics.median(seconds[True]), statistics.median(seconds[False])
+    ratio = statistics.median(a / b for a, b in zip(seconds[True], seconds[False], strict=True))
     samples = int(np.isfinite(positions).all(axis=2).sum())
     print("| model | frames | plain frames/s | robust frames/s | cost ratio | samples left out |")
     print("|---|---|---|---|---|---|")
-    print(f"| {args.model} | {n} | {n / off:,.0f} | {n / on:,.0f} | {on / off:.3f} | "
+    print(f"| {args.model} | {n} | {n / off:,.0f} | {n / on:,.0f} | {ratio:.3f} | "
           f"{flagged} of {samples} ({100 * flagged / samples:.3f} %) |")
 
 

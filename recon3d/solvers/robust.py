@@ -18,12 +18,13 @@ carry over to the next frame, where they are tested again: a left-out marker tha
 back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
 frame cannot be solved with them).
 
-The cheap path of a clean frame is one solve and a screen without a Jacobian: the statistic
-matrices M_i of the same markers, from a Jacobian at most ``REFRESH`` frames old, applied to the
-residuals with a margin (``SCREEN``); only a frame that fails it gets the exact statistics. (The
-matrices drift with the posture: in low-redundancy directions by up to a factor of about 4 over
-25 frames of walking, so a sample a few times beyond K² in such a direction can pass; the faults
-this gate is for are hundreds of σ² away.)
+The cheap path of a clean frame is one solve and a screen without a Jacobian: the statistics with
+the matrices M_i of the same markers from a Jacobian at most ``REFRESH`` frames old (for a new set
+of visible markers, downdated from the last exact ones); only a frame with one of them above K²
+gets the exact statistics. (The matrices drift with the posture: on clean walking the stale t is
+within 0.65–1.5× the exact one for 98 % of the samples, and an outlier's within 0.4–2.6×, so a
+sample up to a few times beyond K² can pass a screen; the faults this gate is for are hundreds of
+σ² away.)
 
 σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
 accepted so far (the degrees-of-freedom correction of ``uncertainty.estimate_marker_noise``); before
@@ -45,10 +46,8 @@ from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
 OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
 MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
 MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
-# A converged frame passes without its Jacobian when every ẽ_iᵀ M_i ẽ_i is below SCREEN K² σ², M_i
-# measured at most REFRESH frames ago with the same markers (the margin covers its drift along the
-# motion); first from the residual norms alone (|ẽ_i|² tr M_i), then from the residual vectors.
-SCREEN = 0.8
+# A converged frame passes without its Jacobian when every ẽ_iᵀ M_i ẽ_i is below K² σ², M_i of the
+# same markers from a Jacobian at most REFRESH frames old (see the module's docstring).
 REFRESH = 100
 POOL_EVERY = 25  # accepted frames between updates of the pooled σ
 CHI2_3_MEDIAN = float(chi2.median(3))
@@ -217,7 +216,7 @@ class RobustGate:
         self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
-        self._screen: dict[bytes, tuple[int, np.ndarray, np.ndarray]] = {}
+        self._screen: dict[bytes, tuple[int, np.ndarray]] = {}
         self._leverage: tuple[int, Leverage] | None = None  # of the last exact statistics
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
@@ -247,36 +246,35 @@ class RobustGate:
             self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
 
-    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        factor = self.weights / (SCREEN * self.threshold)
-        largest = np.where(used, np.trace(M, axis1=1, axis2=2), 0.0) * factor  # ≥ λ_max(M_i)
-        entry = (frame, largest, M * factor[:, None, None])
+    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[int, np.ndarray]:
+        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) for the markers ``used``."""
+        entry = (frame, M * (self.weights / self.threshold)[:, None, None])
         self._screen[used.tobytes()] = entry
         return entry
 
-    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray, np.ndarray] | None:
-        """The screen's matrices for ``used``: kept, or from the last Jacobian (no evaluation)."""
+    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray] | None:
+        """The screen's matrices for ``used``: kept, or from the last exact statistics' hat blocks
+        (downdated to fewer markers; no kinematics evaluation)."""
         entry = self._screen.get(used.tobytes())
         if entry is not None and self._frame - entry[0] <= REFRESH:
             return entry
         if self._leverage is None or self._frame - self._leverage[0] > REFRESH:
             return None
         frame, leverage = self._leverage
-        if np.any(used & ~leverage.used):  # a marker the last Jacobian's fit did not have
+        if np.any(used & ~leverage.used):  # a marker the last exact statistics did not use
             leverage = Leverage(leverage.J, leverage.tasks, used)
-        return self._keep_screen(used, statistic_matrices(leverage.blocks(used), used, np.zeros_like(used)), frame)
+        M = statistic_matrices(leverage.blocks(used), used, np.zeros_like(used))
+        return self._keep_screen(used, M, frame)
 
     def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
-        """Whether a converged frame without left-out markers has no t above K², from its residuals
-        and recent statistic matrices (no Jacobian at the solution)."""
+        """Whether a converged frame without left-out markers has every t below K², with recent
+        statistic matrices of the same markers (no Jacobian at the solution)."""
         sigma2 = self._settled_sigma2
         entry = None if sigma2 is None else self._screen_for(used)
         if entry is None:
             return False
-        if np.fmax.reduce(sol.residuals**2 * entry[1]) <= sigma2:  # NaN (unused) are skipped
-            return True
         e = np.where(used[:, None], z - self.kin.marker_positions(sol.q), 0.0)
-        return bool(np.einsum("ij,ijk,ik->i", e, entry[2], e).max() <= sigma2)
+        return bool(np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2)
 
     def _can_leave_out(self, q0: np.ndarray, used: np.ndarray, i: int) -> bool:
         """Whether marker i may be left out too: within the per-frame limit and still observable."""
