@@ -135,6 +135,7 @@ class Leverage:
     def __init__(self, J: np.ndarray, tasks: np.ndarray, used: np.ndarray) -> None:
         A = J[used].reshape(-1, J.shape[2])
         self.J, self.tasks, self.used = J, tasks, used
+        self.q: np.ndarray | None = None  # the configuration of J, when known
         self.JC = J @ np.linalg.inv(A.T @ A + tasks.T @ tasks)
         self.hat = self.JC @ J.transpose(0, 2, 1)
 
@@ -241,6 +242,7 @@ class RobustGate:
         """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
         of a frame without left-out markers, are kept for the screen."""
         stat, res, M, leverage = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        leverage.q = q
         self._leverage = (self._frame, leverage)
         if not tested.any():
             self._keep_screen(used, M, self._frame)
@@ -261,6 +263,8 @@ class RobustGate:
         if self._leverage is None or self._frame - self._leverage[0] > REFRESH:
             return None
         frame, leverage = self._leverage
+        if not self.solver.observable(leverage.q, used):
+            return None  # the caller reports the frame; nothing to screen
         if np.any(used & ~leverage.used):  # a marker the last exact statistics did not use
             leverage = Leverage(leverage.J, leverage.tasks, used)
         M = statistic_matrices(leverage.blocks(used), used, np.zeros_like(used))
