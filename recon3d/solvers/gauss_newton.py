@@ -150,6 +150,11 @@ class FrameSolver:
         else:
             self.qp.update(H=H, g=g, A=A, b=b, l_box=lo, u_box=hi, update_preconditioner=False)
         self.qp.solve()
+        if self.qp.results.info.status != proxqp.PROXQP_SOLVED:
+            # Once more from scratch: a warm start and a preconditioner from a very different
+            # problem (a frame before a gross outlier was left out) can exhaust the budget.
+            self.qp.init(H, g, A, b, None, None, None, l_box=lo, u_box=hi)
+            self.qp.solve()
         if self.qp.results.info.status == proxqp.PROXQP_SOLVED:
             return self.qp.results.x
         if A is None:

@@ -321,7 +321,15 @@ class RobustGate:
         rejected = np.zeros_like(used)  # left out in this frame: not re-admitted in it
         stat = np.full(len(zl), np.nan)
         res = sol.residuals
+        best: tuple[FrameSolution, np.ndarray, np.ndarray, np.ndarray] | None = None
         for _ in range(2 * self.max_left_out + 2):
+            if sol.status != CONVERGED and best is not None:
+                # Once more from the last converged solution; a converged solution is never traded
+                # for a failure.
+                sol = solver.solve(best[0].q, zl, used)
+                if sol.status != CONVERGED:
+                    sol, used, stat, res = best
+                    break
             if sol.status != CONVERGED:
                 # Not converged: leave out the marker farthest from the model at the start.
                 far = np.linalg.norm(zl - self.kin.marker_positions(q0), axis=1)
@@ -336,6 +344,7 @@ class RobustGate:
                 break  # the caller reports the frame; nothing can be tested
             left = self._visible & ~used
             stat, res = self._statistics(sol.q, zl, used, left)
+            best = (sol, used.copy(), stat, res)
             inside = np.where(used, stat, -np.inf)
             order = np.argsort(inside)[::-1]
             worst, second = int(order[0]), int(order[1])
