@@ -1,0 +1,473 @@
+"""Robust per-frame reconstruction: marker samples that do not fit the model are left out, swapped
+labels are exchanged back, and every decision is recorded.
+
+After a frame converges, each used marker i gets the leave-one-out statistic
+
+    t_i = ẽ_iᵀ (I₃ − H_ii)⁻¹ ẽ_i / σ²,    ẽ_i = √w_i e_i,
+
+with e_i = z_i − x_i(q) its residual [m], w_i its weight, σ the noise of a unit-weight marker and
+H_ii the 3×3 diagonal block of the hat matrix A (AᵀA)⁻¹ Aᵀ of the weighted marker Jacobian A = W^½ J N
+(N: the directions the constraints allow; coordinate-task rows count in AᵀA). t_i is the squared
+distance between the measured marker and where the other markers put it, in units of its standard
+deviation: χ²(3) for a Gaussian sample. A marker left out is tested the same way with I₃ + H_ii (its
+predicted residual). The worst marker above K² (K = ``outlier_sigma``) is left out and the frame
+solved again from the same start, while the frame stays observable; when the two worst both exceed
+K², their labels are exchanged first and the exchange kept if both then fit. A frame that does not
+converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
+carry over to the next frame, where they are tested again: a left-out marker that fits is taken
+back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
+frame cannot be solved with them).
+
+The cheap path of a clean frame is one solve and a screen without a Jacobian: the statistics with
+the matrices M_i of the same markers from a Jacobian at most ``REFRESH`` frames old (for a new set
+of visible markers, downdated from the last exact ones); only a frame with one of them above K²
+gets the exact statistics. (The matrices drift with the posture: on clean walking the stale t is
+within 0.65–1.5× the exact one for 98 % of the samples, and an outlier's within 0.4–2.6×, so a
+sample up to a few times beyond K² can pass a screen; the faults this gate is for are hundreds of
+σ² away.)
+
+σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
+accepted so far (the degrees-of-freedom correction of ``uncertainty.estimate_marker_noise``); before
+``MIN_DOF`` degrees of freedom are pooled, the frame's own median statistic over the median of χ²(3).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2
+
+from ..kinematics import Kinematics
+from ..uncertainty import constraint_rank, loop_dimension, null_space
+from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
+
+OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
+MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
+MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
+# A converged frame passes without its Jacobian when every ẽ_iᵀ M_i ẽ_i is below K² σ², M_i of the
+# same markers from a Jacobian at most REFRESH frames old (see the module's docstring).
+REFRESH = 100
+POOL_EVERY = 25  # accepted frames between updates of the pooled σ
+CHI2_3_MEDIAN = float(chi2.median(3))
+UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i determines weigh 1/ε
+
+
+@dataclass(frozen=True)
+class RobustSettings:
+    """Outlier and swap handling of the Gauss–Newton fit (and the filters' innovation gate).
+
+    Attributes:
+        enabled: False restores plain least squares.
+        outlier_sigma: K, the threshold on the normalised residual √t (χ²(3) per marker).
+        marker_noise: σ [m] of a unit-weight marker; estimated from the trial when None.
+    """
+
+    enabled: bool = True
+    outlier_sigma: float = OUTLIER_SIGMA
+    marker_noise: float | None = None
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A marker sample left out: frame, marker index (map order), residual [m], √t [σ], and the
+    ``stage`` that left it out (``gn``, or ``filter`` for the innovation gate)."""
+
+    frame: int
+    marker: int
+    residual_m: float
+    residual_sigma: float
+    stage: str = "gn"
+
+
+@dataclass
+class Swap:
+    """Two markers (map order) whose labels were exchanged from frame ``first`` to ``last``."""
+
+    markers: tuple[int, int]
+    first: int
+    last: int
+
+
+@dataclass(frozen=True)
+class FrameDecision:
+    """How a frame's solution used the measurements: ``labels`` (m,) measured row per map marker
+    (the identity without swaps), ``used`` (m,) markers in the solution, ``statistics`` (m,) t."""
+
+    labels: np.ndarray
+    used: np.ndarray
+    statistics: np.ndarray
+    residuals: np.ndarray
+
+
+def weighted_jacobian(
+    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Model markers (m, 3) [m], the weighted marker Jacobian W^½ J N (m, 3, d) and the
+    coordinate-task rows J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
+    identity without them)."""
+    ev = kin.evaluate(q)
+    J = ev.marker_jacobian * sqrt_w[:, None, None]
+    tasks = kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
+    if len(ev.phi):
+        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
+        J, tasks = J @ N, tasks @ N
+    return ev.markers, J, tasks
+
+
+def _inverse3(S: np.ndarray) -> np.ndarray:
+    """Inverses of symmetric 3×3 matrices (k, 3, 3), by cofactors."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inverse = np.stack([A, B, C, B, D, E, C, E, F], axis=1).reshape(-1, 3, 3)
+    return inverse / (a * A + b * B + c * C)[:, None, None]
+
+
+class Leverage:
+    """Diagonal blocks H_ii = J_i (AᵀA)⁻¹ J_iᵀ (m, 3, 3) of the hat matrix of a weighted Jacobian
+    ``J`` (m, 3, d) with coordinate-task rows ``tasks`` (t, d), A the rows of the ``used`` markers
+    and the tasks; for a marker outside A, the same form gives its predicted-residual block. With
+    fewer markers, ``blocks`` downdates them (Woodbury) instead of inverting AᵀA again."""
+
+    def __init__(self, J: np.ndarray, tasks: np.ndarray, used: np.ndarray) -> None:
+        A = J[used].reshape(-1, J.shape[2])
+        self.J, self.tasks, self.used = J, tasks, used
+        self.q: np.ndarray | None = None  # the configuration of J, when known
+        self.JC = J @ np.linalg.inv(A.T @ A + tasks.T @ tasks)
+        self.hat = self.JC @ J.transpose(0, 2, 1)
+
+    def blocks(self, used: np.ndarray) -> np.ndarray:
+        """H_ii (m, 3, 3) with only the ``used`` markers (a subset of this one's) in A:
+        H' = H + H_·R (I − H_RR)⁻¹ H_R·, R the markers taken out."""
+        out = self.used & ~used
+        if not out.any():
+            return self.hat
+        d = self.J.shape[2]
+        X = (self.JC.reshape(-1, d) @ self.J[out].reshape(-1, d).T).reshape(len(used), 3, -1)
+        G = np.linalg.inv(np.eye(X.shape[2]) - X[out].reshape(X.shape[2], -1))
+        return self.hat + (X @ G) @ X.transpose(0, 2, 1)
+
+
+def statistic_matrices(hat: np.ndarray, used: np.ndarray, tested: np.ndarray) -> np.ndarray:
+    """M_i (m, 3, 3) of the statistics σ² t_i = ẽ_iᵀ M_i ẽ_i from the hat blocks H_ii: (I₃ − H_ii +
+    εI₃)⁻¹ for the ``used`` markers (ε = ``UNTESTABLE`` bounds the weight of a direction only marker
+    i determines, where its residual is zero), (I₃ + H_ii)⁻¹ for the ``tested`` ones left out, 0
+    elsewhere."""
+    sign = np.where(used, -1.0, 1.0)[:, None, None]
+    M = _inverse3(sign * hat + (1.0 + UNTESTABLE * used)[:, None, None] * np.eye(3))
+    M[~(used | tested)] = 0.0
+    return M
+
+
+def marker_statistics(
+    kin: Kinematics,
+    q: np.ndarray,
+    z: np.ndarray,
+    used: np.ndarray,
+    tested: np.ndarray,
+    sqrt_w: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Leverage]:
+    """Unnormalised statistics σ² t (m,) [m²] and residual norms (m,) [m] at ``q``: leave-one-out for
+    the ``used`` markers, predicted residual for the ``tested`` ones left out; NaN elsewhere. Also
+    their matrices M (m, 3, 3) (``statistic_matrices``) and the ``Leverage`` of the frame.
+
+    Args:
+        kin: kinematics of the model and marker map.
+        q: the frame's solution (nq,).
+        z: measured markers [m], world frame, (m, 3).
+        used: (m,) bool, markers the solution used.
+        tested: (m,) bool, markers left out to be tested.
+        sqrt_w: √ of the marker weights (m,).
+    """
+    markers, J, tasks = weighted_jacobian(kin, q, sqrt_w)
+    leverage = Leverage(J, tasks, used)
+    M = statistic_matrices(leverage.hat, used, tested)
+    e = (z - markers) * sqrt_w[:, None]
+    stat = np.einsum("ij,ijk,ik->i", e, M, e)
+    considered = used | tested
+    stat[~considered] = np.nan
+    residuals = np.linalg.norm(z - markers, axis=1)
+    residuals[~considered] = np.nan
+    return stat, residuals, M, leverage
+
+
+class RobustGate:
+    """Per-frame gating around a ``FrameSolver``. ``solve`` is pure (it starts from the labels and
+    left-out markers of the last accepted frame, so a frame may be solved more than once);
+    ``accept`` commits the solution frame k keeps, records it and carries it to the next frame."""
+
+    def __init__(self, solver: FrameSolver, settings: RobustSettings) -> None:
+        self.solver = solver
+        self.settings = settings
+        self.kin = solver.kin
+        m = self.kin.n_markers
+        self.outliers: list[Outlier] = []
+        self.swaps: list[Swap] = []
+        self.identity = np.arange(m)
+        self.labels = self.identity
+        self.left_out = np.zeros(m, dtype=bool)
+        self.threshold = settings.outlier_sigma**2
+        self.max_left_out = max(2, m // 4)
+        self.weights = solver.sqrt_w**2
+        self._sum = 0.0  # pooled Σ w|e|² [m²]
+        self._dof = 0  # pooled degrees of freedom
+        self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
+        self._open: dict[tuple[int, int], Swap] = {}
+        self._dimension: int | None = None
+        self._screen: dict[bytes, tuple[int, np.ndarray]] = {}
+        self._leverage: tuple[int, Leverage] | None = None  # of the last exact statistics
+        self._frame = 0
+        self._visible = np.zeros(m, dtype=bool)
+        self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
+        self._carried = False  # a swap or a left-out marker carries over to the next frame
+        # σ² once it no longer depends on the frame (given, or pooled over MIN_DOF), else None.
+        self._settled_sigma2 = None if settings.marker_noise is None else self._sigma2()
+
+    def _sigma2(self, stat: np.ndarray | None = None, used: np.ndarray | None = None) -> float:
+        """σ² [m²] for the frame: given, pooled, or (``stat`` in m²) the frame's median statistic."""
+        if self.settings.marker_noise is not None:
+            return self.settings.marker_noise**2
+        if self._dof >= MIN_DOF or stat is None:
+            sigma2 = self._sum / max(self._dof, 1)
+        else:
+            sigma2 = float(np.median(stat[used])) / CHI2_3_MEDIAN if used.any() else 0.0
+        return max(sigma2, MIN_SIGMA**2)
+
+    def _statistics(
+        self, q: np.ndarray, z: np.ndarray, used: np.ndarray, tested: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
+        of a frame without left-out markers, are kept for the screen."""
+        stat, res, M, leverage = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        leverage.q = q
+        self._leverage = (self._frame, leverage)
+        if not tested.any():
+            self._keep_screen(used, M, self._frame)
+        return stat / self._sigma2(stat, used), res
+
+    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[int, np.ndarray]:
+        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) for the markers ``used``."""
+        entry = (frame, M * (self.weights / self.threshold)[:, None, None])
+        self._screen[used.tobytes()] = entry
+        return entry
+
+    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray] | None:
+        """The screen's matrices for ``used``: kept, or from the last exact statistics' hat blocks
+        (downdated to fewer markers; no kinematics evaluation)."""
+        entry = self._screen.get(used.tobytes())
+        if entry is not None and self._frame - entry[0] <= REFRESH:
+            return entry
+        if self._leverage is None or self._frame - self._leverage[0] > REFRESH:
+            return None
+        frame, leverage = self._leverage
+        if not self.solver.observable(leverage.q, used):
+            return None  # the caller reports the frame; nothing to screen
+        if np.any(used & ~leverage.used):  # a marker the last exact statistics did not use
+            leverage = Leverage(leverage.J, leverage.tasks, used)
+        M = statistic_matrices(leverage.blocks(used), used, np.zeros_like(used))
+        return self._keep_screen(used, M, frame)
+
+    def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
+        """Whether a converged frame without left-out markers has every t below K², with recent
+        statistic matrices of the same markers (no Jacobian at the solution)."""
+        sigma2 = self._settled_sigma2
+        entry = None if sigma2 is None else self._screen_for(used)
+        if entry is None:
+            return False
+        e = np.where(used[:, None], z - self.kin.marker_positions(sol.q), 0.0)
+        return bool(np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2)
+
+    def _can_leave_out(self, q0: np.ndarray, used: np.ndarray, i: int) -> bool:
+        """Whether marker i may be left out too: within the per-frame limit and still observable."""
+        trial = used.copy()
+        trial[i] = False
+        return int((self._visible & ~trial).sum()) <= self.max_left_out and self.solver.observable(q0, trial)
+
+    def solve(self, q0: np.ndarray, z: np.ndarray, visible: np.ndarray) -> FrameSolution:
+        """Solve one frame from ``q0`` with the measured ``z`` (m, 3) [m] and ``visible`` (m,),
+        leaving out and exchanging markers as described in the module's docstring."""
+        solver = self.solver
+        if not self._carried:
+            self._visible = visible
+            sol = solver.solve(q0, z, visible)
+            if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
+                return self._decided(sol, None)  # the cheap path: one solve, no Jacobian
+            return self._robust(q0, z, self.labels.copy(), visible.copy(), sol)
+        labels = self.labels.copy()
+        self._visible = visible[labels]
+        zl, used = z[labels], self._visible & ~self.left_out
+        sol = solver.solve(q0, zl, used) if solver.observable(q0, used) else None
+        if sol is None or sol.status != CONVERGED:
+            # What the previous frame carried does not fit this one: start from the trial's labels.
+            labels, zl, self._visible = self.identity.copy(), z, visible
+            used = visible.copy()
+            sol = solver.solve(q0, z, used)
+        return self._robust(q0, zl, labels, used, sol)
+
+    def _robust(
+        self,
+        q0: np.ndarray,
+        zl: np.ndarray,
+        labels: np.ndarray,
+        used: np.ndarray,
+        sol: FrameSolution,
+    ) -> FrameSolution:
+        """The gating loop from a first solution ``sol`` with ``used`` markers of ``zl`` (measured
+        rows in map order by ``labels``)."""
+        solver, K2 = self.solver, self.threshold
+        rejected = np.zeros_like(used)  # left out in this frame: not re-admitted in it
+        stat = np.full(len(zl), np.nan)
+        res = sol.residuals
+        best: tuple[FrameSolution, np.ndarray, np.ndarray, np.ndarray] | None = None
+        for _ in range(2 * self.max_left_out + 2):
+            if sol.status != CONVERGED and best is not None:
+                # Once more from the last converged solution; a converged solution is never traded
+                # for a failure.
+                sol = solver.solve(best[0].q, zl, used)
+                if sol.status != CONVERGED:
+                    sol, used, stat, res = best
+                    break
+            if sol.status != CONVERGED:
+                # Not converged: leave out the marker farthest from the model at the start.
+                far = np.linalg.norm(zl - self.kin.marker_positions(q0), axis=1)
+                far = np.where(used, far * solver.sqrt_w, -1.0)
+                i = int(np.argmax(far))
+                if far[i] < 0 or not self._can_leave_out(q0, used, i):
+                    break
+                used[i], rejected[i] = False, True
+                sol = solver.solve(q0, zl, used)
+                continue
+            if not solver.observable(sol.q, used):
+                break  # the caller reports the frame; nothing can be tested
+            left = self._visible & ~used
+            stat, res = self._statistics(sol.q, zl, used, left)
+            best = (sol, used.copy(), stat, res)
+            inside = np.where(used, stat, -np.inf)
+            order = np.argsort(inside)[::-1]
+            worst, second = int(order[0]), int(order[1])
+            if inside[worst] > K2:
+                if inside[second] > K2:
+                    swapped = self._try_exchange(q0, zl, used, worst, second)
+                    if swapped is not None:
+                        sol, zl = swapped
+                        labels[[worst, second]] = labels[[second, worst]]
+                        continue
+                if not self._can_leave_out(q0, used, worst):
+                    break
+                used[worst], rejected[worst] = False, True
+                sol = solver.solve(q0, zl, used)
+                continue
+            back = left & ~rejected & (np.nan_to_num(stat, nan=np.inf) <= K2)
+            if not back.any():
+                break
+            used |= back
+            sol = solver.solve(q0, zl, used)
+        sol.residuals = np.where(used, sol.residuals, np.nan)
+        return self._decided(sol, FrameDecision(labels, used, stat, res))
+
+    def _decided(self, sol: FrameSolution, decision: FrameDecision | None) -> FrameSolution:
+        self._decisions[id(sol)] = (sol, decision)
+        return sol
+
+    def _try_exchange(
+        self, q0: np.ndarray, zl: np.ndarray, used: np.ndarray, i: int, j: int
+    ) -> tuple[FrameSolution, np.ndarray] | None:
+        """The solution with the labels of markers i and j exchanged, when both then fit."""
+        zs = zl.copy()
+        zs[[i, j]] = zs[[j, i]]
+        sol = self.solver.solve(q0, zs, used)
+        if sol.status != CONVERGED:
+            return None
+        stat, _ = self._statistics(sol.q, zs, used, np.zeros_like(used))
+        return (sol, zs) if max(stat[i], stat[j]) <= self.threshold else None
+
+    def accept(self, k: int, sol: FrameSolution) -> None:
+        """Frame k keeps ``sol`` (one of this frame's ``solve`` results): record its left-out markers
+        and exchanges, carry them to the next frame, pool its residuals into σ."""
+        kept = self._decisions.get(id(sol))
+        self._decisions.clear()
+        self._frame = k + 1
+        if kept is None or sol.status != CONVERGED:
+            # A frame without a solution ends every swap and left-out marker carried so far.
+            if self._carried:
+                self.left_out[:] = False
+                self._record_swaps(k - 1, self.identity)
+            return
+        decision = kept[1]
+        if decision is None:
+            used = self._visible
+        else:
+            used = decision.used
+            self.left_out = self._visible & ~used
+            for i in np.flatnonzero(self.left_out):
+                t = decision.statistics[i]
+                sigmas = float(np.sqrt(t)) if np.isfinite(t) else math.nan
+                self.outliers.append(Outlier(k, int(i), float(decision.residuals[i]), sigmas))
+            self._record_swaps(k, decision.labels)
+        if self.settings.marker_noise is None:
+            self._pending.append(sol.residuals)  # NaN where unused
+            if self._dof < MIN_DOF or len(self._pending) >= POOL_EVERY:
+                self._pool(sol.q)
+
+    def _pool(self, q: np.ndarray) -> None:
+        """Add the pending frames' residuals to the pooled Σ w|e|² and degrees of freedom."""
+        if self._dimension is None:
+            self._dimension = loop_dimension(self.kin, q)
+        squares = np.array(self._pending) ** 2
+        self._pending.clear()
+        used = np.isfinite(squares)
+        dof = 3 * used.sum(axis=1) - self._dimension
+        counted = dof > 0
+        self._sum += float(np.nansum(squares[counted] * self.weights))
+        self._dof += int(dof[counted].sum())
+        if self._dof >= MIN_DOF:
+            self._settled_sigma2 = self._sigma2()
+
+    def _record_swaps(self, k: int, labels: np.ndarray) -> None:
+        """Open a swap for every exchanged pair of ``labels``, close the ones that ended."""
+        changed = np.flatnonzero(labels != self.identity)
+        pairs = {(int(i), int(labels[i])) for i in changed if i < labels[i]}
+        for pair in list(self._open):
+            if pair not in pairs:
+                del self._open[pair]
+        for pair in pairs:
+            if pair in self._open:
+                self._open[pair].last = k
+            else:
+                self._open[pair] = swap = Swap(pair, k, k)
+                self.swaps.append(swap)
+        self.labels = labels if len(changed) else self.identity
+        self._carried = bool(len(changed)) or bool(self.left_out.any())
+
+
+def undo_swaps(positions: np.ndarray, swaps: list[Swap]) -> np.ndarray:
+    """A copy of ``positions`` (n, m, 3) with each swap's two markers exchanged back over its frames."""
+    out = positions.copy()
+    for swap in swaps:
+        i, j = swap.markers
+        frames = slice(swap.first, swap.last + 1)
+        out[frames, [i, j]] = out[frames, [j, i]]
+    return out
+
+
+def clean_positions(positions: np.ndarray, swaps: list[Swap], outliers: list[Outlier]) -> np.ndarray:
+    """``positions`` (n, m, 3) [m] as the fit used them: swaps undone, left-out samples NaN."""
+    out = undo_swaps(positions, swaps)
+    if outliers:
+        out[[o.frame for o in outliers], [o.marker for o in outliers]] = np.nan
+    return out
+
+
+def corrected_markers(
+    positions: np.ndarray, swaps: list[Swap], outliers: list[Outlier], model_markers: np.ndarray
+) -> np.ndarray:
+    """The measured markers (n, m, 3) [m] corrected: swaps undone and each left-out sample replaced
+    by the model's marker ``model_markers`` (n, m, 3) at the solution (NaN where unsolved)."""
+    out = undo_swaps(positions, swaps)
+    if outliers:
+        frames, markers = [o.frame for o in outliers], [o.marker for o in outliers]
+        out[frames, markers] = model_markers[frames, markers]
+    return out
