@@ -406,6 +406,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibrate.problem import SCALE_MODES
     from .calibrate.run import CalibrationOptions, calibrate, is_static
     from .io import read_trial
+    from .osim.motion import import_info
 
     if args.scale not in SCALE_MODES:
         raise Recon3dError(f"unknown --scale {args.scale!r} (use one of {', '.join(SCALE_MODES)})")
@@ -418,7 +419,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
               **_model_inputs(args)}
     rrd = Path(args.rrd) if args.rrd else None
     if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
-        OutputSet(inputs, calibration_outputs(out_dir, args.name, rrd))
+        imported = import_info(resolve_urdf(args.urdf)) is not None
+        OutputSet(inputs, calibration_outputs(out_dir, args.name, rrd, imported))
     elif rrd is not None and rrd.parent.resolve() != out_dir.resolve():
         OutputSet(inputs, {"--rrd": rrd})
     options = CalibrationOptions(scale=args.scale, height=args.height, mass=args.mass,

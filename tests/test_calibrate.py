@@ -12,7 +12,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from recon3d.calibrate.output import write_calibration
+from recon3d.calibrate.output import scaled_import_info, write_calibration
 from recon3d.calibrate.problem import CalibrationProblem, State
 from recon3d.calibrate.run import CalibrationOptions, calibrate
 from recon3d.calibrate.scaling import ScalableModel, mirror_name
@@ -23,6 +23,7 @@ from recon3d.io import write_c3d
 from recon3d.kinematics import Kinematics
 from recon3d.markers import MarkerMap, MarkerSpec, load_marker_map
 from recon3d.model import Skeleton, load_skeleton, models_dir, resolve_urdf
+from recon3d.osim.motion import import_info
 from recon3d.pipeline import run_fit
 from recon3d.synthetic import simulate, walking_motion
 from recon3d.trial import Trial
@@ -232,8 +233,17 @@ def test_imported_model_calibrated_result_keeps_its_couplings(tmp_path: Path) ->
     assert all(abs(s - 1.1) < 0.01 for s in result.scales.values())
     phi = [np.abs(result.kinematics().constraint_residual(q)).max() for q in result.state.Q]
     assert max(phi) < 1e-4  # the generic couplings would leave 10 % of each coupled translation
-    written = load_marker_map(write_calibration(result, tmp_path / "out", "me",
-                                                map_source=tmp_path / "out" / "leg.yaml")[1])
+    paths = write_calibration(result, tmp_path / "out", "me", map_source=tmp_path / "out" / "leg.yaml")
+    written = load_marker_map(paths[1])
+    # The subject keeps the import report beside its URDF (``fit --mot`` writes OpenSim's
+    # coordinates), the root joint's child offset scaled with the root segment.
+    assert tmp_path / "out" / "me.import.json" in paths
+    generic, subject = (import_info(tmp_path / "out" / f"{n}.urdf") for n in ("leg", "me"))
+    assert [c["name"] for c in subject["coordinates"]] == [c["name"] for c in generic["coordinates"]]
+    generic["root_joint"]["child_offset"][0][3] = 0.1
+    scaled = scaled_import_info(generic, {generic["root_link"]: 1.1})
+    assert scaled["root_joint"]["child_offset"][0][3] == pytest.approx(0.11)
+    assert generic["root_joint"]["child_offset"][0][3] == 0.1  # a copy, the input untouched
     x = rng.uniform(-1.0, 0.1, 5)
     for mine, theirs in zip(result.marker_map.couplings, written.couplings, strict=True):
         np.testing.assert_allclose([mine.function.value(v) for v in x],

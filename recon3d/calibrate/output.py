@@ -12,6 +12,7 @@ import yaml
 
 from ..exceptions import Recon3dError
 from ..io.outputs import OutputSet
+from ..osim.motion import import_info
 from ..trial import Trial
 from .run import CalibrationResult
 from .urdf_writer import absolute_mesh_paths, write_urdf
@@ -90,12 +91,24 @@ def registered_map_text(result: CalibrationResult, source: Path | None) -> str:
     return header + "\n".join(lines) + "\n" + tail
 
 
-def calibration_outputs(out_dir: Path, name: str, rrd: Path | None = None) -> dict[str, Path | None]:
-    """Option → path of every file ``calibrate`` writes."""
-    return {f"--out-dir {name}.urdf": out_dir / f"{name}.urdf",
-            f"--out-dir {name}.yaml": out_dir / f"{name}.yaml",
-            f"--out-dir {name}.calibration.json": out_dir / f"{name}.calibration.json",
-            "--rrd": rrd}
+def calibration_outputs(out_dir: Path, name: str, rrd: Path | None = None,
+                        imported: bool = False) -> dict[str, Path | None]:
+    """Option → path of every file ``calibrate`` writes (``NAME.import.json`` too for a model
+    imported from OpenSim, so ``fit --mot`` of the subject writes OpenSim's coordinates)."""
+    suffixes = (".urdf", ".yaml", ".calibration.json") + ((".import.json",) if imported else ())
+    return {**{f"--out-dir {name}{s}": out_dir / f"{name}{s}" for s in suffixes}, "--rrd": rrd}
+
+
+def scaled_import_info(info: dict, scales: dict[str, float]) -> dict:
+    """An imported model's ``NAME.import.json`` for its calibrated copy: the ground–pelvis joint's
+    child offset [m] lies in the root segment, so its translation scales with that segment."""
+    out = json.loads(json.dumps(info))
+    joint = out.get("root_joint")
+    if joint:
+        factor = float(scales.get(out.get("root_link", ""), 1.0))
+        for row in joint["child_offset"][:3]:
+            row[3] *= factor
+    return out
 
 
 def write_calibration(result: CalibrationResult, out_dir: Path, name: str, *,
@@ -104,7 +117,8 @@ def write_calibration(result: CalibrationResult, out_dir: Path, name: str, *,
                       static: Trial | None = None) -> list[Path]:
     """Write OUT_DIR/NAME.urdf, NAME.yaml, NAME.calibration.json (and the ``rrd`` recording of
     the ``static`` trial); on any failure none is left. Returns the paths written."""
-    outputs = OutputSet(inputs or {}, calibration_outputs(out_dir, name, rrd))
+    info = import_info(result.scalable.skeleton.urdf)
+    outputs = OutputSet(inputs or {}, calibration_outputs(out_dir, name, rrd, info is not None))
     urdf_key, yaml_key, json_key = (f"--out-dir {name}{s}" for s in (".urdf", ".yaml", ".calibration.json"))
     urdf, yaml_path = out_dir / f"{name}.urdf", out_dir / f"{name}.yaml"
     root = result.scalable.urdf(np.array(list(result.scales.values())), mass)
@@ -116,6 +130,9 @@ def write_calibration(result: CalibrationResult, out_dir: Path, name: str, *,
             write_urdf(tmp[urdf_key], root)
             tmp[yaml_key].write_text(text)
             tmp[json_key].write_text(content + "\n")
+            if info is not None:
+                tmp[f"--out-dir {name}.import.json"].write_text(
+                    json.dumps(scaled_import_info(info, result.scales), indent=2) + "\n")
         except OSError as exc:
             raise Recon3dError(f"{out_dir}: cannot write ({exc.strerror or exc})") from None
         if "--rrd" in tmp:
