@@ -18,11 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .exceptions import Recon3dError
-from .io import atomic_path, read_trial, write_result_csv
-from .markers import load_marker_map
-from .model import default_map_path, load_skeleton, resolve_urdf
-from .pipeline import run_fit
-from .report import build_report, write_report
+from .api import fit, load_model
+from .io import atomic_path, read_trial
+from .report import write_report
 
 INSTALL_HINT = "recon3d batch needs Dask: pip install 'recon3d[batch]'"
 SCHEDULER_TIMEOUT = "10s"
@@ -108,13 +106,11 @@ def fit_trial(trial: str, out_dir: str, options: BatchOptions) -> TrialOutcome:
     start = time.perf_counter()
     result_csv, report_json = output_paths(trial, out_dir)
     try:
-        skeleton = load_skeleton(options.urdf, root=options.root)
-        map_path = options.map or default_map_path(resolve_urdf(options.urdf), options.urdf)
-        marker_map = load_marker_map(map_path)
-        result = run_fit(skeleton, marker_map, read_trial(trial), method=options.method)
-        report = build_report(result)
-        write_result_csv(result_csv, result.trial.time, result.q, skeleton.q_names)
-        write_report(report_json, report)
+        model = load_model(options.urdf, map=options.map, root=options.root)
+        result = fit(model, read_trial(trial), method=options.method)
+        report = result.report
+        result.write_csv(result_csv)
+        result.write_report(report_json)
     except Exception as exc:  # a failing trial is reported, the others go on
         error = _one_line(exc)
         result_csv.unlink(missing_ok=True)

@@ -4,18 +4,15 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-
-import numpy as np
 
 from . import __version__
 from .exceptions import Recon3dError
 from .io.atomic import install_signal_cleanup
 from .io.outputs import OutputSet
-from .markers import load_marker_map
-from .model import default_map_path, load_skeleton, resolve_urdf
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,20 +50,19 @@ def _warn(text: str) -> None:
         print(text, file=sys.stderr)
 
 
-def _map_path(args: argparse.Namespace) -> Path:
-    return Path(args.map) if args.map else default_map_path(resolve_urdf(args.urdf), args.urdf)
-
-
 def _model_inputs(args: argparse.Namespace) -> dict[str, Path]:
     """The model files a command reads (for the output checks): the URDF and the marker map."""
-    return {"--urdf": resolve_urdf(args.urdf), "--map": _map_path(args)}
+    from .api import map_path
+    from .model import resolve_urdf
+
+    return {"--urdf": resolve_urdf(args.urdf), "--map": map_path(args.urdf, args.map)}
 
 
-def _load_model_and_map(args: argparse.Namespace):
-    skeleton = load_skeleton(args.urdf, root=args.root)
-    marker_map = load_marker_map(_map_path(args))
-    marker_map.validate(skeleton.model)
-    return skeleton, marker_map
+def _load_model(args: argparse.Namespace):
+    """The model and map of ``--urdf``, ``--map`` and ``--root`` (``recon3d.load_model``)."""
+    from .api import load_model
+
+    return load_model(args.urdf, map=args.map, root=args.root)
 
 
 def _add_model_args(p: argparse.ArgumentParser) -> None:
@@ -123,19 +119,18 @@ def _robust_settings(args: argparse.Namespace):
     from .solvers.robust import OUTLIER_SIGMA, RobustSettings
 
     k = OUTLIER_SIGMA if args.outlier_sigma is None else args.outlier_sigma
-    if not (np.isfinite(k) and k > 0):
+    if not (math.isfinite(k) and k > 0):
         raise Recon3dError(f"--outlier-sigma must be a positive number, got {k}")
     return RobustSettings(enabled=args.robust == "on", outlier_sigma=k)
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
     """``recon3d fit``: solve, then write every requested output (all or nothing)."""
-    from .io import read_trial, write_c3d, write_result_csv
-    from .kinematics import Kinematics
-    from .pipeline import check_trial, run_fit
+    from .api import fit
+    from .io import read_trial
+    from .pipeline import check_trial
     from .plausibility import check_noise_options, implausible_warning, mask_implausible
     from .preflight import match_markers, require_markers
-    from .report import build_report, summary, write_report
 
     if args.rrd and args.view:
         raise Recon3dError("use either --rrd or --view, not both")
@@ -146,62 +141,39 @@ def cmd_fit(args: argparse.Namespace) -> int:
     check_noise_options(args.marker_noise, args.process_noise)
     robust = _robust_settings(args)
     outputs = _fit_outputs(args)
-    skeleton, marker_map = _load_model_and_map(args)
-    kin = Kinematics(skeleton, marker_map)
+    model = _load_model(args)
+    marker_map = model.marker_map
     raw = read_trial(args.markers)
-    check_trial(kin, raw)  # errors (no marker in common, units) before any warning
+    check_trial(model.kinematics, raw)  # errors (no marker in common, units) before any warning
     trial = mask_implausible(raw)
     match = require_markers(match_markers(marker_map.names, trial), marker_map.source)
     _warn(implausible_warning(trial))
     report = match.format().split("\n")
     _warn("\n".join(report[1:] if args.quiet else report))
     progress = Progress(trial.n_frames, "fit", not args.quiet)
-    result = run_fit(skeleton, marker_map, trial, method=args.method,
-                     marker_noise=args.marker_noise, process_noise=args.process_noise,
-                     progress=progress, match=match, robust=robust)
-    std = result.std
-    if "--std-out" in outputs and std is None:
-        from .uncertainty import gn_std
-
-        std = gn_std(result.kin, result.gn, marker_map.weights)
+    result = fit(model, trial, method=args.method, marker_noise=args.marker_noise,
+                 process_noise=args.process_noise, progress=progress, match=match, robust=robust)
+    if "--std-out" in outputs:
+        result.std  # noqa: B018  (computed before any output is written: it can fail)
     with outputs.commit() as tmp:
-        write_result_csv(tmp["--out"], trial.time, result.q, skeleton.q_names)
+        result.write_csv(tmp["--out"])
         if "--report" in tmp:
-            write_report(tmp["--report"], build_report(result))
+            result.write_report(tmp["--report"])
         if "--mot" in tmp:
-            _write_fit_mot(tmp["--mot"], trial.time, result.q, skeleton)
+            result.write_mot(tmp["--mot"])
         if "--markers-out" in tmp:
-            write_c3d(tmp["--markers-out"], marker_map.names, trial.time,
-                      result.kin.marker_trajectory(result.q))
+            result.write_c3d(tmp["--markers-out"])
         if "--std-out" in tmp:
-            write_result_csv(tmp["--std-out"], trial.time, std, skeleton.v_names)
+            result.write_std_csv(tmp["--std-out"])
         if "--corrected-out" in tmp:
-            from .solvers.robust import corrected_markers
-
-            write_c3d(tmp["--corrected-out"], marker_map.names, trial.time,
-                      corrected_markers(result.measured, result.swaps, result.outliers,
-                                        result.kin.marker_trajectory(result.q)))
+            result.write_corrected_c3d(tmp["--corrected-out"])
         if "--rrd" in tmp or args.view:
             from .viz import record_fit
 
-            record_fit(result, rrd=tmp.get("--rrd"), spawn=args.view)
+            record_fit(result.result, rrd=tmp.get("--rrd"), spawn=args.view)
     opened = f" (open it with: rerun {args.rrd})" if args.rrd else ""
-    _say(args, f"wrote {', '.join(map(str, outputs.paths()))}{opened}\n{summary(result)}")
+    _say(args, f"wrote {', '.join(map(str, outputs.paths()))}{opened}\n{result.summary()}")
     return 0
-
-
-def _write_fit_mot(path: Path, time: np.ndarray, q: np.ndarray, skeleton) -> None:
-    """The .mot of a fit: OpenSim's coordinates for an imported model (its NAME.import.json),
-    else the configuration columns (degrees for revolute joints)."""
-    from .io import write_mot
-    from .osim.motion import import_info, opensim_coordinates
-
-    info = import_info(skeleton.urdf)
-    if info is None:
-        write_mot(path, time, q, skeleton.q_names, skeleton.rotation_q_mask)
-        return
-    names, values, rotational = opensim_coordinates(info, skeleton.q_names, q)
-    write_mot(path, time, values, names, rotational)
 
 
 def _import_osim_parser(sub: argparse._SubParsersAction) -> None:
@@ -248,11 +220,11 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     outputs = OutputSet({"result": args.result, "--markers": args.markers, **_model_inputs(args)},
                         {"--rrd": args.rrd})
-    skeleton, marker_map = _load_model_and_map(args)
+    model = _load_model(args)
     time, columns, q = read_result_csv(args.result)
     trial = read_trial(args.markers)
     with outputs.commit() as tmp:
-        record_result(skeleton, marker_map, trial, time, columns, q, rrd=tmp.get("--rrd"),
+        record_result(model.skeleton, model.marker_map, trial, time, columns, q, rrd=tmp.get("--rrd"),
                       spawn=args.rrd is None, source=args.result)
     if args.rrd is not None:
         _say(args, f"wrote {args.rrd} ({len(time)} frames; open it with: rerun {args.rrd})")
@@ -278,16 +250,15 @@ def _simulate_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``recon3d simulate``: walking-like motion of every joint → markers + noise → C3D/TRC."""
     from .io import write_c3d, write_result_csv, write_trc
-    from .kinematics import Kinematics
     from .plausibility import check_simulation_options
     from .synthetic import simulate, walking_motion
 
     outputs = OutputSet(_model_inputs(args), {"--out": args.out, "--truth": args.truth},
                         suffixes={"--out": (".c3d", ".trc")})
-    skeleton, marker_map = _load_model_and_map(args)
+    model = _load_model(args)
+    skeleton, marker_map, kin = model.skeleton, model.marker_map, model.kinematics
     check_simulation_options(args.seconds, args.rate, args.noise_mm, args.placement_error_mm,
                              args.seed, skeleton.model.nq, len(marker_map.names))
-    kin = Kinematics(skeleton, marker_map)
     Q = walking_motion(skeleton, args.seconds, args.rate, seed=args.seed)
     sim = simulate(kin, Q, args.rate, noise_m=args.noise_mm / 1000, gaps=args.gaps,
                    dropout=0.01 if args.gaps else 0.0,
@@ -326,7 +297,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     batch.require_dask()
     if args.jobs is not None and args.jobs < 1:
         raise Recon3dError(f"--jobs must be at least 1, got {args.jobs}")
-    _load_model_and_map(args)  # a bad model or map is bad input: fail before starting any worker
+    _load_model(args)  # a bad model or map is bad input: fail before starting any worker
     trials = batch.check_trials(args.trials)
     out_dir = Path(args.out_dir).resolve()
     try:

@@ -31,3 +31,41 @@ class UnitError(Recon3dError):
     def __init__(self, message: str, fits: str = "") -> None:
         super().__init__(message)
         self.fits = fits
+
+
+class InputError(Recon3dError):
+    """Bad input; ``names`` are the names it complains about (markers, frames, joints, files)."""
+
+    def __init__(self, message: str, *names: str) -> None:
+        super().__init__(message)
+        self.names = tuple(str(n) for n in names)
+
+
+class ModelError(InputError):
+    """A model that cannot be used (missing or invalid URDF, unknown root choice)."""
+
+
+class MapError(InputError):
+    """A marker map that cannot be used (syntax, values, names that are not in the model)."""
+
+
+class UnknownFrame(MapError):
+    """A marker or loop constraint on a frame the model lacks; ``names`` = (marker or constraint,
+    frame)."""
+
+
+class UnknownJoint(MapError):
+    """A coupling or coordinate task on a joint the model lacks or that is not 1-dof;
+    ``names`` = (joint,)."""
+
+
+class TrialError(InputError):
+    """Marker data that cannot be fitted (shape, rate, no usable marker in common)."""
+
+
+class NoSolution(Recon3dError):
+    """No frame of the trial could be solved; ``reasons`` are the frames' failure reasons."""
+
+    def __init__(self, message: str, reasons: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.reasons = reasons

@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 import yaml
 
-from .exceptions import Recon3dError, suggest
+from .exceptions import MapError, UnknownFrame, UnknownJoint, suggest
 from .osim.functions import Function
 from .osim.functions import from_data as function_from_data
 
@@ -122,16 +122,18 @@ class MarkerMap:
         known = set(frames)
         for m in self.markers:
             if m.frame not in known:
-                raise Recon3dError(
+                raise UnknownFrame(
                     f"{self.source}: marker {m.name}: unknown frame {m.frame!r}"
-                    f"{suggest(m.frame, frames) or ' (frames: ' + ', '.join(frames[1:8]) + ', …)'}"
+                    f"{suggest(m.frame, frames) or ' (frames: ' + ', '.join(frames[1:8]) + ', …)'}",
+                    m.name, m.frame,
                 )
         for k, c in enumerate(self.constraints):
             for frame in (c.frame_a, c.frame_b):
                 if frame not in known:
-                    raise Recon3dError(
+                    raise UnknownFrame(
                         f"{self.source}: constraint {k + 1}: unknown frame {frame!r}"
-                        f"{suggest(frame, frames)}"
+                        f"{suggest(frame, frames)}",
+                        f"constraint {k + 1}", frame,
                     )
         for c in self.couplings:
             for joint in (c.joint, c.of):
@@ -144,10 +146,10 @@ def _require_1dof(model: pin.Model, joint: str, where: str) -> None:
     """Raise unless ``joint`` is a 1-dof joint of ``model`` with one configuration entry."""
     names = list(model.names)
     if joint not in names:
-        raise Recon3dError(f"{where}: unknown joint {joint!r}{suggest(joint, names)}")
+        raise UnknownJoint(f"{where}: unknown joint {joint!r}{suggest(joint, names)}", joint)
     jm = model.joints[names.index(joint)]
     if jm.nq != 1 or jm.nv != 1:
-        raise Recon3dError(f"{where}: joint {joint!r} is not a 1-dof joint")
+        raise UnknownJoint(f"{where}: joint {joint!r} is not a 1-dof joint", joint)
 
 
 def _vector3(value: object, where: str) -> np.ndarray:
@@ -156,7 +158,7 @@ def _vector3(value: object, where: str) -> np.ndarray:
     except (TypeError, ValueError):
         arr = np.empty(0)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise Recon3dError(f"{where} must be three numbers [x, y, z] in metres, got {value!r}")
+        raise MapError(f"{where} must be three numbers [x, y, z] in metres, got {value!r}")
     return arr
 
 
@@ -166,24 +168,24 @@ _MARKER_KEYS = ("frame", "position", "weight", "fixed")
 def _marker(source: str, name: object, entry: object, positions_required: bool) -> MarkerSpec:
     where = f"{source}: marker {name}"
     if not isinstance(entry, dict):
-        raise Recon3dError(f"{where}: expected a mapping with frame and position, got {entry!r}")
+        raise MapError(f"{where}: expected a mapping with frame and position, got {entry!r}")
     unknown = set(entry) - set(_MARKER_KEYS)
     if unknown:
         key = sorted(unknown)[0]
-        raise Recon3dError(f"{where}: unknown key {key!r}{suggest(key, _MARKER_KEYS)}")
+        raise MapError(f"{where}: unknown key {key!r}{suggest(key, _MARKER_KEYS)}")
     for key in ("frame", "position") if positions_required else ("frame",):
         if key not in entry:
-            raise Recon3dError(f"{where}: missing {key!r}")
+            raise MapError(f"{where}: missing {key!r}")
     fixed = entry.get("fixed", False)
     if not isinstance(fixed, bool):
-        raise Recon3dError(f"{where}: fixed must be true or false, got {fixed!r}")
+        raise MapError(f"{where}: fixed must be true or false, got {fixed!r}")
     if fixed and "position" not in entry:
-        raise Recon3dError(f"{where}: a fixed marker needs a position")
+        raise MapError(f"{where}: a fixed marker needs a position")
     weight = entry.get("weight", 1.0)
     if isinstance(weight, bool) or not isinstance(weight, int | float) or not np.isfinite(weight):
-        raise Recon3dError(f"{where}: weight must be a number, got {weight!r}")
+        raise MapError(f"{where}: weight must be a number, got {weight!r}")
     if weight < 0:
-        raise Recon3dError(f"{where}: negative weight {weight}")
+        raise MapError(f"{where}: negative weight {weight}")
     position = (
         _vector3(entry["position"], f"{where}: position") if "position" in entry else np.full(3, np.nan)
     )
@@ -193,10 +195,10 @@ def _marker(source: str, name: object, entry: object, positions_required: bool) 
 def _coupling(where: str, entry: dict) -> CouplingConstraint:
     for key in ("joint", "of", "function"):
         if key not in entry:
-            raise Recon3dError(f"{where}: missing {key!r}")
+            raise MapError(f"{where}: missing {key!r}")
     unknown = set(entry) - {"type", "joint", "of", "function"}
     if unknown:
-        raise Recon3dError(f"{where}: unknown key {sorted(unknown)[0]!r}")
+        raise MapError(f"{where}: unknown key {sorted(unknown)[0]!r}")
     return CouplingConstraint(str(entry["joint"]), str(entry["of"]),
                               function_from_data(entry["function"], f"{where}: function"))
 
@@ -204,25 +206,25 @@ def _coupling(where: str, entry: dict) -> CouplingConstraint:
 def _coordinate_task(source: str, name: object, entry: object) -> CoordinateTask:
     where = f"{source}: coordinates: {name}"
     if not isinstance(entry, dict) or set(entry) - {"value", "weight"} or "weight" not in entry:
-        raise Recon3dError(f"{where}: expected {{value: number, weight: number}}, got {entry!r}")
+        raise MapError(f"{where}: expected {{value: number, weight: number}}, got {entry!r}")
     numbers = []
     for key, default in (("value", 0.0), ("weight", None)):
         v = entry.get(key, default)
         if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
-            raise Recon3dError(f"{where}: {key} must be a number, got {v!r}")
+            raise MapError(f"{where}: {key} must be a number, got {v!r}")
         numbers.append(float(v))
     if numbers[1] < 0:
-        raise Recon3dError(f"{where}: negative weight {numbers[1]}")
+        raise MapError(f"{where}: negative weight {numbers[1]}")
     return CoordinateTask(str(name), numbers[0], numbers[1])
 
 
 def _constraint(source: str, k: int, entry: object) -> PointConstraint | CouplingConstraint:
     where = f"{source}: constraint {k + 1}"
     if not isinstance(entry, dict):
-        raise Recon3dError(f"{where}: expected a mapping, got {entry!r}")
+        raise MapError(f"{where}: expected a mapping, got {entry!r}")
     kind = entry.get("type")
     if kind not in CONSTRAINT_TYPES:
-        raise Recon3dError(
+        raise MapError(
             f"{where}: unknown constraint type {kind!r} (supported: {', '.join(CONSTRAINT_TYPES)})"
         )
     if kind == "coupling":
@@ -230,10 +232,10 @@ def _constraint(source: str, k: int, entry: object) -> PointConstraint | Couplin
     keys = ("frame_a", "point_a", "frame_b", "point_b")
     for key in keys:
         if key not in entry:
-            raise Recon3dError(f"{where}: missing {key!r}")
+            raise MapError(f"{where}: missing {key!r}")
     unknown = set(entry) - {"type", *keys}
     if unknown:
-        raise Recon3dError(f"{where}: unknown key {sorted(unknown)[0]!r}")
+        raise MapError(f"{where}: unknown key {sorted(unknown)[0]!r}")
     return PointConstraint(
         str(entry["frame_a"]),
         _vector3(entry["point_a"], f"{where}: point_a"),
@@ -249,26 +251,34 @@ def load_marker_map(path: str | Path, positions_required: bool = True) -> Marker
     """
     path = Path(path)
     if not path.is_file():
-        raise Recon3dError(f"marker map {path} not found")
+        raise MapError(f"marker map {path} not found")
     try:
         doc = yaml.load(path.read_text(encoding="utf-8-sig"), Loader=MapLoader)  # noqa: S506
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f" at line {mark.line + 1}" if mark is not None else ""
-        raise Recon3dError(
+        raise MapError(
             f"{path}: malformed YAML{line}: {getattr(exc, 'problem', exc)}"
         ) from None
     except UnicodeDecodeError:
-        raise Recon3dError(f"{path}: not a text file") from None
+        raise MapError(f"{path}: not a text file") from None
+    return marker_map_from_dict(doc, path, positions_required)
+
+
+def marker_map_from_dict(doc: object, source: str | Path = "marker map",
+                         positions_required: bool = True) -> MarkerMap:
+    """A marker map from the structure a YAML map parses to (``{"markers": {…}, "constraints": […],
+    "coordinates": {…}}``), validated exactly like a YAML file; ``source`` names it in messages."""
+    path = source
     if not isinstance(doc, dict) or "markers" not in doc:
-        raise Recon3dError(f"{path}: expected a top-level 'markers:' mapping")
+        raise MapError(f"{path}: expected a top-level 'markers:' mapping")
     unknown = set(doc) - set(_TOP_LEVEL)
     if unknown:
         key = sorted(map(str, unknown))[0]
-        raise Recon3dError(f"{path}: unknown top-level key {key!r}{suggest(key, _TOP_LEVEL)}")
+        raise MapError(f"{path}: unknown top-level key {key!r}{suggest(key, _TOP_LEVEL)}")
     entries = doc["markers"]
     if not isinstance(entries, dict) or not entries:
-        raise Recon3dError(
+        raise MapError(
             f"{path}: 'markers' must be a non-empty mapping of name → {{frame, position}}"
         )
     markers = tuple(
@@ -276,11 +286,11 @@ def load_marker_map(path: str | Path, positions_required: bool = True) -> Marker
     )
     raw = doc.get("constraints") or []
     if not isinstance(raw, list):
-        raise Recon3dError(f"{path}: 'constraints' must be a list")
+        raise MapError(f"{path}: 'constraints' must be a list")
     parsed = [_constraint(str(path), k, c) for k, c in enumerate(raw)]
     tasks = doc.get("coordinates") or {}
     if not isinstance(tasks, dict):
-        raise Recon3dError(f"{path}: 'coordinates' must be a mapping of joint → {{value, weight}}")
+        raise MapError(f"{path}: 'coordinates' must be a mapping of joint → {{value, weight}}")
     return MarkerMap(
         markers,
         tuple(c for c in parsed if isinstance(c, PointConstraint)),

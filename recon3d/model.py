@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .exceptions import Recon3dError
+from .exceptions import ModelError
 
 ROOT_JOINT = "root_joint"
 BUNDLED_URDFS = {"human": "human_description/robots/human.urdf"}
@@ -39,7 +39,7 @@ def frame_id(model: pin.Model, name: str) -> int:
     if model.existFrame(name, pin.FrameType.BODY):
         return int(model.getFrameId(name, pin.FrameType.BODY))
     if not model.existFrame(name):
-        raise Recon3dError(f"unknown frame {name!r}")
+        raise ModelError(f"unknown frame {name!r}")
     try:
         return int(model.getFrameId(name))
     except ValueError:  # several non-body frames of that name: prefer the joint's
@@ -52,7 +52,7 @@ def models_dir() -> Path:
     for candidate in (here / "models", here.parent / "models"):
         if (candidate / "leg.urdf").is_file():
             return candidate
-    raise Recon3dError("the bundled models folder was not found (is recon3d installed?)")
+    raise ModelError("the bundled models folder was not found (is recon3d installed?)")
 
 
 def share_dir() -> Path:
@@ -61,13 +61,13 @@ def share_dir() -> Path:
     try:
         files = importlib.metadata.files("example-robot-data") or []
     except importlib.metadata.PackageNotFoundError as exc:
-        raise Recon3dError(
+        raise ModelError(
             "example-robot-data is not installed (pip install example-robot-data)"
         ) from exc
     for f in files:
         if str(f).endswith(suffix):
             return Path(str(f.locate())).resolve().parents[4]
-    raise Recon3dError("example-robot-data is installed but human.urdf was not found in it")
+    raise ModelError("example-robot-data is installed but human.urdf was not found in it")
 
 
 def resolve_urdf(name: str | Path) -> Path:
@@ -79,7 +79,7 @@ def resolve_urdf(name: str | Path) -> Path:
     if not path.exists() and not path.suffix and (models_dir() / f"{text}.urdf").is_file():
         return models_dir() / f"{text}.urdf"
     if not path.is_file():
-        raise Recon3dError(f"URDF file {path} not found")
+        raise ModelError(f"URDF file {path} not found")
     return path
 
 
@@ -113,12 +113,12 @@ class Skeleton:
 
     Attributes:
         model: the Pinocchio model (lengths in metres, angles in radians).
-        urdf: the URDF it was loaded from.
+        urdf: the URDF it was loaded from (None for a model built in memory).
         root: ``"free"`` (a free flyer named ``root_joint`` above the URDF root link) or ``"fixed"``.
     """
 
     model: pin.Model
-    urdf: Path
+    urdf: Path | None
     root: str
 
     @property
@@ -168,7 +168,7 @@ def _check_joints(robot: ET.Element, path: Path) -> None:
         name = joint.get("name", "?")
         mimic = joint.find("mimic")
         if mimic is not None:
-            raise Recon3dError(
+            raise ModelError(
                 f"{path}: joint {name} mimics joint {mimic.get('joint', '?')}: mimic joints are not "
                 "supported (it would move independently); remove the <mimic> or make it a fixed ratio "
                 "in the model"
@@ -179,9 +179,9 @@ def _check_joints(robot: ET.Element, path: Path) -> None:
         try:
             lower, upper = float(limit.get("lower", 0)), float(limit.get("upper", 0))
         except ValueError:
-            raise Recon3dError(f"{path}: joint {name}: limit lower/upper is not a number") from None
+            raise ModelError(f"{path}: joint {name}: limit lower/upper is not a number") from None
         if lower > upper:
-            raise Recon3dError(
+            raise ModelError(
                 f"{path}: joint {name}: lower limit {lower:g} is above upper limit {upper:g}"
             )
 
@@ -194,15 +194,15 @@ def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
         root: ``"free"`` adds a free-flyer ``root_joint``; ``"fixed"`` welds the root link to the world.
 
     Raises:
-        Recon3dError: the file is missing or is not a valid URDF, or ``root`` is unknown.
+        ModelError: the file is missing or is not a valid URDF, or ``root`` is unknown.
     """
     if root not in ("free", "fixed"):
-        raise Recon3dError(f"unknown root {root!r} (use free or fixed)")
+        raise ModelError(f"unknown root {root!r} (use free or fixed)")
     path = resolve_urdf(urdf)
     try:
         tree = ET.parse(path)
     except ET.ParseError as exc:
-        raise Recon3dError(f"{path}: not valid XML ({exc})") from None
+        raise ModelError(f"{path}: not valid XML ({exc})") from None
     _check_joints(tree.getroot(), path)
     with _captured_stderr() as messages:
         try:
@@ -214,7 +214,7 @@ def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
             model, failure = None, str(exc)
     if model is None:
         detail = next((m.strip() for m in messages if "Error" in m and "line" not in m), failure)
-        raise Recon3dError(f"{path}: not a valid URDF model ({detail.splitlines()[0]})")
+        raise ModelError(f"{path}: not a valid URDF model ({detail.splitlines()[0]})")
     if model.nv == 0:
-        raise Recon3dError(f"{path}: the model has no degree of freedom (use --root free?)")
+        raise ModelError(f"{path}: the model has no degree of freedom (use --root free?)")
     return Skeleton(model=model, urdf=path, root=root)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .exceptions import Recon3dError
+from .exceptions import NoSolution, Recon3dError
 from .kinematics import Kinematics
 from .markers import MarkerMap
 from .model import Skeleton
@@ -16,6 +16,7 @@ from .plausibility import check_units, check_weights, mask_implausible
 from .preflight import MarkerMatch, match_markers, require_markers
 from .solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
 from .solvers.robust import Outlier, RobustSettings, Swap, clean_positions
+from .status import FrameStatus
 from .trial import Trial
 
 METHODS = ("gn", "ukf", "smooth")
@@ -150,7 +151,7 @@ def run_fit(
     gn = fit_trajectory(kin, measured, weights, settings, progress, robust)
     if len(gn.failed) == trial.n_frames:
         reasons = sorted(set(gn.status))
-        raise Recon3dError(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})")
+        raise NoSolution(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})", tuple(reasons))
     if method == "gn":
         return FitResult(
             method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn, gn.solve_seconds,
@@ -176,7 +177,7 @@ def run_fit(
         outlier_sigma=robust.outlier_sigma if robust.enabled else None,
     )
     # Frames before the filter could start (no three solved Gauss–Newton frames yet) are NaN rows.
-    status = [CONVERGED if np.isfinite(row).all() else "filter not started" for row in fr.q]
+    status = [CONVERGED if np.isfinite(row).all() else FrameStatus.NOT_STARTED for row in fr.q]
     return FitResult(
         method,
         kin,

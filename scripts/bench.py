@@ -7,7 +7,7 @@
 Synthetic trials with known truth at 100 Hz: the leg (``models/leg.urdf``) and the full body
 (``human``) walk a circle (``walking_motion``) seen with 2 mm noise, a 0.6 s occlusion of one
 marker and 0.5 % random drop-outs; the crank-slider (``--root fixed``) turns once per second seen
-with 1 cm noise and no gaps, as in the paper. Each method runs through ``run_fit``, the product's
+with 1 cm noise and no gaps, as in the paper. Each method runs through ``recon3d.fit``, the product's
 whole fit. Per model and method, in the same run:
 
 - frames/s: frames / ``solve_seconds`` (the solve alone), median of ``--runs`` runs;
@@ -50,9 +50,10 @@ import pinocchio as pin  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, installed or not
 
 from recon3d.kinematics import Kinematics  # noqa: E402
-from recon3d.markers import MarkerMap, load_marker_map  # noqa: E402
-from recon3d.model import Skeleton, default_map_path, load_skeleton, resolve_urdf  # noqa: E402
-from recon3d.pipeline import METHODS, FitResult, run_fit  # noqa: E402
+from recon3d.markers import MarkerMap  # noqa: E402
+from recon3d.model import Skeleton  # noqa: E402
+import recon3d  # noqa: E402
+from recon3d.pipeline import METHODS, FitResult  # noqa: E402
 from recon3d.solvers.gauss_newton import CONVERGED  # noqa: E402
 from recon3d.synthetic import (  # noqa: E402
     SyntheticTrial,
@@ -115,9 +116,8 @@ class Model:
     @classmethod
     def load(cls, case: Case) -> Model:
         """Load the bundled URDF and its marker map."""
-        skeleton = load_skeleton(case.name, root=case.root)
-        marker_map = load_marker_map(default_map_path(resolve_urdf(case.name), case.name))
-        return cls(case, skeleton, marker_map, Kinematics(skeleton, marker_map))
+        model = recon3d.load_model(case.name, root=case.root)
+        return cls(case, model.skeleton, model.marker_map, model.kinematics)
 
 
 @dataclass(frozen=True)
@@ -187,7 +187,8 @@ def bound_ratio(model: Model, reference: Reference, result: FitResult) -> np.nda
 def fit(model: Model, reference: Reference, method: str) -> FitResult:
     """One fit through the product path, after a garbage collection."""
     gc.collect()
-    return run_fit(model.skeleton, model.marker_map, reference.sim.trial, method=method)
+    loaded = recon3d.Model(model.skeleton, model.marker_map, model.kin)
+    return recon3d.fit(loaded, reference.sim.trial, method=method).result
 
 
 def measure(model: Model, reference: Reference, method: str, runs: int) -> Row:

@@ -31,8 +31,7 @@ import pinocchio as pin  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from recon3d.kinematics import Kinematics  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton, models_dir  # noqa: E402
+import recon3d  # noqa: E402
 from recon3d.solvers.gauss_newton import fit_trajectory  # noqa: E402
 from recon3d.solvers.ukf import FilterResult, run_filter  # noqa: E402
 from recon3d.synthetic import simulate, walking_motion  # noqa: E402
@@ -113,11 +112,9 @@ def main() -> None:
     parser.add_argument("--human-seconds", type=float, default=20.0)
     args = parser.parse_args()
     if args.leg_seconds > 0:
-        leg = load_skeleton(models_dir() / "leg.urdf")
-        bench("leg", Kinematics(leg, load_marker_map(models_dir() / "leg.yaml")), args.leg_seconds)
+        bench("leg", recon3d.load_model("leg").kinematics, args.leg_seconds)
     if args.human_seconds > 0:
-        human = load_skeleton("human")
-        bench("full body", Kinematics(human, load_marker_map(models_dir() / "human.yaml")),
+        bench("full body", recon3d.load_model("human").kinematics,
               args.human_seconds)
 
 

@@ -17,9 +17,7 @@ import tracemalloc
 import numpy as np
 import pinocchio as pin
 
-from recon3d.kinematics import Kinematics
-from recon3d.markers import load_marker_map
-from recon3d.model import default_map_path, load_skeleton, resolve_urdf
+import recon3d
 from recon3d.solvers.gauss_newton import fit_trajectory
 from recon3d.synthetic import simulate, walking_motion
 from recon3d.uncertainty import configuration_std
@@ -35,10 +33,8 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=5)
     args = parser.parse_args()
 
-    urdf = resolve_urdf(args.model)
-    skeleton = load_skeleton(urdf)
-    marker_map = load_marker_map(args.map or default_map_path(urdf, args.model))
-    kin = Kinematics(skeleton, marker_map)
+    model = recon3d.load_model(args.model, map=args.map)
+    skeleton, marker_map, kin = model.skeleton, model.marker_map, model.kinematics
     truth = walking_motion(skeleton, args.seconds, args.rate)
     sim = simulate(kin, truth, args.rate, noise_m=args.noise_mm / 1000, gaps=True, dropout=0.005)
     n = len(truth)

@@ -3,7 +3,7 @@
     python scripts/bench_viz.py [--model leg|human|crank_slider] [--seconds 60] [--method gn]
                                 [--runs 3]
 
-A synthetic trial (2 mm noise, an occlusion, 1 % drop-outs) is fitted once with ``run_fit``; then
+A synthetic trial (2 mm noise, an occlusion, 1 % drop-outs) is fitted once with ``recon3d.fit``; then
 ``record_fit`` writes the .rrd ``--runs`` times. The table gives the solve time of the fit and the
 median recording time (URDF visuals, kinematics pass, columnar logging, file written and closed).
 """
@@ -16,10 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from recon3d.kinematics import Kinematics
-from recon3d.markers import load_marker_map
-from recon3d.model import default_map_path, load_skeleton, resolve_urdf
-from recon3d.pipeline import run_fit
+import recon3d
 from recon3d.synthetic import crank_slider_motion, simulate, walking_motion
 from recon3d.viz import record_fit
 
@@ -35,15 +32,14 @@ def main() -> None:
     args = parser.parse_args()
 
     root = "fixed" if args.model == "crank_slider" else "free"
-    skeleton = load_skeleton(args.model, root=root)
-    marker_map = load_marker_map(default_map_path(resolve_urdf(args.model), args.model))
-    kin = Kinematics(skeleton, marker_map)
+    model = recon3d.load_model(args.model, root=root)
+    skeleton, kin = model.skeleton, model.kinematics
     if root == "fixed":
         truth = crank_slider_motion(kin, args.seconds, RATE)
     else:
         truth = walking_motion(skeleton, args.seconds, RATE)
     trial = simulate(kin, truth, RATE, noise_m=0.002, gaps=True, dropout=0.01, seed=1).trial
-    result = run_fit(skeleton, marker_map, trial, method=args.method)
+    result = recon3d.fit(model, trial, method=args.method).result
 
     seconds, size = [], 0
     with tempfile.TemporaryDirectory() as folder:

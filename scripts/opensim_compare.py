@@ -27,12 +27,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+import recon3d  # noqa: E402
 from recon3d.io import read_trial  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton  # noqa: E402
 from recon3d.osim import import_osim  # noqa: E402
 from recon3d.osim.motion import opensim_coordinates  # noqa: E402
-from recon3d.pipeline import run_fit  # noqa: E402
 
 CASES = {
     "gait2354": (
@@ -110,14 +108,14 @@ def time_range(setup: Path) -> tuple[float, float]:
 def compare(name: str, data: Path, out: Path, opensim_python: str | None) -> dict:
     osim, setup, trc, reference, rerun = (data / p for p in CASES[name])
     result = import_osim(osim, out / name.replace(" ", "_"), ik_setup=setup, name="model")
-    skeleton = load_skeleton(result.paths[0])
-    marker_map = load_marker_map(result.paths[1])
+    model = recon3d.load_model(result.paths[0], map=result.paths[1])
+    skeleton, marker_map = model.skeleton, model.marker_map
     trial = read_trial(trc)
     lo, hi = time_range(setup)
     keep = (trial.time >= lo - 1e-6) & (trial.time <= hi + 1e-6)
     trial = replace(trial, positions=trial.positions[keep], time=trial.time[keep])
     t0 = time.perf_counter()
-    fit = run_fit(skeleton, marker_map, trial)
+    fit = recon3d.fit(model, trial).result
     wall = time.perf_counter() - t0
     coordinates = {
         c: {"rms": float(np.sqrt(np.mean(d**2))), "max": float(np.abs(d).max()), "unit": unit}

@@ -27,9 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from recon3d.io import read_c3d, write_c3d, write_trc  # noqa: E402
-from recon3d.kinematics import Kinematics  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton, models_dir  # noqa: E402
+import recon3d  # noqa: E402
+from recon3d.model import models_dir  # noqa: E402
 from recon3d.synthetic import simulate, walking_motion  # noqa: E402
 
 TIMEOUT = 45.0
@@ -42,8 +41,8 @@ def _digest(path: Path) -> str:
 
 def make_inputs(folder: Path) -> None:
     """Trials and models for every case (a 2 s leg walk with 2 mm noise)."""
-    skeleton = load_skeleton(LEG)
-    kin = Kinematics(skeleton, load_marker_map(LEG_MAP))
+    model = recon3d.load_model(LEG, map=LEG_MAP)
+    skeleton, kin = model.skeleton, model.kinematics
     truth = walking_motion(skeleton, 2.0, 100.0, seed=5)
     trial = simulate(kin, truth, 100.0, noise_m=0.002, seed=5).trial
     labels, time, xyz = trial.labels, trial.time, trial.positions

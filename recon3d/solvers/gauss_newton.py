@@ -23,12 +23,13 @@ from proxsuite import proxqp
 
 from ..kinematics import Kinematics
 from ..limits import JointLimits
+from ..status import FrameStatus
 from .blas import one_blas_thread
 
 if TYPE_CHECKING:
     from .robust import RobustSettings
 
-CONVERGED = "converged"
+CONVERGED = FrameStatus.CONVERGED  # the status of a solved frame; any other is a failure reason
 _UNSATISFIABLE = "constraints cannot be satisfied"
 QP_BUDGET = "QP iteration budget reached"
 NON_FINITE = "residuals too large to evaluate"

@@ -1,0 +1,177 @@
+"""The Python interface: loading from names, paths, in-memory models and dicts; fitting arrays;
+the Fit's arrays, status, standard deviations, report and writers; typed errors; a light import."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import yaml
+
+import recon3d
+from recon3d.io import read_c3d, read_result_csv
+from recon3d.model import ROOT_JOINT, models_dir
+from recon3d.synthetic import simulate, walking_motion
+from recon3d.uncertainty import gn_std
+
+
+@pytest.fixture(scope="module")
+def leg_model() -> recon3d.Model:
+    return recon3d.load_model("leg")
+
+
+@pytest.fixture(scope="module")
+def walk(leg_model):
+    truth = walking_motion(leg_model.skeleton, 1.5, 100.0, seed=3)
+    return truth, simulate(leg_model.kinematics, truth, 100.0, noise_m=0.002, seed=3).trial
+
+
+def test_public_names_are_listed_and_resolve():
+    assert "load_model" in recon3d.__all__ and "OnlineFilter" in recon3d.__all__
+    for name in recon3d.__all__:
+        assert getattr(recon3d, name) is not None
+    with pytest.raises(AttributeError):
+        recon3d.no_such_name  # noqa: B018
+    for name in ("UnknownFrame", "MapError", "TrialError", "NoSolution", "UnitError"):
+        assert issubclass(getattr(recon3d, name), recon3d.Recon3dError)
+
+
+def test_import_is_light():
+    code = ("import sys, recon3d; heavy = [m for m in ('scipy', 'pinocchio', 'rerun', 'dask', "
+            "'yourdfpy', 'trimesh', 'numpy') if m in sys.modules]; print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+    code = ("import sys; from recon3d.cli import build_parser; build_parser(); "
+            "print(','.join(m for m in ('scipy', 'pinocchio', 'rerun', 'dask') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_in_memory_model_and_dict_map_equal_the_files(leg_model):
+    doc = yaml.safe_load((models_dir() / "leg.yaml").read_text())
+    model = pin.buildModelFromUrdf(str(models_dir() / "leg.urdf"), pin.JointModelFreeFlyer(),
+                                   ROOT_JOINT)
+    memory = recon3d.load_model(model, map=doc)
+    assert memory.skeleton.root == "free" and memory.skeleton.urdf is None
+    assert memory.marker_names == leg_model.marker_names
+    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+    np.testing.assert_allclose(memory.kinematics.marker_positions(q),
+                               leg_model.kinematics.marker_positions(q), atol=1e-12)
+    again = recon3d.load_model("leg", map=leg_model.marker_map)
+    assert again.marker_map is leg_model.marker_map
+    with pytest.raises(recon3d.ModelError):
+        recon3d.load_model(model)
+
+
+def test_dict_map_is_validated_like_yaml(tmp_path, leg_model):
+    doc = yaml.safe_load((models_dir() / "leg.yaml").read_text())
+    name = next(iter(doc["markers"]))
+    doc["markers"][name]["frame"] = "thigh_rr"
+    with pytest.raises(recon3d.UnknownFrame) as from_dict:
+        recon3d.load_model("leg", map=doc)
+    assert from_dict.value.names == (name, "thigh_rr")
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(recon3d.UnknownFrame) as from_file:
+        recon3d.load_model("leg", map=path)
+    assert str(from_file.value).split(": ", 1)[1] == str(from_dict.value).split(": ", 1)[1]
+    doc["markers"][name] = {"frame": "pelvis", "position": [0, 0]}
+    with pytest.raises(recon3d.MapError, match="three numbers"):
+        recon3d.load_model("leg", map=doc)
+    with pytest.raises(recon3d.UnknownJoint) as joint:
+        recon3d.load_model("leg", map={"markers": {"A": {"frame": "pelvis", "position": [0, 0, 0]}},
+                                       "coordinates": {"knee": {"value": 0, "weight": 1}}})
+    assert joint.value.names == ("knee",)
+
+
+def test_fit_array_equals_fit_trial(leg_model, walk):
+    truth, trial = walk
+    positions = trial.select(leg_model.marker_names)
+    from_array = recon3d.fit(leg_model, positions, rate=100.0)
+    from_trial = recon3d.fit(leg_model, trial)
+    np.testing.assert_allclose(from_array.q, from_trial.q, atol=1e-12)
+    assert from_array.columns == leg_model.columns and from_array.q.shape == truth.shape
+    np.testing.assert_allclose(from_array.time, np.arange(len(truth)) / 100.0)
+    assert all(s is recon3d.FrameStatus.CONVERGED for s in from_array.status)
+    # gn's std is the per-frame covariance of uncertainty.gn_std; a few mrad / mm here
+    np.testing.assert_array_equal(
+        from_array.std, gn_std(leg_model.kinematics, from_array.result.gn,
+                               leg_model.marker_map.weights))
+    assert 1e-4 < np.median(from_array.std) < 2e-2
+    # the error to the truth is of the order of the reported std
+    err = np.array([pin.difference(leg_model.skeleton.model, a, b)
+                    for a, b in zip(truth, from_array.q, strict=True)])
+    assert 0.5 < np.sqrt(np.mean(err**2)) / np.sqrt(np.mean(from_array.std**2)) < 2.0
+    assert from_array.report["frames"] == len(truth) and from_array.report["method"] == "gn"
+
+
+def test_fit_smooth_std_and_status(leg_model, walk):
+    truth, trial = walk
+    positions = trial.select(leg_model.marker_names)
+    positions[:, 0] = np.nan  # a marker never seen: still solvable
+    result = recon3d.fit(leg_model, positions, rate=100.0, method="smooth")
+    assert result.std.shape == (len(truth), leg_model.kinematics.nv)
+    assert np.isfinite(result.std).all()
+    assert result.report["noise_estimated"] is True
+    assert set(result.status) == {recon3d.FrameStatus.CONVERGED}
+
+
+def test_fit_array_errors(leg_model):
+    n = len(leg_model.marker_names)
+    with pytest.raises(recon3d.TrialError, match="rate"):
+        recon3d.fit(leg_model, np.zeros((5, n, 3)))
+    with pytest.raises(recon3d.TrialError, match="labels"):
+        recon3d.fit(leg_model, np.zeros((5, n + 1, 3)), rate=100.0)
+    with pytest.raises(recon3d.TrialError, match="frames, markers, 3"):
+        recon3d.fit(leg_model, np.zeros((5, n)), rate=100.0)
+    with pytest.raises(recon3d.Recon3dError, match="unknown method"):
+        recon3d.fit(leg_model, np.zeros((5, n, 3)), rate=100.0, method="ekf")
+    with pytest.raises(recon3d.Recon3dError, match="no visible marker"):
+        recon3d.fit(leg_model, np.full((5, n, 3), np.nan), rate=100.0)
+
+
+def test_no_frame_solved_is_no_solution(leg_model, walk):
+    positions = walk[1].select(leg_model.marker_names)
+    positions[:, 2:] = np.nan  # two markers cannot place the leg
+    with pytest.raises(recon3d.NoSolution) as caught:
+        recon3d.fit(leg_model, positions, rate=100.0)
+    assert caught.value.reasons == ("too few visible markers",)
+
+
+def test_writers_round_trip(tmp_path, leg_model, walk):
+    _, trial = walk
+    result = recon3d.fit(leg_model, trial, method="ukf")
+    result.write_csv(tmp_path / "r.csv")
+    time, columns, q = read_result_csv(tmp_path / "r.csv")
+    assert columns == result.columns
+    np.testing.assert_allclose(q, result.q, equal_nan=True)
+    np.testing.assert_allclose(time, result.time)
+    result.write_std_csv(tmp_path / "s.csv")
+    _, std_columns, std = read_result_csv(tmp_path / "s.csv")
+    assert std_columns == result.tangent_columns
+    np.testing.assert_allclose(std, result.std, equal_nan=True)
+    result.write_report(tmp_path / "r.json")
+    assert json.loads((tmp_path / "r.json").read_text())["method"] == "ukf"
+    result.write_c3d(tmp_path / "m.c3d")
+    back = read_c3d(tmp_path / "m.c3d")
+    expected = leg_model.kinematics.marker_trajectory(result.q)
+    np.testing.assert_allclose(back.positions, expected, atol=1e-6, equal_nan=True)
+    result.write_mot(tmp_path / "r.mot")
+    assert "endheader" in (tmp_path / "r.mot").read_text()
+
+
+def test_to_dataframe(leg_model, walk):
+    result = recon3d.fit(leg_model, walk[1])
+    try:
+        import pandas  # noqa: F401
+    except ImportError:
+        with pytest.raises(recon3d.Recon3dError, match="pandas"):
+            result.to_dataframe()
+        return
+    frame = result.to_dataframe()
+    assert list(frame.columns) == result.columns
+    np.testing.assert_array_equal(frame.to_numpy(), result.q)
