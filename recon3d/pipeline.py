@@ -157,7 +157,7 @@ def run_fit(
             method, kin, trial, match, measured, gn.q, gn.status, gn.residuals, gn, gn.solve_seconds,
             outliers=list(gn.outliers), swaps=list(gn.swaps),
         )
-    from .solvers.ukf import run_filter
+    from .solvers.filtering import run_filter
 
     rate = trial.rate
     if rate <= 0:

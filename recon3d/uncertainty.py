@@ -14,34 +14,8 @@ import numpy as np
 
 from .exceptions import Recon3dError
 from .kinematics import Kinematics
+from .manifold import constraint_rank, loop_dimension, null_space
 from .solvers.gauss_newton import CONVERGED, TrajectoryFit
-
-RANK_TOLERANCE = 1e-9  # singular values of Φ_q below this fraction of the largest count as zero
-
-
-def constraint_rank(phi_jacobian: np.ndarray) -> int:
-    """Numerical rank of Φ_q (3c, nv); an identically zero row (the out-of-plane row of a planar
-    loop) does not count."""
-    if phi_jacobian.size == 0:
-        return 0
-    s = np.linalg.svd(phi_jacobian, compute_uv=False)
-    return int(np.sum(s > RANK_TOLERANCE * max(s[0], 1.0)))
-
-
-def null_space(phi_jacobian: np.ndarray, dimension: int) -> np.ndarray:
-    """Orthonormal basis (nv, ``dimension``) of the tangent directions that keep Φ = 0 to first
-    order: the right singular vectors of Φ_q with the ``dimension`` smallest singular values."""
-    nv = phi_jacobian.shape[1]
-    if dimension == nv:
-        return np.eye(nv)
-    return np.linalg.svd(phi_jacobian)[2][nv - dimension :].T
-
-
-def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:
-    """Degrees of freedom d = nv − rank Φ_q of the model at ``q`` (nv without loop closures)."""
-    if kin.n_phi == 0:
-        return kin.nv
-    return kin.nv - constraint_rank(kin.evaluate(q).phi_jacobian)
 
 
 def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weights: np.ndarray,

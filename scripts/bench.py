@@ -260,7 +260,7 @@ def machine() -> str:
 def available_methods(requested: list[str]) -> list[str]:
     """The requested methods whose solvers can be imported (ukf/smooth need ``solvers.ukf``)."""
     try:
-        import recon3d.solvers.ukf  # noqa: F401
+        import recon3d.solvers.filtering  # noqa: F401
     except ImportError as error:
         print(f"ukf/smooth left out: {error}", file=sys.stderr)
         return [m for m in requested if m == "gn"]

@@ -24,8 +24,10 @@ from recon3d.kinematics import Kinematics
 from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
 from recon3d.pipeline import run_fit
+from recon3d.solvers.filtering import TrialFilter
 from recon3d.solvers.gauss_newton import CONVERGED, FrameSolver, GNSettings, fit_trajectory
-from recon3d.solvers.ukf import Estimate, JERK_COVARIANCE, ManifoldUKF
+from recon3d.solvers.motion import JERK_COVARIANCE
+from recon3d.solvers.ukf import Estimate
 from recon3d.synthetic import simulate, walking_motion
 from recon3d.trial import Trial
 
@@ -404,14 +406,16 @@ def test_filter_prediction_spans_the_real_time_step(leg, walk) -> None:
     from recon3d.solvers.gauss_newton import fit_trajectory as gn_fit
 
     gn = gn_fit(kin, trial.positions, marker_map.weights)
-    filt = ManifoldUKF(kin, trial.positions, marker_map.weights, 100.0, gn, 0.002, kin.nv, times)
-    assert filt.steps[49] == pytest.approx(501.0) and filt.steps[10] == pytest.approx(1.0)
+    trial_filter = TrialFilter(kin, trial.positions, marker_map.weights, 100.0, gn, 0.002, kin.nv,
+                               times)
+    assert trial_filter.steps[50] == pytest.approx(501.0) and trial_filter.steps[10] == pytest.approx(1.0)
+    filt = trial_filter.ukf
     nu = np.zeros(kin.nv)
     nu[0] = 1e-3  # 0.1 m/s forward
     est = Estimate(gn.q[49], np.array([nu, np.zeros(kin.nv)]), np.eye(kin.nv), 1e-20 * np.eye(3 * kin.nv))
     process = 1.0 * filt.dt**5 * np.kron(JERK_COVARIANCE, np.eye(kin.nv))
     for r in (1.0, 3.0, 10.0):
-        pred, _ = filt.predict_step(est, process, r)
+        pred, _ = filt.predict(est, process, r)
         moved = pin.difference(kin.model, est.q, pred.q)
         assert moved[0] == pytest.approx(r * 1e-3, rel=1e-6)
         assert np.allclose(pred.rates[0], nu, atol=1e-12)

@@ -21,8 +21,8 @@ from test_ukf import (
 from recon3d.kinematics import Kinematics
 from recon3d.markers import MarkerMap, MarkerSpec
 from recon3d.model import load_skeleton
+from recon3d.solvers.filtering import FilterResult, run_filter
 from recon3d.solvers.gauss_newton import TrajectoryFit, fit_trajectory
-from recon3d.solvers.ukf import FilterResult, run_filter
 from recon3d.synthetic import simulate, walking_motion
 
 
@@ -83,7 +83,8 @@ def test_no_jumps_and_unit_quaternions(walk) -> None:
 def test_linear_gaussian_model_gives_the_batch_posterior(tmp_path) -> None:
     """A plate on two prismatic joints: markers are linear in q, so the filter and smoother must
     give exactly the posterior mean and standard deviation of the batch least-squares problem
-    (prior from the first three Gauss–Newton frames, white-jerk motion, marker likelihoods)."""
+    (prior at frame 2 from the first three Gauss–Newton frames, white-jerk motion, marker
+    likelihoods)."""
     urdf = tmp_path / "xy.urdf"
     urdf.write_text("""<robot name="xy"><link name="base"/><link name="carriage"/><link name="plate"/>
       <joint name="x" type="prismatic"><parent link="base"/><child link="carriage"/>
@@ -104,37 +105,43 @@ def test_linear_gaussian_model_gives_the_batch_posterior(tmp_path) -> None:
     result = run_filter(kin, positions, np.ones(3), RATE, gn, smooth=True, marker_noise=sigma,
                         process_noise=s)
 
-    # Batch posterior of x_k = (q, v, a)_k ∈ R⁶: prior on x_0, motion x_k = F x_{k-1} + w, and the
-    # visible markers' (x, y) = offset + q from frame 3 on (frames 0-2 made the prior).
+    # Batch posterior of x_k = (q, v, a)_k ∈ R⁶, k ≥ 2: prior on x_2 from the parabola through the
+    # Gauss–Newton frames 0-2 (where the filter starts), motion x_k = F x_{k-1} + w, and the visible
+    # markers' (x, y) = offset + q from frame 3 on.
     I2 = np.eye(2)
     F = np.kron([[1, dt, dt**2 / 2], [0, 1, dt], [0, 0, 1]], I2)
     Q = s * np.kron([[dt**5 / 20, dt**4 / 8, dt**3 / 6], [dt**4 / 8, dt**3 / 3, dt**2 / 2],
                      [dt**3 / 6, dt**2 / 2, dt]], I2)
     g = gn.q[:3]
     counts = np.all(np.isfinite(positions[:3]), axis=2).sum(axis=1)
-    A = np.kron([[1, 0, 0], [-1.5 / dt, 2 / dt, -0.5 / dt], [1 / dt**2, -2 / dt**2, 1 / dt**2]], I2)
+    A = np.kron([[0, 0, 1], [0.5 / dt, -2 / dt, 1.5 / dt], [1 / dt**2, -2 / dt**2, 1 / dt**2]], I2)
     mean0 = A @ g.ravel()
     P0 = A @ np.kron(np.diag(sigma**2 / counts), I2) @ A.T
-    info = np.zeros((6 * n, 6 * n))
-    rhs = np.zeros(6 * n)
+    m = n - 2  # unknowns x_2 … x_{n-1}
+    info = np.zeros((6 * m, 6 * m))
+    rhs = np.zeros(6 * m)
     info[:6, :6] += np.linalg.inv(P0)
     rhs[:6] += np.linalg.solve(P0, mean0)
     Qi = np.linalg.inv(Q)
-    for k in range(1, n):
+    for i in range(1, m):
         block = np.hstack([-F, np.eye(6)])  # x_k − F x_{k−1}
-        rows = slice(6 * (k - 1), 6 * (k + 1))
+        rows = slice(6 * (i - 1), 6 * (i + 1))
         info[rows, rows] += block.T @ Qi @ block
     H = np.kron([1, 0, 0], I2)
     for k in range(3, n):
+        i = k - 2
         for j in np.flatnonzero(np.all(np.isfinite(positions[k]), axis=1)):
             z = positions[k, j, :2] - offsets[j, :2]
-            info[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += H.T @ H / sigma**2
-            rhs[6 * k : 6 * k + 6] += H.T @ z / sigma**2
+            info[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] += H.T @ H / sigma**2
+            rhs[6 * i : 6 * i + 6] += H.T @ z / sigma**2
     cov = np.linalg.inv(info)
-    mean = (cov @ rhs).reshape(n, 6)
-    std = np.sqrt(np.diag(cov)).reshape(n, 6)
-    np.testing.assert_allclose(result.q, mean[:, :2], rtol=0, atol=1e-7)
-    np.testing.assert_allclose(result.std, std[:, :2], rtol=1e-4)
+    mean = (cov @ rhs).reshape(m, 6)
+    std = np.sqrt(np.diag(cov)).reshape(m, 6)
+    np.testing.assert_allclose(result.q[2:], mean[:, :2], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(result.std[2:], std[:, :2], rtol=1e-4)
+    # frames 0-1, before the start: the smoothed line through frames 2-4 extended backwards
+    rate = (result.q[4] - result.q[2]) / 2
+    np.testing.assert_allclose(result.q[:2], result.q[2] + np.outer([-2, -1], rate), atol=1e-12)
     assert np.abs(result.q - truth).max() > 100 * 1e-7  # the comparison is far below the noise
 
 

@@ -17,7 +17,7 @@ from recon3d.kinematics import Kinematics
 from recon3d.markers import MarkerMap, MarkerSpec, load_marker_map
 from recon3d.model import Skeleton, load_skeleton, models_dir
 from recon3d.solvers.gauss_newton import TrajectoryFit, fit_trajectory
-from recon3d.solvers.ukf import FilterResult, ManifoldUKF, run_filter
+from recon3d.solvers.filtering import FilterResult, TrialFilter, run_filter
 from recon3d.synthetic import crank_slider_motion, simulate, walking_motion
 
 RATE = 100.0  # [Hz]
@@ -92,7 +92,7 @@ def test_noise_levels_from_the_trial(walk) -> None:
     assert r.marker_noise_estimated and r.process_noise_estimated and r.noise_estimated
     assert 1 / 1.5 <= r.marker_noise_m / walk.sigma <= 1.5
     assert r.marker_noise_m == pytest.approx(walk.sigma, rel=0.03)
-    filt = ManifoldUKF(walk.kin, walk.positions, walk.kin.marker_map.weights, RATE, walk.gn,
+    filt = TrialFilter(walk.kin, walk.positions, walk.kin.marker_map.weights, RATE, walk.gn,
                        r.marker_noise_m, walk.kin.nv)
     best = filt.tuning_log_likelihood(r.process_noise)
     assert best > filt.tuning_log_likelihood(r.process_noise / 3)

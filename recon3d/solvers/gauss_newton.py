@@ -23,6 +23,7 @@ from proxsuite import proxqp
 
 from ..kinematics import Kinematics
 from ..limits import JointLimits
+from ..manifold import constraint_rank, null_space
 from ..status import FrameStatus
 from .blas import one_blas_thread
 
@@ -215,9 +216,7 @@ class FrameSolver:
             if self.kin.n_tasks:  # coordinate tasks determine their coordinates too
                 Jw = np.vstack([Jw, np.sqrt(self.weight_scale) * self.kin.task_rows(q)[1]])
             if self.n_eq:
-                _, s, vt = np.linalg.svd(ev.phi_jacobian)
-                rank = int(np.sum(s > 1e-9 * max(s.max(initial=0.0), 1.0)))
-                Jw = Jw @ vt[rank:].T
+                Jw = Jw @ null_space(ev.phi_jacobian, self.nv - constraint_rank(ev.phi_jacobian))
             s = np.linalg.svd(Jw, compute_uv=False)
             self._observable[key] = bool(s.size and s.min() > 1e-6 * max(s.max(), 1e-12))
         return self._observable[key]
@@ -337,6 +336,71 @@ def initial_configuration(kin: Kinematics, z: np.ndarray, visible: np.ndarray) -
     return q
 
 
+class FrameTracker:
+    """Gauss–Newton frame after frame, each starting from the previous solution: the per-frame policy
+    of a trial (too few markers, observability, sudden jumps re-solved, a fresh start after a
+    failure) with the state it carries from one frame to the next. ``fit_trajectory`` is this loop
+    over a trial; the online filter calls ``step`` on each incoming frame."""
+
+    def __init__(self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None,
+                 robust: RobustSettings | None = None) -> None:
+        from .robust import RobustGate, RobustSettings
+
+        self.kin = kin
+        self.settings = settings or GNSettings()
+        self.solver = FrameSolver(kin, weights, self.settings)
+        robust = robust or RobustSettings()
+        # outliers and label swaps (``robust.RobustGate``): its solve, and what it decided
+        self.gate = RobustGate(self.solver, robust) if robust.enabled else None
+        self.solve = self.gate.solve if self.gate else self.solver.solve
+        self.positive = np.asarray(weights) > 0
+        self.scale = np.zeros(kin.nv)  # running mean of |frame-to-frame change| per coordinate
+        self.settled = 0
+        self.prev: np.ndarray | None = None
+        self.jumps: list[dict] = []
+        self.frames = 0
+
+    def step(self, z: np.ndarray) -> FrameSolution:
+        """Solve the next frame ``z`` (m, 3) [m], world frame, NaN = missing."""
+        kin, solver, settings, model = self.kin, self.solver, self.settings, self.kin.model
+        k = self.frames
+        self.frames += 1
+        vis = np.all(np.isfinite(z), axis=1) & self.positive
+        nothing = np.full(kin.nq, np.nan), np.full(len(z), np.nan)
+        prev = self.prev
+        if 3 * vis.sum() < kin.nv - kin.n_phi or (
+            prev is None and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
+        ):
+            sol = FrameSolution(nothing[0], 0, "too few visible markers", nothing[1], np.inf)
+        elif prev is None:
+            solver.reset()
+            sol = self.solve(initial, z, vis)
+        else:
+            sol = self.solve(prev, z, vis)
+            if sol.status == CONVERGED and not solver.observable(sol.q, vis):
+                sol.status = "too few visible markers"
+        if sol.status == CONVERGED and prev is not None:
+            step = np.abs(pin.difference(model, prev, sol.q))
+            bad = step > np.maximum(settings.jump_factor * self.scale, settings.jump_floor)
+            if self.settled >= 5 and bad.any():
+                sol, step = _resolve_jump(solver, self.solve, sol, prev, z, vis, step, bad, k,
+                                          self.jumps)
+            if self.settled >= 5:
+                self.scale += 0.1 * (step - self.scale)
+            else:
+                self.scale += (step - self.scale) / (self.settled + 1)
+            self.settled += 1
+        if self.gate:
+            self.gate.accept(k, sol)
+        if sol.status == CONVERGED:
+            self.prev = sol.q
+        else:
+            self.prev = None
+            self.settled = 0
+            self.scale[:] = 0.0
+        return sol
+
+
 @one_blas_thread
 def fit_trajectory(
     kin: Kinematics,
@@ -346,7 +410,7 @@ def fit_trajectory(
     progress: Callable[[int], None] | None = None,
     robust: RobustSettings | None = None,
 ) -> TrajectoryFit:
-    """Reconstruct every frame of a trial.
+    """Reconstruct every frame of a trial (``FrameTracker`` over its frames).
 
     Args:
         kin: kinematics of the model and marker map.
@@ -360,66 +424,27 @@ def fit_trajectory(
     ``status``; the next frame starts afresh. Each frame starts from the previous solution (a
     constant-velocity prediction would amplify the previous frames' noise and cost iterations).
     """
-    from .robust import RobustGate, RobustSettings
-
-    settings = settings or GNSettings()
-    solver = FrameSolver(kin, weights, settings)
-    robust = robust or RobustSettings()
-    gate = RobustGate(solver, robust) if robust.enabled else None
-    model = kin.model
+    tracker = FrameTracker(kin, weights, settings, robust)
     n, m = positions.shape[:2]
-    visible = np.all(np.isfinite(positions), axis=2) & (np.asarray(weights) > 0)[None, :]
-    enough = 3 * visible.sum(axis=1) >= kin.nv - kin.n_phi
     Q = np.full((n, kin.nq), np.nan)
     status: list[str] = []
     iterations = np.zeros(n, dtype=int)
     residuals = np.full((n, m), np.nan)
-    jumps: list[dict] = []
-    scale = np.zeros(kin.nv)  # running mean of |frame-to-frame change| per tangent coordinate
-    settled = 0
-    prev = None
     t0 = time.perf_counter()
-    solve = gate.solve if gate else solver.solve
     for k in range(n):
-        z, vis = positions[k], visible[k]
-        if not enough[k] or (
-            prev is None and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
-        ):
-            sol = FrameSolution(Q[k], 0, "too few visible markers", residuals[k], np.inf)
-        elif prev is None:
-            solver.reset()
-            sol = solve(initial, z, vis)
-        else:
-            sol = solve(prev, z, vis)
-            if sol.status == CONVERGED and not solver.observable(sol.q, vis):
-                sol.status = "too few visible markers"
-        if sol.status == CONVERGED and prev is not None:
-            step = np.abs(pin.difference(model, prev, sol.q))
-            bad = step > np.maximum(settings.jump_factor * scale, settings.jump_floor)
-            if settled >= 5 and bad.any():
-                sol, step = _resolve_jump(solver, solve, sol, prev, z, vis, step, bad, k, jumps)
-            scale += 0.1 * (step - scale) if settled >= 5 else (step - scale) / (settled + 1)
-            settled += 1
-        if gate:
-            gate.accept(k, sol)
+        sol = tracker.step(positions[k])
         status.append(sol.status)
         iterations[k] = sol.iterations
         if sol.status == CONVERGED:
             Q[k] = sol.q
             residuals[k] = sol.residuals
-            prev = sol.q
-        else:
-            prev = None
-            settled = 0
-            scale[:] = 0.0
         if progress is not None and (k % 256 == 255 or k == n - 1):
             progress(k + 1)
     seconds = time.perf_counter() - t0
-    fit = TrajectoryFit(
-        Q, status, iterations, residuals, solver.limits.at_limit_trajectory(Q), jumps, seconds
-    )
-    if gate:
-        fit.outliers, fit.swaps = gate.outliers, gate.swaps
+    fit = TrajectoryFit(Q, status, iterations, residuals,
+                        tracker.solver.limits.at_limit_trajectory(Q), tracker.jumps, seconds)
+    if tracker.gate:
+        fit.outliers, fit.swaps = tracker.gate.outliers, tracker.gate.swaps
     return fit
 
 

@@ -124,3 +124,31 @@ def smooth_track(track: ForwardTrack, space: Retraction) -> tuple[np.ndarray, np
         std[k] = tangent_std(None if track.basis is None else basis, cov)
         later = (q[k], rates, cov)
     return q, std
+
+
+def extend_backwards(q: np.ndarray, std: np.ndarray, fallback: np.ndarray,
+                     fallback_std: np.ndarray, space: Retraction) -> None:
+    """Fill, in place, the frames just before each start of the filter (where the backward pass has
+    nothing and ``fallback``, the Gauss–Newton solution, has a value): the straight line through
+    the first three smoothed frames after them (their mean rate; a parabola's curvature,
+    extrapolated, would amplify their noise), extended backwards, with the fallback's standard
+    deviations. Frames with fewer than three smoothed frames after them keep the fallback."""
+    n = len(q)
+    missing = ~np.isfinite(q[:, 0]) & np.isfinite(fallback[:, 0])
+    k = n - 1
+    while k >= 0:
+        if not missing[k]:
+            k -= 1
+            continue
+        first = k + 1  # the start of the filter's run after these frames
+        run = np.isfinite(q[first : first + 3, 0]) if first + 3 <= n else np.zeros(0, bool)
+        if len(run) == 3 and run.all():
+            nu = 0.5 * pin.difference(space.model, q[first], q[first + 2])
+        while k >= 0 and missing[k]:
+            t = float(k - first)
+            if len(run) == 3 and run.all():
+                q[k] = space.retract(q[first], nu * t)[0]
+            else:
+                q[k] = fallback[k]
+            std[k] = fallback_std[k]
+            k -= 1

@@ -1,0 +1,110 @@
+"""The constraint manifold Φ(q) = 0 of a model's loop closures and couplings: the numerical rank of
+Φ_q, the basis of the tangent directions that keep Φ = 0, the projection onto Φ = 0 and the retraction
+q ⊕ δ built on it (``pin.integrate`` without constraints). The one implementation of these, used by
+the Gauss–Newton observability check, the covariances and the filters."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import numpy as np
+import pinocchio as pin
+
+from .kinematics import Evaluation, Kinematics
+
+RANK_TOLERANCE = 1e-9  # singular values of Φ_q below this fraction of the largest count as zero
+PROJECTION_TOLERANCE = 1e-10  # |Φ| [m or rad] accepted on the manifold (Gauss–Newton's tolerance)
+NEWTON_ITERATIONS = 10
+
+
+def constraint_rank(phi_jacobian: np.ndarray) -> int:
+    """Numerical rank of Φ_q (rows, nv); an identically zero row (the out-of-plane row of a planar
+    loop) does not count."""
+    if phi_jacobian.size == 0:
+        return 0
+    s = np.linalg.svd(phi_jacobian, compute_uv=False)
+    return int(np.sum(s > RANK_TOLERANCE * max(s[0], 1.0)))
+
+
+def null_space(phi_jacobian: np.ndarray, dimension: int) -> np.ndarray:
+    """Orthonormal basis (nv, ``dimension``) of the tangent directions that keep Φ = 0 to first
+    order: the right singular vectors of Φ_q with the ``dimension`` smallest singular values."""
+    nv = phi_jacobian.shape[1]
+    if dimension == nv:
+        return np.eye(nv)
+    return np.linalg.svd(phi_jacobian)[2][nv - dimension :].T
+
+
+def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:
+    """Degrees of freedom d = nv − rank Φ_q of the model at ``q`` (nv without loop closures)."""
+    if kin.n_phi == 0:
+        return kin.nv
+    return kin.nv - constraint_rank(kin.evaluate(q).phi_jacobian)
+
+
+class LoopManifold:
+    """Configurations that close the model's loops (every configuration without loops).
+
+    ``retract(q, δ)`` is ``pin.integrate`` followed by Newton steps on Φ with the minimum-norm update;
+    ``basis`` gives the orthonormal basis (nv, d) of the tangent directions that keep Φ = 0, from the
+    d smallest right singular vectors of Φ_q (rank-revealing: identically zero rows do not count).
+    """
+
+    def __init__(self, kin: Kinematics, dimension: int,
+                 tolerance: float = PROJECTION_TOLERANCE) -> None:
+        self.kin = kin
+        self.model = kin.model
+        self.dimension = dimension
+        self.loops = kin.n_phi > 0
+        self.tolerance = tolerance
+        self.identity = np.eye(kin.nv)
+        # move(q, δ) → q ⊕ δ alone, the prediction's hot path: plain integrate without loops.
+        self.move: Callable[[np.ndarray, np.ndarray], np.ndarray] = (
+            self._move_on_loops if self.loops else functools.partial(pin.integrate, self.model)
+        )
+
+    def _move_on_loops(self, q: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        return self.retract(q, delta)[0]
+
+    def project(self, q: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
+        """The configuration on Φ = 0 near ``q`` and the kinematics there (None without loops)."""
+        if not self.loops:
+            return q, None
+        rank = self.kin.nv - self.dimension
+        for _ in range(NEWTON_ITERATIONS):
+            ev = self.kin.evaluate(q)
+            if np.max(np.abs(ev.phi)) <= self.tolerance:
+                return q, ev
+            U, s, Vt = np.linalg.svd(ev.phi_jacobian, full_matrices=False)
+            q = pin.integrate(self.model, q, -Vt[:rank].T @ ((U[:, :rank].T @ ev.phi) / s[:rank]))
+        return q, self.kin.evaluate(q)
+
+    def retract(self, q: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
+        """q ⊕ δ on the loops' manifold and the kinematics there (None without loops)."""
+        return self.project(pin.integrate(self.model, q, delta))
+
+    def local(self, q: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """other ⊖ q: the tangent vector (nv,) at ``q`` with q ⊕ (other ⊖ q) = other (``pin.difference``)."""
+        return pin.difference(self.model, q, other)
+
+    def markers_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] at q and at q ⊕ δ for every column δ of ``deltas``: one
+        kinematics evaluation per configuration (the projection's last one with loops),
+        shape (1 + p, m, 3)."""
+        if not self.loops:
+            integrate, model = pin.integrate, self.model
+            return self.kin.marker_positions_many([q] + [integrate(model, q, delta) for delta in deltas.T])
+        evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas.T]
+        return np.array([ev.markers for ev in evaluations])
+
+    def basis(self, ev: Evaluation | None, reference: np.ndarray | None = None) -> np.ndarray:
+        """Local basis (nv, d) at the configuration of ``ev``, rotated to be closest to
+        ``reference`` (so that local coordinates change smoothly from frame to frame)."""
+        if ev is None:
+            return self.identity
+        N = null_space(ev.phi_jacobian, self.dimension)
+        if reference is None:
+            return N
+        U, _, Vt = np.linalg.svd(N.T @ reference)
+        return N @ U @ Vt

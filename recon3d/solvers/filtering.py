@@ -1,0 +1,241 @@
+"""The filters over a whole trial (``--method ukf`` and ``smooth``): the marker noise from the
+Gauss–Newton residuals, the process noise from the innovation likelihood (``tuning.py``), the
+forward filter (``ukf.ForwardFilter``, the loop ``OnlineFilter`` runs frame by frame) and, for
+``smooth``, the unscented RTS backward pass (``smoother.py``)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import cho_solve
+
+from ..exceptions import Recon3dError
+from ..kinematics import Kinematics
+from ..manifold import loop_dimension
+from ..uncertainty import estimate_marker_noise
+from .blas import one_blas_thread
+from .gauss_newton import CONVERGED, TrajectoryFit
+from .smoother import ForwardTrack, extend_backwards, smooth_track, tangent_std
+from .tuning import maximise_log_likelihood, tuning_windows
+from .ukf import ForwardFilter, GNFrame, ManifoldUKF
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """A filtered (``ukf``) or smoothed (``smooth``) trial.
+
+    Attributes:
+        q: configurations (n, nq); the Gauss–Newton solution before the filter has started, NaN
+            where there is none.
+        std: tangent-space standard deviations (n, nv) [rad or m] from the covariance.
+        marker_noise_m: marker noise σ [m] of a unit-weight marker used.
+        process_noise: white-jerk spectral density s [(rad or m)²/s⁵] used.
+        noise_estimated: at least one of the two was taken from the trial (not given).
+        nis: normalised innovation squared per frame (NaN where no measurement was used).
+        nis_dof: its expected value per frame: the number of measurement rows.
+        solve_seconds: wall time of the filter (noise estimation, process-noise search, forward and
+            backward passes) [s].
+        marker_noise_estimated: σ was estimated from the Gauss–Newton residuals.
+        process_noise_estimated: s was chosen by maximising the innovation likelihood.
+        restarts: frames where the filter restarted from the Gauss–Newton fit (inconsistent
+            innovation).
+        tuning_seconds: the part of ``solve_seconds`` spent choosing s [s].
+    """
+
+    q: np.ndarray
+    std: np.ndarray
+    marker_noise_m: float
+    process_noise: float
+    noise_estimated: bool
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    solve_seconds: float
+    marker_noise_estimated: bool = False
+    process_noise_estimated: bool = False
+    restarts: tuple[int, ...] = ()
+    tuning_seconds: float = 0.0
+
+    @property
+    def nis_ratio(self) -> float:
+        """Mean NIS over its expected value (1 for a consistent filter); NaN without measurements."""
+        used = np.isfinite(self.nis)
+        return float(self.nis[used].sum() / self.nis_dof[used].sum()) if used.any() else math.nan
+
+
+@dataclass
+class ForwardPass:
+    """One forward run: per-frame estimates and diagnostics, and the innovation log-likelihood."""
+
+    q: np.ndarray
+    std: np.ndarray
+    nis: np.ndarray
+    nis_dof: np.ndarray
+    log_likelihood: float = 0.0
+    restarts: list[int] = field(default_factory=list)
+    track: ForwardTrack | None = None
+
+
+class TrialFilter:
+    """The filter of one trial: its frames, their Gauss–Newton solutions and the real time steps."""
+
+    def __init__(self, kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
+                 gn: TrajectoryFit, marker_noise: float, dimension: int,
+                 sample_times: np.ndarray | None = None) -> None:
+        self.ukf = ManifoldUKF(kin, weights, rate, marker_noise, dimension)
+        self.kin, self.positions, self.gn = kin, positions, gn
+        n = len(positions)
+        # Each step's length in frames of Δt (1 for uniform sampling, more across a time gap).
+        self.steps = (np.ones(n) if sample_times is None
+                      else np.r_[1.0, np.diff(np.asarray(sample_times, dtype=float)) * rate])
+        weights = np.asarray(weights, dtype=float)
+        self.visible = np.all(np.isfinite(positions), axis=2) & (weights > 0)[None, :]
+        solved = np.array([s == CONVERGED for s in gn.status])
+        self.frames = [GNFrame(gn.q[k], self.visible[k], gn.residuals[k]) if solved[k] else None
+                       for k in range(n)]
+        padded = np.r_[False, False, solved]
+        self.can_start = bool((padded[:-2] & padded[1:-1] & padded[2:]).any())
+
+    @one_blas_thread
+    def run(self, frames: range, jerk_density: float, keep_track: bool = False,
+            through_gn: bool = False) -> ForwardPass:
+        """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
+        ``keep_track``, store what the smoother needs (see ``ForwardFilter`` for ``through_gn``)."""
+        ukf, kin = self.ukf, self.kin
+        n, nq, nv, d = len(self.positions), kin.nq, kin.nv, ukf.d
+        out = ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
+                          np.zeros(n, dtype=int))
+        loops = ukf.space.loops
+        track = ForwardTrack.empty(n, nq, nv, d, loops) if keep_track else None
+        out.track = track
+        forward = ForwardFilter(ukf, jerk_density, through_gn)
+        for k in frames:
+            step = forward.step(self.positions[k], self.visible[k], self.frames[k], self.steps[k])
+            est = step.estimate
+            if est is None:
+                gn = self.frames[k]
+                if gn is not None and not through_gn:
+                    ukf.frame_covariance(gn, ukf.space.identity)
+                    out.q[k], out.std[k] = gn.q, np.sqrt(np.maximum(np.diag(gn.cov), 0.0))
+                continue
+            if step.restarted:
+                out.restarts.append(k)
+            out.q[k] = est.q
+            out.std[k] = tangent_std(est.basis if loops else None, est.cov)
+            out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
+            if track is None:
+                continue
+            track.q[k], track.rates[k], track.conditional[k] = est.q, est.rates, est.cov
+            if track.basis is not None:
+                track.basis[k] = est.basis
+            link = step.link
+            if link is not None:
+                gain = cho_solve((link.chol, True), link.cross.T, check_finite=False).T
+                track.gain[k - 1] = gain
+                track.conditional[k - 1] = link.previous.cov - gain @ link.cross.T
+                track.linked[k - 1] = True
+                track.q_pred[k], track.rates_pred[k] = link.prediction.q, link.prediction.rates
+                if track.basis_pred is not None:
+                    track.basis_pred[k] = link.prediction.basis
+        out.log_likelihood = forward.log_likelihood
+        return out
+
+    def tuning_log_likelihood(self, jerk_density: float) -> float:
+        """Innovation log-likelihood of s = ``jerk_density`` on up to ``TUNING_FRAMES`` frames
+        (windows spread over the trial), the measurements entering through their Gauss–Newton
+        solutions: it agrees with the markers' to first order, and the part it leaves out (the
+        fits' residuals) does not depend on s."""
+        return sum(self.run(w, jerk_density, through_gn=True).log_likelihood
+                   for w in tuning_windows(len(self.positions)))
+
+    def choose_process_noise(self) -> float:
+        """Jerk spectral density s [(rad or m)²/s⁵] maximising ``tuning_log_likelihood``."""
+        return maximise_log_likelihood(self.tuning_log_likelihood)
+
+
+@one_blas_thread
+def run_filter(
+    kin: Kinematics,
+    positions: np.ndarray,
+    weights: np.ndarray,
+    rate: float,
+    gn: TrajectoryFit,
+    *,
+    smooth: bool,
+    marker_noise: float | None = None,
+    process_noise: float | None = None,
+    sample_times: np.ndarray | None = None,
+) -> FilterResult:
+    """Filter (``smooth=False``: ``--method ukf``) or smooth (``--method smooth``) a trial.
+
+    Args:
+        kin: kinematics of the model and marker map.
+        positions: measured markers [m], world frame, (n, m, 3) in map order; NaN = missing.
+        weights: marker weights (m,); marker j has noise σ/√w_j.
+        rate: sampling rate [Hz].
+        gn: the Gauss–Newton fit of the same trial: the starting points, and σ from its residuals.
+        smooth: add the unscented RTS backward pass.
+        marker_noise: σ [m] of a unit-weight marker; estimated from ``gn`` when None.
+        process_noise: white-jerk spectral density s [(rad or m)²/s⁵]; chosen by maximising the
+            innovation likelihood when None.
+        sample_times: times [s] (n,); each prediction then spans its real time step (gaps).
+            None: uniform steps of 1 / ``rate``.
+
+    Raises:
+        Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
+    """
+    t0 = time.perf_counter()
+    positions = np.asarray(positions, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    n = len(positions)
+    if positions.shape != (n, kin.n_markers, 3) or len(gn.status) != n:
+        raise Recon3dError(
+            f"the filter needs positions of shape (n, {kin.n_markers}, 3) and a "
+            f"Gauss–Newton fit of the same n frames, got {positions.shape} and "
+            f"{len(gn.status)} frames"
+        )
+    if not (math.isfinite(rate) and rate > 0):
+        raise Recon3dError(f"the filter needs a positive sampling rate, got {rate}")
+    for name, value in (("marker noise", marker_noise), ("process noise", process_noise)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise Recon3dError(f"the {name} must be a positive number, got {value}")
+    solved = [k for k, s in enumerate(gn.status) if s == CONVERGED]
+    if not solved:
+        raise Recon3dError("the filter starts from Gauss–Newton, which solved no frame")
+    dimension = loop_dimension(kin, gn.q[solved[0]])
+    sigma = (
+        marker_noise
+        if marker_noise is not None
+        else estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
+    )
+    filt = TrialFilter(kin, positions, weights, rate, gn, sigma, dimension, sample_times)
+    if not filt.can_start:
+        raise Recon3dError(
+            "the filter needs three consecutive frames solved by Gauss–Newton to start; there are none"
+        )
+    t_tune = time.perf_counter()
+    jerk = process_noise if process_noise is not None else filt.choose_process_noise()
+    tuning_seconds = time.perf_counter() - t_tune
+    forward = filt.run(range(n), jerk, keep_track=smooth)
+    if smooth:
+        q, std = smooth_track(forward.track, filt.ukf.space)
+        extend_backwards(q, std, forward.q, forward.std, filt.ukf.space)
+    else:
+        q, std = forward.q, forward.std
+    estimated = (marker_noise is None, process_noise is None)
+    return FilterResult(
+        q,
+        std,
+        sigma,
+        jerk,
+        any(estimated),
+        forward.nis,
+        forward.nis_dof,
+        time.perf_counter() - t0,
+        estimated[0],
+        estimated[1],
+        tuple(forward.restarts),
+        tuning_seconds,
+    )

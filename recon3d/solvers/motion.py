@@ -1,0 +1,51 @@
+"""Constant-acceleration motion in local coordinates, driven by a white jerk.
+
+State of a frame: the configuration q and the rates ν = vΔt, α = aΔt² [rad or m per frame, per
+frame²] in its tangent space; local coordinates x = (η, η_ν, η_α) ∈ R^{3d}. One frame:
+
+    q⁺ = q ⊕ (ν + ½α),   ν⁺ = ν + α,   α⁺ = α + w,   Cov(w) = s Δt⁵ JERK_COVARIANCE ⊗ I_d,
+
+s the jerk's spectral density [(rad or m)²/s⁵]. A step of r frames (a time gap) is the same with the
+rates scaled to its length (ν r, α r²) and the noise × r⁵.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
+JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
+
+
+def process_covariance(jerk_density: float, dt: float, dimension: int) -> np.ndarray:
+    """Cov(w) of one frame (3d, 3d) for jerk spectral density s = ``jerk_density`` and frame time
+    ``dt`` [s]."""
+    return jerk_density * dt**5 * np.kron(JERK_COVARIANCE, np.eye(dimension))
+
+
+def parabola(steps: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """The map (3, 3) from the values of a coordinate at three frames, oldest first, ``steps`` frames
+    apart, to (q, ν, α) of the parabola through them at the newest frame (ν per frame, α per frame²)."""
+    s1, s2 = steps
+    times = np.array([-(s1 + s2), -s2, 0.0])
+    return np.linalg.inv(np.column_stack([np.ones(3), times, 0.5 * times**2]))
+
+
+def step_rows(M: np.ndarray) -> np.ndarray:
+    """T M with T = [[I, 0, 0], [0, I, ½I]]: local coordinates (η, η_ν, η_α) → the frame's step
+    (η, η_ν + ½η_α), applied to the three row blocks of M."""
+    d = len(M) // 3
+    return np.vstack([M[:d], M[d : 2 * d] + 0.5 * M[2 * d :]])
+
+
+def rate_rows(M: np.ndarray) -> np.ndarray:
+    """A M with A = [[0, I, I], [0, 0, I]]: local coordinates → the next frame's rates (ν + α, α)."""
+    d = len(M) // 3
+    return np.vstack([M[d : 2 * d] + M[2 * d :], M[2 * d :]])
+
+
+def rate_scale(steps: float, dimension: int) -> tuple[np.ndarray, np.ndarray]:
+    """Factors that express (ν, α) per step of ``steps`` frames: (2, 1) for the rates and (3d,)
+    for the local coordinates."""
+    return (np.array([[steps], [steps * steps]]),
+            np.repeat([1.0, steps, steps * steps], dimension))

@@ -1,0 +1,101 @@
+"""Unscented algebra on vectors and on the configuration manifold: the sigma-point spread and
+weights, Cholesky factors, the Kalman correction from sigma-point moments, and the weighted mean of
+configurations through ``pin.integrate`` / ``pin.difference``.
+
+Sigma points: a central point and ±√3 times each column of a Cholesky factor, each outer point of
+weight 1/6, the central one 1 − n/3 (Julier's κ = 3 − n: the Gaussian's fourth moments along every
+axis, and points as close to the mean in 42 dimensions as in 3). Covariances are taken about the
+central point, which keeps them positive when its weight is negative.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg.lapack import dpotrf, dtrtrs
+
+SPREAD = math.sqrt(3.0)
+POINT_WEIGHT = 1.0 / 6.0
+# Iterated mean: stop when the step is below this fraction of the points' spread; what remains is of
+# the order of the step times the spread (a Lie bracket), far below the statistical error.
+MEAN_TOLERANCE = 1e-3
+MEAN_ITERATIONS = 10
+
+
+def cholesky(P: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of the symmetric part of P, with a growing diagonal jitter if needed.
+    (LAPACK is called directly: the matrices are small and the call overhead is the cost.)"""
+    P = 0.5 * (P + P.T)
+    chol, info = dpotrf(P, lower=1)
+    jitter = 1e-12 * max(float(np.trace(P)) / len(P), 1e-300)
+    for _ in range(20):
+        if info == 0:
+            return chol
+        chol, info = dpotrf(P + jitter * np.eye(len(P)), lower=1)
+        jitter *= 10.0
+    raise np.linalg.LinAlgError("covariance is not positive definite")
+
+
+def kalman(
+    cov: np.ndarray, cross: np.ndarray, innovation: np.ndarray, S: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Kalman correction of a state with covariance ``cov``: state–measurement cross covariance
+    ``cross``, innovation and its covariance ``S``. Returns the correction K·innovation, the corrected
+    covariance cov − K S Kᵀ, the normalised innovation squared and log det S (K = cross S⁻¹)."""
+    chol = cholesky(S)
+    W = dtrtrs(chol, np.column_stack([cross.T, innovation]), lower=1)[0]
+    half_gain, white = W[:, :-1].T, W[:, -1]
+    return (
+        half_gain @ white,
+        cov - half_gain @ half_gain.T,
+        float(white @ white),
+        2.0 * float(np.log(np.diag(chol)).sum()),
+    )
+
+
+def measurement_moments(Z: np.ndarray, chol_columns: np.ndarray, variance: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Moments of a measurement h(x) from its values at the sigma points x̂, x̂ ± SPREAD·L_i.
+
+    Args:
+        Z: h at the central point then at the + points then at the − points, (2p + 1, rows).
+        chol_columns: the columns L_i of the state's Cholesky factor the points moved along (n, p).
+        variance: measurement noise variance per row (rows,).
+
+    Returns:
+        The predicted mean (rows,), the innovation covariance S (rows, rows) and the state–measurement
+        cross covariance (n, rows).
+    """
+    p = chol_columns.shape[1]
+    dZ = Z[1:] - Z[0]
+    z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
+    S = POINT_WEIGHT * dZ.T @ dZ
+    S[np.diag_indices_from(S)] += variance
+    cross = (POINT_WEIGHT * SPREAD) * chol_columns @ (dZ[:p] - dZ[p:])
+    return z_mean, S, cross
+
+
+def manifold_mean(
+    model: pin.Model, points: list[np.ndarray], weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean of configurations, iterated from the first point: q̄ ← q̄ ⊕ Σ w_i (q_i ⊖ q̄).
+    Returns it and the points' tangent deviations from it (p, nv)."""
+    mean = points[0]
+    for _ in range(MEAN_ITERATIONS):
+        dev = np.array([pin.difference(model, mean, p) for p in points])
+        step = weights @ dev
+        mean = pin.integrate(model, mean, step)
+        dev -= step
+        if np.max(np.abs(step)) <= MEAN_TOLERANCE * np.max(np.abs(dev)):
+            break
+    return mean, dev
+
+
+def chi2_quantile(probability: float, dof: np.ndarray) -> np.ndarray:
+    """χ² value exceeded with ``probability`` for each number of degrees of freedom (``chi2.isf``,
+    through the inverse regularised gamma function: no scipy.stats import)."""
+    from scipy.special import gammainccinv
+
+    return 2.0 * gammainccinv(0.5 * np.asarray(dof, dtype=float), probability)

@@ -1,0 +1,100 @@
+"""The online filter: one frame at a time, the same results as the offline ukf, its own start and
+restart after a long gap, the belief's covariance and innovation statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import recon3d
+from recon3d.synthetic import simulate, walking_motion
+
+RATE = 100.0
+
+
+@pytest.fixture(scope="module")
+def leg_model() -> recon3d.Model:
+    return recon3d.load_model("leg")
+
+
+@pytest.fixture(scope="module")
+def offline(leg_model):
+    truth = walking_motion(leg_model.skeleton, 3.0, RATE, seed=4)
+    trial = simulate(leg_model.kinematics, truth, RATE, noise_m=0.003, gaps=True, dropout=0.01,
+                     seed=4).trial
+    return truth, trial, recon3d.fit(leg_model, trial, method="ukf")
+
+
+def run_online(model, positions, result, times=None) -> list[recon3d.Belief]:
+    report = result.report
+    online = recon3d.OnlineFilter(model, RATE, marker_noise=report["marker_noise_m"],
+                                  process_noise=report["process_noise"])
+    if times is None:
+        return [online.step(z) for z in positions]
+    return [online.step(z, t) for z, t in zip(positions, times, strict=True)]
+
+
+def test_online_equals_offline_ukf(leg_model, offline):
+    truth, _, result = offline
+    beliefs = run_online(leg_model, result.result.measured, result)
+    q = np.array([b.q for b in beliefs])
+    np.testing.assert_allclose(q, result.q, rtol=0, atol=1e-9)
+    std = np.array([b.std for b in beliefs])
+    np.testing.assert_allclose(std, result.std, rtol=1e-9, atol=1e-12)
+    nis = np.array([b.nis for b in beliefs])
+    np.testing.assert_allclose(nis, result.result.filter.nis, rtol=1e-9, equal_nan=True)
+    # before the start (frames 0-1): Gauss–Newton alone; then the filter
+    assert [b.status for b in beliefs[:3]] == [recon3d.FrameStatus.NOT_STARTED] * 2 + [
+        recon3d.FrameStatus.CONVERGED]
+    np.testing.assert_allclose(q[:2], result.result.gn.q[:2], rtol=0, atol=1e-12)
+    # its innovations are consistent with its covariance (NIS / rows close to 1)
+    used = np.isfinite(nis)
+    rows = np.array([b.nis_dof for b in beliefs])[used]
+    assert 0.7 < nis[used].sum() / rows.sum() < 1.3
+    # the covariance is symmetric positive definite
+    cov = beliefs[100].covariance
+    np.testing.assert_allclose(cov, cov.T, atol=1e-15)
+    assert np.linalg.eigvalsh(cov).min() > 0
+
+
+def test_online_with_times_equals_offline(leg_model, offline):
+    """Dropped frames: the step spans the real time; same as the offline ukf with the trial's times."""
+    _, trial, _ = offline
+    keep = np.ones(trial.n_frames, bool)
+    keep[[50, 51, 52, 120]] = False
+    dropped = recon3d.Trial(trial.labels, trial.time[keep], trial.positions[keep], "dropped")
+    result = recon3d.fit(leg_model, dropped, method="ukf")
+    beliefs = run_online(leg_model, result.result.measured, result, dropped.time)
+    np.testing.assert_allclose(np.array([b.q for b in beliefs]), result.q, rtol=0, atol=1e-9)
+
+
+def test_restart_after_a_long_gap(leg_model, offline):
+    """A 1 s gap without any marker: no estimate during it once it exceeds RESTART_GAP_SECONDS,
+    then Gauss–Newton alone for two frames and the filter again, accurate from the start."""
+    truth, trial, result = offline
+    positions = result.result.measured.copy()
+    positions[100:200] = np.nan
+    beliefs = run_online(leg_model, positions, result)
+    status = [b.status for b in beliefs]
+    assert all(s is recon3d.FrameStatus.CONVERGED for s in status[2:100])
+    assert status[100] is recon3d.FrameStatus.CONVERGED  # predicted through the gap's start
+    assert all(s is recon3d.FrameStatus.FAILED for s in status[160:200])
+    assert status[200:202] == [recon3d.FrameStatus.NOT_STARTED] * 2
+    assert status[202] is recon3d.FrameStatus.CONVERGED and beliefs[202].restarted is False
+    q = np.array([b.q for b in beliefs[202:]])
+    err = np.array([pin.difference(leg_model.skeleton.model, a, b)
+                    for a, b in zip(truth[202:], q, strict=True)])
+    assert np.sqrt(np.mean(err[:, :3] ** 2)) < 0.01  # root position within 1 cm right away
+
+
+def test_bad_input(leg_model):
+    with pytest.raises(recon3d.Recon3dError, match="rate"):
+        recon3d.OnlineFilter(leg_model, 0.0, marker_noise=0.002, process_noise=1e3)
+    with pytest.raises(recon3d.Recon3dError, match="marker noise"):
+        recon3d.OnlineFilter(leg_model, RATE, marker_noise=-1.0, process_noise=1e3)
+    online = recon3d.OnlineFilter(leg_model, RATE, marker_noise=0.002, process_noise=1e3)
+    with pytest.raises(recon3d.Recon3dError, match="frame must be"):
+        online.step(np.zeros((3, 3)))
+    belief = online.step(np.full((len(leg_model.marker_names), 3), np.nan))
+    assert belief.status is recon3d.FrameStatus.FAILED and np.isnan(belief.q).all()

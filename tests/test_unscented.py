@@ -1,0 +1,108 @@
+"""Unscented algebra against closed forms: the sigma-point update of a linear measurement is the
+linear Kalman update, the manifold mean on a vector space is the weighted mean, χ² quantiles, and
+the motion model's parabola and process noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from recon3d.solvers.motion import JERK_COVARIANCE, parabola, process_covariance, rate_rows, step_rows
+from recon3d.solvers.unscented import (
+    POINT_WEIGHT,
+    SPREAD,
+    chi2_quantile,
+    cholesky,
+    kalman,
+    manifold_mean,
+    measurement_moments,
+)
+
+
+def test_unscented_update_of_a_linear_measurement_is_the_kalman_update():
+    rng = np.random.default_rng(3)
+    n, rows = 6, 4
+    A = rng.standard_normal((n, n))
+    P = A @ A.T + 0.1 * np.eye(n)
+    x = rng.standard_normal(n)
+    H = rng.standard_normal((rows, n))
+    R = np.diag(rng.uniform(0.1, 0.5, rows))
+    z = rng.standard_normal(rows)
+    L = cholesky(P)
+    points = np.vstack([x, x + SPREAD * L.T, x - SPREAD * L.T])
+    Z = points @ H.T
+    z_mean, S, cross = measurement_moments(Z, L, np.diag(R))
+    correction, cov, nis, log_det = kalman(P, cross, z - z_mean, S)
+    # closed form
+    S_ref = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S_ref)
+    np.testing.assert_allclose(z_mean, H @ x, atol=1e-12)
+    np.testing.assert_allclose(S, S_ref, atol=1e-12)
+    np.testing.assert_allclose(correction, K @ (z - H @ x), atol=1e-12)
+    np.testing.assert_allclose(cov, (np.eye(n) - K @ H) @ P, atol=1e-12)
+    innovation = z - H @ x
+    assert nis == pytest.approx(innovation @ np.linalg.solve(S_ref, innovation), rel=1e-12)
+    assert log_det == pytest.approx(np.linalg.slogdet(S_ref)[1], rel=1e-12)
+    # the weights: 2n points of POINT_WEIGHT and the central one sum to one, and reproduce P
+    dev = points[1:] - x
+    np.testing.assert_allclose(POINT_WEIGHT * dev.T @ dev, P, atol=1e-12)
+
+
+def test_cholesky_of_a_semidefinite_matrix():
+    v = np.array([1.0, 2.0, 3.0])
+    L = cholesky(np.outer(v, v))  # rank 1: jitter makes it factorable
+    np.testing.assert_allclose(L @ L.T, np.outer(v, v), atol=1e-9)
+
+
+def test_manifold_mean_on_a_vector_space_and_on_a_rotation():
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelTranslation(), pin.SE3.Identity(), "t")
+    rng = np.random.default_rng(4)
+    points = list(rng.standard_normal((5, 3)))
+    weights = np.array([0.4, 0.3, 0.1, 0.1, 0.1])
+    mean, dev = manifold_mean(model, points, weights)
+    np.testing.assert_allclose(mean, weights @ np.array(points), atol=1e-12)
+    np.testing.assert_allclose(weights @ dev, 0.0, atol=1e-12)
+    sphere = pin.Model()
+    sphere.addJoint(0, pin.JointModelSpherical(), pin.SE3.Identity(), "s")
+    centre = pin.randomConfiguration(sphere)
+    offsets = [np.array([0.3, 0, 0]), np.array([-0.3, 0, 0])]
+    rotations = [pin.integrate(sphere, centre, o) for o in offsets]
+    mean, _ = manifold_mean(sphere, rotations, np.array([0.5, 0.5]))
+    np.testing.assert_allclose(pin.difference(sphere, centre, mean), 0.0, atol=1e-9)
+
+
+def test_chi2_quantiles():
+    # table values: χ²(1) 5 %, χ²(3) 1 %, χ²(10) 0.1 %
+    np.testing.assert_allclose(chi2_quantile(0.05, [1]), [3.841458820694124], rtol=1e-12)
+    np.testing.assert_allclose(chi2_quantile(0.01, [3]), [11.344866730144373], rtol=1e-12)
+    np.testing.assert_allclose(chi2_quantile(0.001, [10]), [29.588298445074418], rtol=1e-12)
+
+
+def test_parabola_is_exact_on_quadratics():
+    for steps in ((1.0, 1.0), (2.0, 0.5)):
+        s1, s2 = steps
+        times = np.array([-(s1 + s2), -s2, 0.0])
+        a, b, c = 0.3, -1.2, 0.7
+        values = a + b * times + 0.5 * c * times**2
+        np.testing.assert_allclose(parabola(steps) @ values, [a, b, c], atol=1e-12)
+
+
+def test_motion_blocks():
+    d = 2
+    M = np.arange(6 * 6, dtype=float).reshape(6, 6)
+    T = np.kron([[1, 0, 0], [0, 1, 0.5]], np.eye(d))
+    A = np.kron([[0, 1, 1], [0, 0, 1]], np.eye(d))
+    np.testing.assert_allclose(step_rows(M), T @ M)
+    np.testing.assert_allclose(rate_rows(M), A @ M)
+    Q = process_covariance(50.0, 0.01, d)
+    np.testing.assert_allclose(Q, 50.0 * 1e-10 * np.kron(JERK_COVARIANCE, np.eye(d)))
+    # white jerk over Δt: the discretised (q, vΔt, aΔt²) covariance of the continuous model
+    dt, s = 0.01, 7.0
+    F = lambda t: np.array([[1, t, t * t / 2], [0, 1, t], [0, 0, 1]])  # noqa: E731
+    grid = np.linspace(0, dt, 20001)
+    G = np.array([F(dt - t)[:, 2] for t in grid])
+    continuous = s * np.trapezoid(G[:, :, None] * G[:, None, :], grid, axis=0)
+    scale = np.diag([1, dt, dt * dt])
+    np.testing.assert_allclose(scale @ continuous @ scale, process_covariance(s, dt, 1), rtol=1e-6)
