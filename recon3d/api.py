@@ -63,7 +63,7 @@ def map_path(source: str | os.PathLike, map: str | os.PathLike | None = None) ->
 
 
 def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
-               root: str = "free") -> Model:
+               root: str = "free", *, positions_required: bool = True) -> Model:
     """Load a model and its marker map.
 
     Args:
@@ -72,6 +72,7 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
         map: a YAML path, a dict with the YAML's structure (validated the same way), a ``MarkerMap``,
             or None for the model's default map.
         root: ``"free"`` (a free-flyer root joint) or ``"fixed"``; for a URDF only.
+        positions_required: False lets markers leave ``position`` out (NaN; calibration only).
 
     Raises:
         ModelError: the model cannot be loaded. MapError (UnknownFrame, UnknownJoint): the map is
@@ -88,9 +89,9 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
     if isinstance(map, MarkerMap):
         marker_map = map
     elif isinstance(map, Mapping):
-        marker_map = marker_map_from_dict(dict(map), "marker map (dict)")
+        marker_map = marker_map_from_dict(dict(map), "marker map (dict)", positions_required)
     else:
-        marker_map = load_marker_map(map_path(source, map))
+        marker_map = load_marker_map(map_path(source, map), positions_required)
     marker_map.validate(skeleton.model)
     return Model(skeleton, marker_map, Kinematics(skeleton, marker_map))
 

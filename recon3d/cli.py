@@ -394,10 +394,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         OutputSet(inputs, {"--rrd": rrd})
     options = CalibrationOptions(scale=args.scale, height=args.height, mass=args.mass,
                                  static_pose=_static_pose(args.static_pose))
-    skeleton = load_skeleton(args.urdf, root=args.root)
-    map_path = _map_path(args)
-    marker_map = load_marker_map(map_path, positions_required=False)
-    marker_map.validate(skeleton.model)
+    from .api import load_model, map_path
+
+    model = load_model(args.urdf, map=args.map, root=args.root, positions_required=False)
+    skeleton, marker_map = model.skeleton, model.marker_map
     trials = [read_trial(path) for path in [args.markers, *args.trials]]
     static = 0 if is_static(trials[0]) else None
     if options.static_pose is not None and static is None:
@@ -407,7 +407,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise Recon3dError(f"--out-dir {out_dir}: cannot create it ({exc.strerror})") from None
-    written = write_calibration(result, out_dir, args.name, mass=args.mass, map_source=map_path,
+    written = write_calibration(result, out_dir, args.name, mass=args.mass,
+                                map_source=map_path(args.urdf, args.map),
                                 inputs=inputs, rrd=rrd, static=trials[0])
     _say(args, f"{summary(result)}\nwrote {', '.join(map(str, written))}\n"
                f"next: recon3d fit --urdf {written[0]} --markers TRIAL.c3d")

@@ -58,7 +58,7 @@ def test_in_memory_model_and_dict_map_equal_the_files(leg_model):
     memory = recon3d.load_model(model, map=doc)
     assert memory.skeleton.root == "free" and memory.skeleton.urdf is None
     assert memory.marker_names == leg_model.marker_names
-    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+    q = pin.integrate(model, pin.neutral(model), np.random.default_rng(2).standard_normal(model.nv))
     np.testing.assert_allclose(memory.kinematics.marker_positions(q),
                                leg_model.kinematics.marker_positions(q), atol=1e-12)
     again = recon3d.load_model("leg", map=leg_model.marker_map)

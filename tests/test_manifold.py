@@ -28,7 +28,7 @@ def test_retraction_axioms_without_loops():
     space = LoopManifold(model.kinematics, model.kinematics.nv)
     rng = np.random.default_rng(1)
     pm = model.skeleton.model
-    q = pin.randomConfiguration(pm, -np.ones(pm.nq), np.ones(pm.nq))
+    q = pin.integrate(pm, pin.neutral(pm), 0.5 * rng.standard_normal(pm.nv))
     assert np.array_equal(space.retract(q, np.zeros(pm.nv))[0], q)
     for scale in (1e-3, 0.3):
         delta = scale * rng.standard_normal(pm.nv)

@@ -66,7 +66,7 @@ def test_manifold_mean_on_a_vector_space_and_on_a_rotation():
     np.testing.assert_allclose(weights @ dev, 0.0, atol=1e-12)
     sphere = pin.Model()
     sphere.addJoint(0, pin.JointModelSpherical(), pin.SE3.Identity(), "s")
-    centre = pin.randomConfiguration(sphere)
+    centre = pin.integrate(sphere, pin.neutral(sphere), np.array([0.4, -0.2, 0.9]))
     offsets = [np.array([0.3, 0, 0]), np.array([-0.3, 0, 0])]
     rotations = [pin.integrate(sphere, centre, o) for o in offsets]
     mean, _ = manifold_mean(sphere, rotations, np.array([0.5, 0.5]))
