@@ -19,7 +19,7 @@ from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
 from .smoother import ForwardTrack, extend_backwards, smooth_track, tangent_std
-from .tuning import maximise_log_likelihood, tuning_windows
+from .tuning import linearised_log_likelihood, maximise_log_likelihood, tuning_windows
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
 
 
@@ -99,10 +99,9 @@ class TrialFilter:
         self.can_start = bool((padded[:-2] & padded[1:-1] & padded[2:]).any())
 
     @one_blas_thread
-    def run(self, frames: range, jerk_density: float, keep_track: bool = False,
-            through_gn: bool = False) -> ForwardPass:
+    def run(self, frames: range, jerk_density: float, keep_track: bool = False) -> ForwardPass:
         """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
-        ``keep_track``, store what the smoother needs (see ``ForwardFilter`` for ``through_gn``)."""
+        ``keep_track``, store what the smoother needs."""
         ukf, kin = self.ukf, self.kin
         n, nq, nv, d = len(self.positions), kin.nq, kin.nv, ukf.d
         out = ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
@@ -110,13 +109,13 @@ class TrialFilter:
         loops = ukf.space.loops
         track = ForwardTrack.empty(n, nq, nv, d, loops) if keep_track else None
         out.track = track
-        forward = ForwardFilter(ukf, jerk_density, through_gn)
+        forward = ForwardFilter(ukf, jerk_density)
         for k in frames:
             step = forward.step(self.positions[k], self.visible[k], self.frames[k], self.steps[k])
             est = step.estimate
             if est is None:
                 gn = self.frames[k]
-                if gn is not None and not through_gn:
+                if gn is not None:
                     ukf.frame_covariance(gn, ukf.space.identity)
                     out.q[k], out.std[k] = gn.q, np.sqrt(np.maximum(np.diag(gn.cov), 0.0))
                 continue
@@ -142,12 +141,13 @@ class TrialFilter:
         out.log_likelihood = forward.log_likelihood
         return out
 
+    @one_blas_thread
     def tuning_log_likelihood(self, jerk_density: float) -> float:
         """Innovation log-likelihood of s = ``jerk_density`` on up to ``TUNING_FRAMES`` frames
-        (windows spread over the trial), the measurements entering through their Gauss–Newton
-        solutions: it agrees with the markers' to first order, and the part it leaves out (the
-        fits' residuals) does not depend on s."""
-        return sum(self.run(w, jerk_density, through_gn=True).log_likelihood
+        (windows spread over the trial), the Gauss–Newton solutions as measurements
+        (``tuning.linearised_log_likelihood``)."""
+        return sum(linearised_log_likelihood(self.ukf, self.frames[w.start : w.stop],
+                                             self.steps[w.start : w.stop], jerk_density)
                    for w in tuning_windows(len(self.positions)))
 
     def choose_process_noise(self) -> float:

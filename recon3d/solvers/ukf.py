@@ -290,17 +290,11 @@ class Step(NamedTuple):
 
 class ForwardFilter:
     """The filter's state from frame to frame: the current estimate, the last three Gauss–Newton
-    frames to start from, the gap since the last measurement, the innovation log-likelihood.
+    frames to start from, the gap since the last measurement, the innovation log-likelihood."""
 
-    ``through_gn``: every measurement enters through its frame's Gauss–Newton solution
-    (``gn_update``; frames it did not solve are only predicted): the same likelihood to first order,
-    at a fraction of the cost (the noise search).
-    """
-
-    def __init__(self, ukf: ManifoldUKF, jerk_density: float, through_gn: bool = False) -> None:
+    def __init__(self, ukf: ManifoldUKF, jerk_density: float) -> None:
         self.ukf = ukf
         self.process = process_covariance(jerk_density, ukf.dt, ukf.d)
-        self.through_gn = through_gn
         self.estimate: Estimate | None = None
         self.recent: deque[tuple[GNFrame | None, float]] = deque(maxlen=3)
         self.gap = 0.0  # frames since the last measurement
@@ -331,11 +325,8 @@ class ForwardFilter:
         pred, cross = ukf.predict(previous, self.process, steps)
         chol = cholesky(pred.cov)
         new, nis, rows = pred, nan, 0
-        if visible.any() and (gn is not None or not self.through_gn):
-            if self.through_gn:
-                new, nis, rows, log_likelihood = ukf.gn_update(pred, gn)
-            else:
-                new, nis, rows, log_likelihood = ukf.update(pred, chol, z, visible, gn)
+        if visible.any():
+            new, nis, rows, log_likelihood = ukf.update(pred, chol, z, visible, gn)
             self.log_likelihood += log_likelihood
             if nis > ukf.gate[rows // 3] and (restart := self._start()) is not None:
                 self.estimate, self.gap = restart, 0.0
