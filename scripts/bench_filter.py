@@ -103,6 +103,22 @@ def bench(name: str, kin: Kinematics, seconds: float) -> None:
               f"σ = {1000 * estimated.marker_noise_m:.2f} mm (true {1000 * NOISE:g}), "
               f"s = {estimated.process_noise:.3g}")
         print(f"         {accuracy(kin, truth, estimated, bound, joints)}")
+    online_latency(kin, positions, estimated)
+
+
+def online_latency(kin: Kinematics, positions: np.ndarray, offline: FilterResult) -> None:
+    """``OnlineFilter.step`` over the trial (per-frame Gauss–Newton inside): latency per frame."""
+    model = recon3d.Model(kin.skeleton, kin.marker_map, kin)
+    online = recon3d.OnlineFilter(model, RATE, marker_noise=offline.marker_noise_m,
+                                  process_noise=offline.process_noise)
+    latency = []
+    for z in positions:
+        t = time.perf_counter()
+        online.step(z)
+        latency.append(time.perf_counter() - t)
+    ms = 1000 * np.array(latency)
+    print(f"  online step (Gauss–Newton + filter): median {np.median(ms):.3f} ms, 95 % "
+          f"{np.percentile(ms, 95):.3f} ms, max {ms.max():.2f} ms")
 
 
 def main() -> None:
