@@ -27,11 +27,12 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import recon3d  # noqa: E402
 from recon3d.calibrate.run import CalibrationOptions, calibrate  # noqa: E402
 from recon3d.calibrate.scaling import ScalableModel  # noqa: E402
 from recon3d.kinematics import Kinematics  # noqa: E402
-from recon3d.markers import MarkerMap, MarkerSpec, load_marker_map  # noqa: E402
-from recon3d.model import Skeleton, load_skeleton, models_dir  # noqa: E402
+from recon3d.markers import MarkerMap, MarkerSpec  # noqa: E402
+from recon3d.model import Skeleton  # noqa: E402
 from recon3d.synthetic import simulate, walking_motion  # noqa: E402
 
 LONG_BONES = ("upperleg", "lowerleg", "upperarm", "lowerarm")
@@ -45,8 +46,8 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--max-frames", type=int, help="frames per dynamic trial (subsampling)")
     args = parser.parse_args()
-    skeleton = load_skeleton("human")
-    marker_map = load_marker_map(models_dir() / "human.yaml")
+    model = recon3d.load_model("human")
+    skeleton, marker_map = model.skeleton, model.marker_map
     scalable = ScalableModel(skeleton, marker_map)
     rng = np.random.default_rng(0)
     s = rng.uniform(0.85, 1.15, scalable.n_segments)

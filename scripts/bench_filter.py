@@ -30,10 +30,10 @@ import pinocchio as pin  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recon3d.kinematics import Kinematics  # noqa: E402
 import recon3d  # noqa: E402
-from recon3d.solvers.gauss_newton import fit_trajectory  # noqa: E402
+from recon3d.kinematics import Kinematics  # noqa: E402
 from recon3d.solvers.filtering import FilterResult, run_filter  # noqa: E402
+from recon3d.solvers.gauss_newton import fit_trajectory  # noqa: E402
 from recon3d.synthetic import simulate, walking_motion  # noqa: E402
 
 RATE = 100.0  # [Hz]

@@ -26,12 +26,10 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import recon3d  # noqa: E402
 from recon3d.calibrate.run import calibrate  # noqa: E402
 from recon3d.exceptions import Recon3dError  # noqa: E402
 from recon3d.io import read_trial  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton, models_dir  # noqa: E402
-from recon3d.pipeline import run_fit  # noqa: E402
 from recon3d.trial import Trial  # noqa: E402
 
 
@@ -44,7 +42,7 @@ def halves(trial: Trial) -> tuple[Trial, Trial]:
 
 def fit_stats(skeleton, marker_map, trial: Trial) -> tuple[float, int]:
     """Mean over frames of the per-frame marker RMS [mm], and the failed frames."""
-    fit = run_fit(skeleton, marker_map, trial)
+    fit = recon3d.fit(recon3d.load_model(skeleton.model, map=marker_map), trial).result
     r = fit.residuals
     rows = np.isfinite(r).any(axis=1)
     per_frame = np.sqrt(np.nanmean(r[rows] ** 2, axis=1))
@@ -57,8 +55,8 @@ def main() -> None:
     parser.add_argument("--out", help="write the Markdown table here as well")
     args = parser.parse_args()
     data = Path(args.data)
-    skeleton = load_skeleton("human")
-    marker_map = load_marker_map(models_dir() / "human.yaml")
+    model = recon3d.load_model("human")
+    skeleton, marker_map = model.skeleton, model.marker_map
     static = read_trial(data / "pycgm/Static_trial.c3d")
     movement = read_trial(data / "pycgm/Movement_trial.c3d")
     first, second = halves(movement)

@@ -42,13 +42,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from opensim_compare import coordinate_series, marker_rms_per_frame, read_table, time_range  # noqa: E402
 
+import recon3d  # noqa: E402
 from recon3d.cli import main as recon3d  # noqa: E402
 from recon3d.exceptions import Recon3dError  # noqa: E402
 from recon3d.io import read_trial, write_trc  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton  # noqa: E402
 from recon3d.osim import import_osim  # noqa: E402
-from recon3d.pipeline import run_fit  # noqa: E402
 from recon3d.trial import Trial  # noqa: E402
 
 G = "gait2354"
@@ -84,8 +82,9 @@ def run(cmd: list[str]) -> None:
 def fit_case(urdf: Path, map_path: Path, trial: Trial, info: dict, reference: Path) -> dict:
     """Fit ``trial`` with a model; per-frame marker RMS [mm] and every coordinate against the
     reference .mot (over the frames it covers)."""
-    skeleton, marker_map = load_skeleton(urdf), load_marker_map(map_path)
-    fit = run_fit(skeleton, marker_map, trial)
+    model = recon3d.load_model(urdf, map=map_path)
+    skeleton, marker_map = model.skeleton, model.marker_map
+    fit = recon3d.fit(model, trial).result
     rms = marker_rms_per_frame(fit.residuals, marker_map.weights)
     series = coordinate_series(info, skeleton.q_names, fit.q, trial.time, reference)
     return {"time": trial.time, "rms": rms, "failed": int(len(fit.failed)), "series": series,

@@ -40,10 +40,9 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import recon3d  # noqa: E402
 from recon3d.io import read_result_csv, write_c3d  # noqa: E402
-from recon3d.kinematics import Kinematics  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton, models_dir  # noqa: E402
+from recon3d.model import models_dir  # noqa: E402
 from recon3d.synthetic import crank_slider_motion, simulate  # noqa: E402
 
 
@@ -90,8 +89,7 @@ def screenshot(rrd: Path, png: Path, window: str) -> tuple[int, float, str]:
 
 
 def crank_trial(out: Path) -> Path:
-    kin = Kinematics(load_skeleton("crank_slider", root="fixed"),
-                     load_marker_map(models_dir() / "crank_slider.yaml"))
+    kin = recon3d.load_model("crank_slider", root="fixed").kinematics
     sim = simulate(kin, crank_slider_motion(kin, 2.0, 100.0), 100.0, noise_m=0.001, seed=1)
     path = out / "crank_slider.c3d"
     write_c3d(path, sim.trial.labels, sim.trial.time, sim.trial.positions)
