@@ -165,7 +165,7 @@ def test_innovation_gate_alone_keeps_spikes_out(scene) -> None:
     from a robust Gauss–Newton fit): ≥ 95 % of those in the frames it updates (the first three
     are its Gauss–Newton start) are gated and the smoother's joint error stays within 1.1× the
     clean one; without the gate it is more than 1.5× worse."""
-    from recon3d.solvers.ukf import run_filter
+    from recon3d.solvers.filtering import run_filter
 
     positions, faulty = _faulty(scene, "spikes")
     weights = scene.marker_map.weights

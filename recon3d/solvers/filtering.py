@@ -18,6 +18,7 @@ from ..manifold import loop_dimension
 from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
+from .robust import OUTLIER_SIGMA, Outlier
 from .smoother import ForwardTrack, extend_backwards, smooth_track, tangent_std
 from .tuning import linearised_log_likelihood, maximise_log_likelihood, tuning_windows
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
@@ -43,6 +44,10 @@ class FilterResult:
         restarts: frames where the filter restarted from the Gauss–Newton fit (inconsistent
             innovation).
         tuning_seconds: the part of ``solve_seconds`` spent choosing s [s].
+        outliers: marker samples the innovation gate kept out of the update (``residual_m`` the
+            innovation [m], ``residual_sigma`` its normalised size √(νᵀS⁻¹ν)).
+        filtered: for ``smooth``, the forward pass's configurations (n, nq): the ``ukf`` estimate
+            with the same noise values and gate decisions; None for ``ukf``.
     """
 
     q: np.ndarray
@@ -57,6 +62,8 @@ class FilterResult:
     process_noise_estimated: bool = False
     restarts: tuple[int, ...] = ()
     tuning_seconds: float = 0.0
+    outliers: tuple[Outlier, ...] = ()
+    filtered: np.ndarray | None = None
 
     @property
     def nis_ratio(self) -> float:
@@ -76,6 +83,7 @@ class ForwardPass:
     log_likelihood: float = 0.0
     restarts: list[int] = field(default_factory=list)
     track: ForwardTrack | None = None
+    outliers: list[Outlier] = field(default_factory=list)
 
 
 class TrialFilter:
@@ -83,8 +91,9 @@ class TrialFilter:
 
     def __init__(self, kin: Kinematics, positions: np.ndarray, weights: np.ndarray, rate: float,
                  gn: TrajectoryFit, marker_noise: float, dimension: int,
-                 sample_times: np.ndarray | None = None) -> None:
-        self.ukf = ManifoldUKF(kin, weights, rate, marker_noise, dimension)
+                 sample_times: np.ndarray | None = None,
+                 outlier_sigma: float | None = OUTLIER_SIGMA) -> None:
+        self.ukf = ManifoldUKF(kin, weights, rate, marker_noise, dimension, outlier_sigma)
         self.kin, self.positions, self.gn = kin, positions, gn
         n = len(positions)
         # Each step's length in frames of Δt (1 for uniform sampling, more across a time gap).
@@ -93,7 +102,8 @@ class TrialFilter:
         weights = np.asarray(weights, dtype=float)
         self.visible = np.all(np.isfinite(positions), axis=2) & (weights > 0)[None, :]
         solved = np.array([s == CONVERGED for s in gn.status])
-        self.frames = [GNFrame(gn.q[k], self.visible[k], gn.residuals[k]) if solved[k] else None
+        used = self.visible & np.isfinite(gn.residuals)  # what each Gauss–Newton solution used
+        self.frames = [GNFrame(gn.q[k], used[k], gn.residuals[k]) if solved[k] else None
                        for k in range(n)]
         padded = np.r_[False, False, solved]
         self.can_start = bool((padded[:-2] & padded[1:-1] & padded[2:]).any())
@@ -111,7 +121,7 @@ class TrialFilter:
         out.track = track
         forward = ForwardFilter(ukf, jerk_density)
         for k in frames:
-            step = forward.step(self.positions[k], self.visible[k], self.frames[k], self.steps[k])
+            step = forward.step(self.positions[k], self.visible[k], self.frames[k], self.steps[k], k)
             est = step.estimate
             if est is None:
                 gn = self.frames[k]
@@ -121,6 +131,7 @@ class TrialFilter:
                 continue
             if step.restarted:
                 out.restarts.append(k)
+            out.outliers.extend(step.outliers)
             out.q[k] = est.q
             out.std[k] = tangent_std(est.basis if loops else None, est.cov)
             out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
@@ -167,6 +178,7 @@ def run_filter(
     marker_noise: float | None = None,
     process_noise: float | None = None,
     sample_times: np.ndarray | None = None,
+    outlier_sigma: float | None = OUTLIER_SIGMA,
 ) -> FilterResult:
     """Filter (``smooth=False``: ``--method ukf``) or smooth (``--method smooth``) a trial.
 
@@ -182,6 +194,8 @@ def run_filter(
             innovation likelihood when None.
         sample_times: times [s] (n,); each prediction then spans its real time step (gaps).
             None: uniform steps of 1 / ``rate``.
+        outlier_sigma: K of the per-marker innovation gate (χ²(3) > K² stays out of the update);
+            None: every sample enters.
 
     Raises:
         Recon3dError: bad shapes or noise values, or no three consecutive solved frames to start.
@@ -210,7 +224,8 @@ def run_filter(
         if marker_noise is not None
         else estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
     )
-    filt = TrialFilter(kin, positions, weights, rate, gn, sigma, dimension, sample_times)
+    filt = TrialFilter(kin, positions, weights, rate, gn, sigma, dimension, sample_times,
+                       outlier_sigma)
     if not filt.can_start:
         raise Recon3dError(
             "the filter needs three consecutive frames solved by Gauss–Newton to start; there are none"
@@ -238,4 +253,6 @@ def run_filter(
         estimated[1],
         tuple(forward.restarts),
         tuning_seconds,
+        tuple(forward.outliers),
+        forward.q if smooth else None,
     )

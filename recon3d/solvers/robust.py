@@ -37,11 +37,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from ..kinematics import Kinematics
-from ..uncertainty import constraint_rank, loop_dimension, null_space
+from ..manifold import constraint_rank, loop_dimension, null_space
 from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
+from .unscented import chi2_quantile
 
 OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
 MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
@@ -50,7 +50,7 @@ MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence erro
 # same markers from a Jacobian at most REFRESH frames old (see the module's docstring).
 REFRESH = 100
 POOL_EVERY = 25  # accepted frames between updates of the pooled σ
-CHI2_3_MEDIAN = float(chi2.median(3))
+CHI2_3_MEDIAN = float(chi2_quantile(0.5, [3])[0])
 UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i determines weigh 1/ε
 
 

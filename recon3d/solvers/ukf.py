@@ -44,6 +44,7 @@ from ..uncertainty import frame_covariance
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
 from .motion import parabola, process_covariance, rate_rows, rate_scale, step_rows
+from .robust import OUTLIER_SIGMA, Outlier, RobustSettings
 from .unscented import (
     POINT_WEIGHT,
     SPREAD,
@@ -78,8 +79,9 @@ class Estimate:
 
 @dataclass
 class GNFrame:
-    """A frame's Gauss–Newton solution: ``q`` (nq,), the ``visible`` (m,) markers it used, their
-    residual norms [m] (m,), and its covariance σ²(JᵀWJ)⁻¹ (nv, nv) once computed."""
+    """A frame's Gauss–Newton solution: ``q`` (nq,), the ``visible`` (m,) markers it used (visible
+    and not left out), their residual norms [m] (m,), and its covariance σ²(JᵀWJ)⁻¹ (nv, nv) once
+    computed."""
 
     q: np.ndarray
     visible: np.ndarray
@@ -96,10 +98,12 @@ class ManifoldUKF:
         rate: sampling rate [Hz].
         marker_noise: σ [m] of a unit-weight marker.
         dimension: d = nv − rank Φ_q.
+        outlier_sigma: K of the per-marker innovation gate (χ²(3) > K² stays out of the update);
+            None: every sample enters.
     """
 
     def __init__(self, kin: Kinematics, weights: np.ndarray, rate: float, marker_noise: float,
-                 dimension: int) -> None:
+                 dimension: int, outlier_sigma: float | None = OUTLIER_SIGMA) -> None:
         self.kin = kin
         self.model = kin.model
         self.space = LoopManifold(kin, dimension, GNSettings().constraint_tolerance)
@@ -109,6 +113,8 @@ class ManifoldUKF:
         self.sigma = marker_noise
         self.gate = chi2_quantile(RESTART_PROBABILITY, np.maximum(3 * np.arange(kin.n_markers + 1), 1))
         self._variance = marker_noise**2 / np.where(self.weights > 0, self.weights, 1.0)
+        self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
+        self.max_gated = max(2, kin.n_markers // 4)
 
     def frame_covariance(self, gn: GNFrame, basis: np.ndarray) -> np.ndarray:
         """Gauss–Newton covariance of a frame in local coordinates (d, d)."""
@@ -209,10 +215,11 @@ class ManifoldUKF:
         return Estimate(q, rates, basis, 0.5 * (cov + cov.T))
 
     def update(self, pred: Estimate, chol: np.ndarray, z: np.ndarray, visible: np.ndarray,
-               gn: GNFrame | None) -> tuple[Estimate, float, int, float]:
+               gn: GNFrame | None) -> tuple[Estimate, float, int, float, list[tuple[int, float, float]]]:
         """Unscented update with the ``visible`` markers of ``z`` (m, 3) [m]; ``chol`` is the
         Cholesky factor of the prediction's covariance. Returns the estimate, NIS, its degrees of
-        freedom (measurement rows) and the innovation log-likelihood.
+        freedom (measurement rows), the innovation log-likelihood and the markers the innovation
+        gate kept out (marker, innovation [m], its normalised size √(νᵀS⁻¹ν)).
 
         Where the markers' second-order term across the sigma points exceeds their noise (a
         prediction too wide for one linearisation), the frame's Gauss–Newton solution ``gn`` is the
@@ -231,13 +238,35 @@ class ManifoldUKF:
         dZ = Z[1:] - Z[0]
         curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # per sigma axis
         if gn is not None and curvature.max() > CURVATURE_LIMIT:
-            return self.gn_update(pred, gn)
+            return (*self.gn_update(pred, gn), [])
         z_mean, S, cross = measurement_moments(Z, chol[:, :d], variance)
         innovation = measured - z_mean
+        gated: list[tuple[int, float, float]] = []
+        if self.gate_threshold is not None:
+            keep, gated = self._gate(S, innovation, np.flatnonzero(visible))
+            if keep is not None:
+                S, cross, innovation = S[np.ix_(keep, keep)], cross[:, keep], innovation[keep]
         correction, cov, nis, log_det = kalman(pred.cov, cross, innovation, S)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
-        return self._corrected(pred, correction, cov), nis, rows, log_likelihood
+        return self._corrected(pred, correction, cov), nis, rows, log_likelihood, gated
+
+    def _gate(self, S: np.ndarray, innovation: np.ndarray, markers: np.ndarray
+              ) -> tuple[np.ndarray | None, list[tuple[int, float, float]]]:
+        """Innovation gate per marker: χ² of its 3-D innovation ν_i against its block S_ii of the
+        predicted innovation covariance. Returns the measurement rows to keep (None to keep all:
+        none above K², or more than ``max_gated`` markers above it, when the frame as a whole is
+        implausible and the restart test decides) and the markers kept out."""
+        m = len(markers)  # the marker rows come first; coordinate-task rows are never gated
+        nu = innovation[: 3 * m].reshape(m, 3)
+        blocks = S[: 3 * m, : 3 * m].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :]
+        t = np.einsum("ij,ij->i", nu, np.linalg.solve(blocks, nu[:, :, None])[:, :, 0])
+        out = t > self.gate_threshold
+        if not out.any() or out.sum() > self.max_gated:
+            return None, []
+        gated = [(int(markers[i]), float(np.linalg.norm(nu[i])), float(np.sqrt(t[i])))
+                 for i in np.flatnonzero(out)]
+        return np.r_[np.repeat(~out, 3), np.ones(len(innovation) - 3 * m, dtype=bool)], gated
 
     def gn_update(self, pred: Estimate, gn: GNFrame) -> tuple[Estimate, float, int, float]:
         """Update with a frame's Gauss–Newton solution as a measurement of q with covariance
@@ -277,8 +306,8 @@ class Link(NamedTuple):
 
 class Step(NamedTuple):
     """One frame of the forward filter: the estimate (None before a start), how it was obtained,
-    the NIS and its degrees of freedom (NaN, 0 without an update), and the link to the previous
-    frame (None at a start)."""
+    the NIS and its degrees of freedom (NaN, 0 without an update), the link to the previous frame
+    (None at a start), and the samples the innovation gate kept out."""
 
     estimate: Estimate | None
     status: FrameStatus
@@ -286,6 +315,7 @@ class Step(NamedTuple):
     nis_dof: int
     link: Link | None
     restarted: bool
+    outliers: tuple[Outlier, ...] = ()
 
 
 class ForwardFilter:
@@ -308,9 +338,10 @@ class ForwardFilter:
         return self.ukf.start(frames, (self.recent[1][1], self.recent[2][1]))
 
     def step(self, z: np.ndarray, visible: np.ndarray, gn: GNFrame | None,
-             steps: float = 1.0) -> Step:
+             steps: float = 1.0, frame: int = 0) -> Step:
         """Filter one frame: markers ``z`` (m, 3) [m] with their ``visible`` mask, the frame's
-        Gauss–Newton solution (None where it failed), ``steps`` frames after the previous one."""
+        Gauss–Newton solution (None where it failed), ``steps`` frames after the previous one;
+        ``frame`` is its index (for the outliers' record)."""
         ukf = self.ukf
         self.recent.append((gn, steps))
         nan = math.nan
@@ -324,18 +355,20 @@ class ForwardFilter:
         previous = self.estimate
         pred, cross = ukf.predict(previous, self.process, steps)
         chol = cholesky(pred.cov)
-        new, nis, rows = pred, nan, 0
+        new, nis, rows, outliers = pred, nan, 0, ()
         if visible.any():
-            new, nis, rows, log_likelihood = ukf.update(pred, chol, z, visible, gn)
+            new, nis, rows, log_likelihood, gated = ukf.update(pred, chol, z, visible, gn)
             self.log_likelihood += log_likelihood
             if nis > ukf.gate[rows // 3] and (restart := self._start()) is not None:
-                self.estimate, self.gap = restart, 0.0
+                self.estimate, self.gap = restart, 0.0  # the restart replaces this update
                 return Step(restart, FrameStatus.CONVERGED, nan, 0, None, True)
+            outliers = tuple(Outlier(frame, *g, "filter") for g in gated)
             self.gap = 0.0
         else:
             self.gap += steps
         self.estimate = new
-        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross, chol), False)
+        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross, chol), False,
+                    outliers)
 
 
 def tangent_covariance(est: Estimate) -> np.ndarray:
@@ -356,6 +389,7 @@ class Belief(NamedTuple):
         status: CONVERGED (a filter estimate), NOT_STARTED (before a start: Gauss–Newton alone), or
             FAILED (no estimate at all).
         restarted: the filter started again at this frame.
+        outliers: the marker samples the innovation gate kept out of this update.
     """
 
     q: np.ndarray
@@ -364,6 +398,7 @@ class Belief(NamedTuple):
     nis_dof: int
     status: FrameStatus
     restarted: bool = False
+    outliers: tuple[Outlier, ...] = ()
 
     @property
     def std(self) -> np.ndarray:
@@ -387,6 +422,9 @@ class OnlineFilter:
         process_noise: white-jerk spectral density s [(rad or m)²/s⁵] (``Fit.report['process_noise']``
             of an offline fit of similar motion gives one).
         settings: Gauss–Newton options.
+        robust: outliers and label swaps (``robust.RobustSettings``; on by default): Gauss–Newton
+            leaves samples out and undoes swaps, the filter measures what it kept and gates each
+            marker's innovation.
 
     ``step(z)`` takes the frame's markers (m, 3) [m] in the map's order, NaN = missing. The filter
     starts by itself once three consecutive frames are solved, restarts after an implausible
@@ -395,13 +433,18 @@ class OnlineFilter:
     """
 
     def __init__(self, model, rate: float, *, marker_noise: float, process_noise: float,
-                 settings: GNSettings | None = None) -> None:
+                 settings: GNSettings | None = None, robust: RobustSettings | None = None) -> None:
         self.kin = model.kinematics if hasattr(model, "kinematics") else model
         self.rate = _positive("rate", rate)
         self.marker_noise = _positive("marker noise", marker_noise)
         self.process_noise = _positive("process noise", process_noise)
         self.weights = self.kin.marker_map.weights
-        self.tracker = FrameTracker(self.kin, self.weights, settings)
+        robust = robust or RobustSettings()
+        if robust.marker_noise is None:
+            robust = RobustSettings(robust.enabled, robust.outlier_sigma, self.marker_noise)
+        self.tracker = FrameTracker(self.kin, self.weights, settings, robust)
+        self.outlier_sigma = robust.outlier_sigma if robust.enabled else None
+        self.frames = 0
         self._positive_weight = self.weights > 0
         self._forward: ForwardFilter | None = None
         self._time: float | None = None
@@ -410,7 +453,7 @@ class OnlineFilter:
         """The forward filter, made at the first solved frame (which fixes the loops' dimension d)."""
         if self._forward is None:
             ukf = ManifoldUKF(self.kin, self.weights, self.rate, self.marker_noise,
-                              loop_dimension(self.kin, q))
+                              loop_dimension(self.kin, q), self.outlier_sigma)
             self._forward = ForwardFilter(ukf, self.process_noise)
         return self._forward
 
@@ -432,18 +475,29 @@ class OnlineFilter:
 
     @one_blas_thread
     def _step(self, z: np.ndarray, steps: float) -> Belief:
+        k = self.frames
+        self.frames += 1
+        gate = self.tracker.gate
+        before = len(gate.outliers) if gate else 0
         sol = self.tracker.step(z)
+        if gate:  # measure what Gauss–Newton kept: its swaps undone, its left-out samples removed
+            z = z.copy()
+            for swap in gate.swaps:
+                if swap.first <= k <= swap.last:
+                    z[list(swap.markers)] = z[list(swap.markers[::-1])]
+            z[[o.marker for o in gate.outliers[before:]]] = np.nan
         visible = np.all(np.isfinite(z), axis=1) & self._positive_weight
-        gn = GNFrame(sol.q, visible, sol.residuals) if sol.status == CONVERGED else None
+        gn = (GNFrame(sol.q, visible & np.isfinite(sol.residuals), sol.residuals)
+              if sol.status == CONVERGED else None)
         if self._forward is None and gn is None:
             return _gn_belief(self.kin, None, self.marker_noise, self.weights)
         forward = self._filter(sol.q)
-        result = forward.step(z, visible, gn, steps)
+        result = forward.step(z, visible, gn, steps, k)
         if result.estimate is None:
             return _gn_belief(self.kin, gn, self.marker_noise, self.weights, forward.ukf)
         est = result.estimate
         return Belief(est.q, tangent_covariance(est), result.nis, result.nis_dof,
-                      result.status, result.restarted)
+                      result.status, result.restarted, result.outliers)
 
 
 def _gn_belief(kin: Kinematics, gn: GNFrame | None, sigma: float, weights: np.ndarray,
