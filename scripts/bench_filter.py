@@ -30,11 +30,10 @@ import pinocchio as pin  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import recon3d  # noqa: E402
 from recon3d.kinematics import Kinematics  # noqa: E402
-from recon3d.markers import load_marker_map  # noqa: E402
-from recon3d.model import load_skeleton, models_dir  # noqa: E402
+from recon3d.solvers.filtering import FilterResult, run_filter  # noqa: E402
 from recon3d.solvers.gauss_newton import fit_trajectory  # noqa: E402
-from recon3d.solvers.ukf import FilterResult, run_filter  # noqa: E402
 from recon3d.synthetic import simulate, walking_motion  # noqa: E402
 
 RATE = 100.0  # [Hz]
@@ -104,6 +103,22 @@ def bench(name: str, kin: Kinematics, seconds: float) -> None:
               f"σ = {1000 * estimated.marker_noise_m:.2f} mm (true {1000 * NOISE:g}), "
               f"s = {estimated.process_noise:.3g}")
         print(f"         {accuracy(kin, truth, estimated, bound, joints)}")
+    online_latency(kin, positions, estimated)
+
+
+def online_latency(kin: Kinematics, positions: np.ndarray, offline: FilterResult) -> None:
+    """``OnlineFilter.step`` over the trial (per-frame Gauss–Newton inside): latency per frame."""
+    model = recon3d.Model(kin.skeleton, kin.marker_map, kin)
+    online = recon3d.OnlineFilter(model, RATE, marker_noise=offline.marker_noise_m,
+                                  process_noise=offline.process_noise)
+    latency = []
+    for z in positions:
+        t = time.perf_counter()
+        online.step(z)
+        latency.append(time.perf_counter() - t)
+    ms = 1000 * np.array(latency)
+    print(f"  online step (Gauss–Newton + filter): median {np.median(ms):.3f} ms, 95 % "
+          f"{np.percentile(ms, 95):.3f} ms, max {ms.max():.2f} ms")
 
 
 def main() -> None:
@@ -113,11 +128,9 @@ def main() -> None:
     parser.add_argument("--human-seconds", type=float, default=20.0)
     args = parser.parse_args()
     if args.leg_seconds > 0:
-        leg = load_skeleton(models_dir() / "leg.urdf")
-        bench("leg", Kinematics(leg, load_marker_map(models_dir() / "leg.yaml")), args.leg_seconds)
+        bench("leg", recon3d.load_model("leg").kinematics, args.leg_seconds)
     if args.human_seconds > 0:
-        human = load_skeleton("human")
-        bench("full body", Kinematics(human, load_marker_map(models_dir() / "human.yaml")),
+        bench("full body", recon3d.load_model("human").kinematics,
               args.human_seconds)
 
 
