@@ -218,19 +218,20 @@ class Fit:
 
         write_result_csv(path, self.time, self.std, self.tangent_columns)
 
-    def write_mot(self, path: str | os.PathLike) -> None:
+    def write_mot(self, path: str | os.PathLike, title: str | None = None) -> None:
         """An OpenSim .mot: OpenSim's coordinates for an imported model (its NAME.import.json), else
-        the configuration columns (degrees for revolute joints)."""
+        the configuration columns (degrees for revolute joints); ``title`` is its first header
+        line (default: the file's stem)."""
         from .io import write_mot
         from .osim.motion import import_info, opensim_coordinates
 
         skeleton = self.result.skeleton
         info = None if skeleton.urdf is None else import_info(skeleton.urdf)
         if info is None:
-            write_mot(path, self.time, self.q, skeleton.q_names, skeleton.rotation_q_mask)
+            write_mot(path, self.time, self.q, skeleton.q_names, skeleton.rotation_q_mask, title)
             return
         names, values, rotational = opensim_coordinates(info, skeleton.q_names, self.q)
-        write_mot(path, self.time, values, names, rotational)
+        write_mot(path, self.time, values, names, rotational, title)
 
     def write_c3d(self, path: str | os.PathLike) -> None:
         """A C3D of the model's markers at the solution (NaN frames are missing samples)."""

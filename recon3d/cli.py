@@ -160,7 +160,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         if "--report" in tmp:
             result.write_report(tmp["--report"])
         if "--mot" in tmp:
-            result.write_mot(tmp["--mot"])
+            result.write_mot(tmp["--mot"], title=Path(args.mot).stem)
         if "--markers-out" in tmp:
             result.write_c3d(tmp["--markers-out"])
         if "--std-out" in tmp:

@@ -83,6 +83,7 @@ def test_fit_writes_every_output(leg, trial, tmp_path: Path, capsys) -> None:
     assert len(report["per_frame"]["status"]) == 300 and report["per_frame"]["marker_rms_mm"][40] is None
 
     mot = (tmp_path / "r.mot").read_text().splitlines()
+    assert mot[0] == "r"  # the header names the file written, not its temporary
     assert "inDegrees=yes" in mot and mot[mot.index("endheader") + 1].split("\t")[0] == "time"
     row = np.array(mot[mot.index("endheader") + 2].split("\t"), dtype=float)
     np.testing.assert_allclose(row[8:], np.degrees(q[0, 7:]), rtol=1e-8)

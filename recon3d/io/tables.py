@@ -72,8 +72,11 @@ def write_mot(
     values: np.ndarray,
     names: Sequence[str],
     degrees_mask: Sequence[bool],
+    title: str | None = None,
 ) -> None:
     """Write an OpenSim .mot motion file; columns where ``degrees_mask`` is True go rad → deg.
+    ``title`` is the header's first line (default: the file's stem; pass the destination's stem
+    when ``path`` is a temporary file).
 
     The header says ``inDegrees=yes``; NaN values (failed frames) are written as ``NaN``.
     """
@@ -85,7 +88,7 @@ def write_mot(
         raise Recon3dError(f"{path}: degrees_mask has {mask.size} entries for {len(names)} names")
     table = np.column_stack([time, np.where(mask, np.degrees(values), values)])
     header = [
-        path.stem,
+        path.stem if title is None else title,
         "version=1",
         f"nRows={len(time)}",
         f"nColumns={len(names) + 1}",
