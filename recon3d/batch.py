@@ -17,8 +17,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from .exceptions import Recon3dError
 from .api import fit, load_model
+from .exceptions import Recon3dError
 from .io import atomic_path, read_trial
 from .report import write_report
 

@@ -390,7 +390,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
               **_model_inputs(args)}
     rrd = Path(args.rrd) if args.rrd else None
     if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
-        imported = import_info(resolve_urdf(args.urdf)) is not None
+        imported = import_info(_model_inputs(args)["--urdf"]) is not None
         OutputSet(inputs, calibration_outputs(out_dir, args.name, rrd, imported))
     elif rrd is not None and rrd.parent.resolve() != out_dir.resolve():
         OutputSet(inputs, {"--rrd": rrd})

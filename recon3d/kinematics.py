@@ -20,7 +20,6 @@ import pinocchio as pin
 from .markers import MarkerMap
 from .model import Skeleton, frame_id
 
-
 _TRAJECTORY_BLOCK = 4096  # frames per block of marker_trajectory
 
 

@@ -49,10 +49,10 @@ import pinocchio as pin  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, installed or not
 
+import recon3d  # noqa: E402
 from recon3d.kinematics import Kinematics  # noqa: E402
 from recon3d.markers import MarkerMap  # noqa: E402
 from recon3d.model import Skeleton  # noqa: E402
-import recon3d  # noqa: E402
 from recon3d.pipeline import METHODS, FitResult  # noqa: E402
 from recon3d.solvers.gauss_newton import CONVERGED  # noqa: E402
 from recon3d.synthetic import (  # noqa: E402

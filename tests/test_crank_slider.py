@@ -22,8 +22,8 @@ from recon3d.io import read_result_csv, write_c3d
 from recon3d.kinematics import Kinematics
 from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
-from recon3d.solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
 from recon3d.solvers.filtering import FilterResult, run_filter
+from recon3d.solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
 from recon3d.synthetic import SyntheticTrial, crank_slider_motion, simulate
 
 RATE = 100.0  # [Hz]

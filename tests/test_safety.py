@@ -20,7 +20,6 @@ from recon3d.cli import main
 from recon3d.exceptions import OutputError, Recon3dError, UnitError
 from recon3d.io import read_c3d, read_trc, write_c3d, write_result_csv, write_trc
 from recon3d.io.outputs import OutputSet
-from recon3d.kinematics import Kinematics
 from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
 from recon3d.pipeline import run_fit

@@ -16,8 +16,8 @@ from recon3d.exceptions import Recon3dError
 from recon3d.kinematics import Kinematics
 from recon3d.markers import MarkerMap, MarkerSpec, load_marker_map
 from recon3d.model import Skeleton, load_skeleton, models_dir
-from recon3d.solvers.gauss_newton import TrajectoryFit, fit_trajectory
 from recon3d.solvers.filtering import FilterResult, TrialFilter, run_filter
+from recon3d.solvers.gauss_newton import TrajectoryFit, fit_trajectory
 from recon3d.synthetic import crank_slider_motion, simulate, walking_motion
 
 RATE = 100.0  # [Hz]
