@@ -137,6 +137,7 @@ def _check_derivatives(skeleton: Skeleton, marker_map: MarkerMap, F: int = 3) ->
     Z[0, 2] = np.nan
     problem = CalibrationProblem(scalable, Z, np.zeros(F, dtype=int))
     state = State(Q, rng.uniform(0.8, 1.2, problem.n_theta), rng.normal(scale=0.02, size=(M, 3)))
+    state.offsets[0] = [0.12, -0.05, 0.02]
     lin = problem.linearize(state)
     w = problem.row_weights()[..., None]
 
@@ -179,6 +180,18 @@ def _check_derivatives(skeleton: Skeleton, marker_map: MarkerMap, F: int = 3) ->
             fd, _ = central(offset)
             np.testing.assert_allclose(fd[:, m], lin.Gd[:, m, :, c], atol=1e-6 * scale)
             assert np.abs(np.delete(fd, m, axis=1)).max() < 1e-6 * scale
+    # The global priors (the offsets' Cauchy tails: marker 0 is far out in them).
+    x0 = np.concatenate([state.theta, state.offsets.ravel()])
+    fd_prior = np.empty_like(lin.prior_jacobian)
+    for i in range(len(x0)):
+        plus, minus = state.copy(), state.copy()
+        for s, sign in ((plus, 1), (minus, -1)):
+            x = x0.copy()
+            x[i] += sign * h
+            s.theta, s.offsets = x[: problem.n_theta], x[problem.n_theta:].reshape(M, 3)
+        fd_prior[:, i] = (problem._prior_residual(plus) - problem._prior_residual(minus)) / (2 * h)
+    np.testing.assert_allclose(fd_prior, lin.prior_jacobian,
+                               atol=1e-6 * np.abs(lin.prior_jacobian).max())
 
 
 def test_derivatives_match_finite_differences(leg) -> None:

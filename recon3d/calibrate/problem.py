@@ -38,9 +38,15 @@ COUPLING_STIFFNESS = 1e4  # couplings enter as stiff residuals 1e4·Φ (held to 
 @dataclass(frozen=True)
 class Priors:
     """Prior standard deviations: marker offsets [m], factors (``unmarked``: of a segment that
-    carries no marker, whose factor only the chain through it shows), joint angles [rad]."""
+    carries no marker, whose factor only the chain through it shows), joint angles [rad].
+
+    ``robust``: beyond ``robust`` × ``marker`` the offset prior has Cauchy tails (``cauchy``):
+    most markers sit within a centimetre or two of their map position but a few were stuck
+    elsewhere on their segment, and a Gaussian prior would bend the skeleton (scales, joint
+    centres) toward those; None = Gaussian."""
 
     marker: float = 0.015
+    robust: float | None = 2.0
     scale: float = 0.1
     unmarked: float = 0.03
     symmetry: float = 0.02
@@ -195,6 +201,7 @@ class CalibrationProblem:
                 row({a: 1 / p.symmetry, b: -1 / p.symmetry}, 0.0)
         if self.mode != "none" and height_factor is not None:
             row({whole: 1 / p.height}, height_factor / p.height)
+        self._offset_rows = np.arange(len(rows), len(rows) + 3 * int(self.free.sum()))
         for m in np.flatnonzero(self.free):
             for c in range(3):
                 row({self.n_theta + 3 * m + c: 1 / self.marker_sigma[m]}, 0.0)
@@ -244,9 +251,24 @@ class CalibrationProblem:
         r = (Q[:, self.limits.q_index] - self.pose_target) / self.priors.pose
         return np.where(np.isfinite(r), r, 0.0)
 
-    def _prior_residual(self, state: State) -> np.ndarray:
+    def _prior_residual(self, state: State, jacobian: bool = False
+                        ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Global prior residuals (p,) (and their Jacobian (p, nθ + 3M)): linear, except the
+        offsets' rows, which have Cauchy tails (``cauchy``)."""
         x = np.concatenate([state.theta, state.offsets.ravel()])
-        return self.prior_A @ x - self.prior_b
+        r = self.prior_A @ x - self.prior_b
+        A = self.prior_A
+        if self.priors.robust is not None and len(self._offset_rows):
+            rows = self._offset_rows
+            u = r[rows].reshape(-1, 3)  # offsets in units of their σ
+            f, df = cauchy(u, self.priors.robust)
+            r = r.copy()
+            r[rows] = (f[:, None] * u).ravel()
+            if jacobian:
+                block = f[:, None, None] * np.eye(3) + df[:, None, None] * (u[:, :, None] * u[:, None, :])
+                A = A.copy()
+                A[rows] = (block @ A[rows].reshape(-1, 3, self.n_global)).reshape(-1, self.n_global)
+        return (r, A) if jacobian else r
 
     def _frame_rows(self, kin: Kinematics, q: np.ndarray, s: np.ndarray, ev: object = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -314,9 +336,9 @@ class CalibrationProblem:
         Gs = (dxds @ self.S) * w[..., None]
         Gd = (Rm @ sc.marker_rotation) * (w * self.free[None, :, None])[..., None]
         pose = self._pose_residual(state.Q)
-        prior = self._prior_residual(state)
+        prior, prior_jacobian = self._prior_residual(state, jacobian=True)
         cost = 0.5 * (float(np.sum(e * e)) + _sq(pose) + _sq(prior) + _sq(rows))
-        return Linearization(e, J, Gs, Gd, pose, rows, rows_jac, rows_globals, prior, self.prior_A,
+        return Linearization(e, J, Gs, Gd, pose, rows, rows_jac, rows_globals, prior, prior_jacobian,
                              cost)
 
     def retract(self, state: State, dQ: np.ndarray, dtheta: np.ndarray, doffsets: np.ndarray) -> State:
@@ -327,6 +349,21 @@ class CalibrationProblem:
         offsets = state.offsets + doffsets * self.free[:, None]
         # Factors stay in (0.25, 4): a step cannot fold a segment through zero length.
         return State(Q, np.clip(state.theta + dtheta, 0.25, 4.0), offsets)
+
+
+def cauchy(u: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """The Cauchy-tailed form of Gaussian residual vectors ``u`` (n, 3): each becomes f(s) u,
+    s = |u|², with ½|f u|² = ½ c² log(1 + s / c²) (≈ ½ s within c, growing like log s beyond).
+    Returns f (n,) and df (n,) with ∂(f u)/∂u = f I + df u uᵀ."""
+    s = np.einsum("ij,ij->i", u, u)
+    c2 = c * c
+    small = s < 1e-6 * c2
+    ss = np.where(small, 1.0, s)
+    g = np.where(small, 1.0 - s / (2 * c2), c2 * np.log1p(ss / c2) / ss)  # f²
+    dg = np.where(small, -1.0 / (2 * c2) + 2 * s / (3 * c2 * c2),
+                  (ss / (1.0 + ss / c2) - c2 * np.log1p(ss / c2)) / (ss * ss))
+    f = np.sqrt(g)
+    return f, dg / f  # ∂f/∂u = f'(s) 2u = (g'/(2f)) 2u
 
 
 def _sq(x: np.ndarray) -> float:
