@@ -8,6 +8,7 @@ import pytest
 from conftest import crlb_std, tangent_errors
 
 from recon3d.solvers.gauss_newton import CONVERGED, FrameSolver, fit_trajectory
+from recon3d.solvers.robust import RobustSettings
 from recon3d.synthetic import simulate, walking_motion
 
 RATE = 100.0
@@ -145,3 +146,31 @@ def test_flipped_start_is_caught_as_a_jump(leg, walk) -> None:
     assert [j["frame"] for j in fit2.jumps] == [60]
     assert len(fit2.failed) == 0
     assert abs(fit2.q[60, iq] - kin_truth[60, iq]) < 0.05
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_first_frame_in_a_wrong_basin_is_recovered(seed: int) -> None:
+    """A full-body trial that starts in a random pose and orientation (from which the root rigid
+    fit alone leads the first frames into wrong basins, or to no convergence) and then stands up:
+    the first-frame restarts and the backward/forward sweeps recover every frame."""
+    from recon3d.kinematics import Kinematics
+    from recon3d.limits import JointLimits
+    from recon3d.markers import load_marker_map
+    from recon3d.model import load_skeleton, models_dir
+
+    skeleton, marker_map = load_skeleton("human"), load_marker_map(models_dir() / "human.yaml")
+    kin, model = Kinematics(skeleton, marker_map), skeleton.model
+    limits = JointLimits.from_model(model)
+    rng = np.random.default_rng(seed)
+    q = pin.neutral(model)
+    q[:3] = rng.uniform(-2, 2, 3)
+    q[3:7] = pin.Quaternion(pin.exp3(rng.normal(size=3) * 2.0)).coeffs()
+    q[limits.q_index] = limits.lower + rng.uniform(0.1, 0.9, len(limits.lower)) * (limits.upper - limits.lower)
+    stand = q.copy()
+    stand[limits.q_index] = limits.clip(pin.neutral(model))[limits.q_index]
+    truth = np.array([pin.interpolate(model, q, stand, min(t / 60, 1.0)) for t in range(100)])
+    # Plain least squares: the start policy alone (noiseless data, nothing for the gate to do).
+    fit = fit_trajectory(kin, kin.marker_trajectory(truth), marker_map.weights,
+                         robust=RobustSettings(enabled=False))
+    assert len(fit.failed) == 0
+    assert np.nanmax(fit.residuals) < 1e-4

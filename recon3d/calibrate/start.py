@@ -14,7 +14,8 @@ import numpy as np
 from ..kinematics import Kinematics
 from ..limits import JointLimits
 from ..solvers.blas import one_blas_thread
-from ..solvers.gauss_newton import FrameSolver, GNSettings, initial_configuration
+from ..solvers.gauss_newton import (FrameSolver, GNSettings, initial_configuration,
+                                     start_configurations)
 
 # A few iterations per frame: the joint solve refines every pose with the calibrated model.
 _SETTINGS = GNSettings(max_iterations=12, relative_tolerance=5e-2)
@@ -26,18 +27,11 @@ def _fit_rms(kin: Kinematics, q: np.ndarray, z: np.ndarray, w: np.ndarray) -> fl
     return float(np.sqrt(np.sum(w[:, None] * d * d) / max(np.sum(w > 0), 1)))
 
 
-def _starts(kin: Kinematics, limits: JointLimits, z: np.ndarray, visible: np.ndarray,
-            rng: np.random.Generator, n_random: int) -> list[np.ndarray]:
-    root = initial_configuration(kin, z, visible)
-    mid = root.copy()
-    mid[limits.q_index] = 0.5 * (limits.lower + limits.upper)
-    starts = [root, mid]
-    for _ in range(n_random):
-        q = root.copy()
-        u = rng.uniform(0.25, 0.75, len(limits.lower))
-        q[limits.q_index] = limits.lower + u * (limits.upper - limits.lower)
-        starts.append(q)
-    return starts
+def _starts(kin: Kinematics, z: np.ndarray, visible: np.ndarray, rng: np.random.Generator,
+            n_random: int) -> list[np.ndarray]:
+    seed = int(rng.integers(1 << 31))
+    return [initial_configuration(kin, z, visible),
+            *start_configurations(kin, z, visible, n_random + 1, seed)]
 
 
 class PoseTracker:
@@ -84,10 +78,10 @@ class PoseTracker:
                 q, r = self.solve_from([prev], z, vis)
                 typical = float(np.median(recent[-20:]))
                 if r > 2.0 * typical + 0.005:  # much worse than its predecessors: a bad basin?
-                    starts = [prev, *_starts(self.kin, self.limits, z, vis, self.rng, self.restarts)]
+                    starts = [prev, *_starts(self.kin, z, vis, self.rng, self.restarts)]
                     q, r = self.solve_from(starts, z, vis)
             else:
-                starts = _starts(self.kin, self.limits, z, vis, self.rng, self.restarts)
+                starts = _starts(self.kin, z, vis, self.rng, self.restarts)
                 q, r = self.solve_from(starts, z, vis)
             Q[k], rms[k] = q, r
             prev = q

@@ -34,6 +34,7 @@ CONVERGED = FrameStatus.CONVERGED  # the status of a solved frame; any other is 
 _UNSATISFIABLE = "constraints cannot be satisfied"
 QP_BUDGET = "QP iteration budget reached"
 NON_FINITE = "residuals too large to evaluate"
+TOO_FEW = "too few visible markers"
 _REFRESH = 25  # frames between fresh measurements of the convergence rate
 
 
@@ -46,6 +47,11 @@ class GNSettings:
     fraction of the statistical one), or by less than ``step_tolerance`` [m] in all, and Φ is below
     ``constraint_tolerance`` [m]. Work per frame is bounded: at most ``max_iterations`` Gauss–Newton
     iterations, each QP at most ``qp_max_iter`` ProxSuite iterations (``qp_max_iter_in`` inner).
+    The first three frames tried, until one is solved, when they fail or leave a marker RMS above
+    ``restart_rms`` [m], are solved again from ``restarts`` other starts
+    (``start_configurations``), a restart kept only when it fits within ``restart_rms``. After a
+    trial's pass, sweeps backward and forward re-solve the failed frames and those above
+    ``restart_rms`` from their neighbours (``fit_trajectory``).
     """
 
     max_iterations: int = 30
@@ -57,6 +63,8 @@ class GNSettings:
     hard_limits: bool = True
     jump_factor: float = 10.0
     jump_floor: float = 0.25
+    restart_rms: float = 0.01
+    restarts: int = 6
     qp_eps: float = 1e-10
     qp_max_iter: int = 200
     qp_max_iter_in: int = 100
@@ -336,6 +344,52 @@ def initial_configuration(kin: Kinematics, z: np.ndarray, visible: np.ndarray) -
     return q
 
 
+def start_configurations(kin: Kinematics, z: np.ndarray, visible: np.ndarray, count: int,
+                         seed: int = 0) -> list[np.ndarray]:
+    """``count`` more start poses after ``initial_configuration``, the root placed the same way:
+    the joints at mid-range, then seeded random joint angles in the middle half of their ranges."""
+    limits = JointLimits.from_model(kin.model)
+    root = initial_configuration(kin, z, visible)
+    rng = np.random.default_rng(seed)
+    starts = []
+    for k in range(count):
+        q = root.copy()
+        u = np.full(len(limits.lower), 0.5) if k == 0 else rng.uniform(0.25, 0.75, len(limits.lower))
+        q[limits.q_index] = limits.lower + u * (limits.upper - limits.lower)
+        starts.append(q)
+    return starts
+
+
+def _rms(sol: FrameSolution) -> float:
+    """Marker RMS [m] of a converged frame (inf otherwise)."""
+    if sol.status != CONVERGED:
+        return math.inf
+    r = sol.residuals[np.isfinite(sol.residuals)]
+    return float(np.sqrt(np.mean(r * r))) if r.size else 0.0
+
+
+def _solve_afresh(solver: FrameSolver, solve: Callable[[np.ndarray, np.ndarray, np.ndarray], FrameSolution],
+                  q0: np.ndarray, z: np.ndarray, vis: np.ndarray, restart: bool = True) -> FrameSolution:
+    """A frame with no previous solution: from ``q0``, then (``restart``), when that fails or fits
+    badly (a wrong basin: the limbs folded the wrong way), from other starts. A restart replaces
+    the first fit only when it fits within ``restart_rms``: a merely better but still poor fit is
+    often a wrong basin too, and would be passed on to the frames after it (the first fit, when
+    it fails, lets a later frame start afresh, and the sweeps fill the frames before it in)."""
+    settings = solver.settings
+    solver.reset()
+    best = solve(q0, z, vis)
+    if not restart or _rms(best) <= settings.restart_rms or not settings.restarts:
+        return best
+    for q in start_configurations(solver.kin, z, vis, settings.restarts):
+        solver.reset()
+        sol = solve(q, z, vis)
+        if _rms(sol) <= settings.restart_rms:
+            solver.reset()
+            return sol
+    solver.reset()
+    return best
+
+
 class FrameTracker:
     """Gauss–Newton frame after frame, each starting from the previous solution: the per-frame policy
     of a trial (too few markers, observability, sudden jumps re-solved, a fresh start after a
@@ -359,6 +413,8 @@ class FrameTracker:
         self.prev: np.ndarray | None = None
         self.jumps: list[dict] = []
         self.frames = 0
+        self.solved_any, self.fresh = False, 0  # restarts: only until a first frame is solved
+        self.from_previous = False  # whether the last frame started from the previous solution
 
     def step(self, z: np.ndarray) -> FrameSolution:
         """Solve the next frame ``z`` (m, 3) [m], world frame, NaN = missing."""
@@ -368,17 +424,19 @@ class FrameTracker:
         vis = np.all(np.isfinite(z), axis=1) & self.positive
         nothing = np.full(kin.nq, np.nan), np.full(len(z), np.nan)
         prev = self.prev
+        self.from_previous = prev is not None
         if 3 * vis.sum() < kin.nv - kin.n_phi or (
             prev is None and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
         ):
-            sol = FrameSolution(nothing[0], 0, "too few visible markers", nothing[1], np.inf)
+            sol = FrameSolution(nothing[0], 0, TOO_FEW, nothing[1], np.inf)
         elif prev is None:
-            solver.reset()
-            sol = self.solve(initial, z, vis)
+            sol = _solve_afresh(solver, self.solve, initial, z, vis,
+                                restart=not self.solved_any and self.fresh < 3)
+            self.fresh += 1
         else:
             sol = self.solve(prev, z, vis)
             if sol.status == CONVERGED and not solver.observable(sol.q, vis):
-                sol.status = "too few visible markers"
+                sol.status = TOO_FEW
         if sol.status == CONVERGED and prev is not None:
             step = np.abs(pin.difference(model, prev, sol.q))
             bad = step > np.maximum(settings.jump_factor * self.scale, settings.jump_floor)
@@ -394,6 +452,7 @@ class FrameTracker:
             self.gate.accept(k, sol)
         if sol.status == CONVERGED:
             self.prev = sol.q
+            self.solved_any = True
         else:
             self.prev = None
             self.settled = 0
@@ -426,6 +485,7 @@ def fit_trajectory(
     """
     tracker = FrameTracker(kin, weights, settings, robust)
     n, m = positions.shape[:2]
+    from_previous = np.zeros(n, dtype=bool)  # frames started from the previous frame's solution
     Q = np.full((n, kin.nq), np.nan)
     status: list[str] = []
     iterations = np.zeros(n, dtype=int)
@@ -433,6 +493,7 @@ def fit_trajectory(
     t0 = time.perf_counter()
     for k in range(n):
         sol = tracker.step(positions[k])
+        from_previous[k] = tracker.from_previous
         status.append(sol.status)
         iterations[k] = sol.iterations
         if sol.status == CONVERGED:
@@ -440,12 +501,61 @@ def fit_trajectory(
             residuals[k] = sol.residuals
         if progress is not None and (k % 256 == 255 or k == n - 1):
             progress(k + 1)
+    # Backward from every successor; forward only where the pass above did not start from the
+    # predecessor's solution as it now stands. Samples the gate left out stay out; frames with
+    # exchanged labels are left as they are.
+    gate, solver = tracker.gate, tracker.solver
+    visible = np.all(np.isfinite(positions), axis=2) & (np.asarray(weights) > 0)[None, :]
+    enough = 3 * visible.sum(axis=1) >= kin.nv - kin.n_phi
+    usable, kept = visible.copy(), np.ones(n, dtype=bool)
+    if gate:
+        for o in gate.outliers:
+            usable[o.frame, o.marker] = False
+        for w in gate.swaps:
+            kept[w.first : w.last + 1] = False
+    changed = _sweep(solver, positions, usable, enough, range(n - 2, -1, -1), Q, status, iterations,
+                     residuals, kept, weights)
+    _sweep(solver, positions, usable, enough, range(1, n), Q, status, iterations, residuals,
+           kept & (~from_previous | np.roll(changed, 1)), weights)
     seconds = time.perf_counter() - t0
     fit = TrajectoryFit(Q, status, iterations, residuals,
                         tracker.solver.limits.at_limit_trajectory(Q), tracker.jumps, seconds)
     if tracker.gate:
         fit.outliers, fit.swaps = tracker.gate.outliers, tracker.gate.swaps
     return fit
+
+
+def _sweep(solver: FrameSolver, positions: np.ndarray, visible: np.ndarray, enough: np.ndarray,
+           order: range, Q: np.ndarray, status: list[str], iterations: np.ndarray,
+           residuals: np.ndarray, candidates: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Re-solve, in ``order`` (backward: step −1), each of the ``candidates`` frames that failed
+    or fits worse than its neighbour just before it in that order and above ``restart_rms``
+    (marker RMS), from the neighbour's solution; a better fit replaces it (in place). A run of
+    frames that started in a wrong basin is recovered from the frames after it where the fit
+    found the right one. Returns the frames replaced (n,)."""
+    step = order.step
+    changed = np.zeros(len(Q), dtype=bool)
+    for k in order:
+        j = k - step
+        if not (candidates[k] and enough[k] and status[j] == CONVERGED) or status[k] == TOO_FEW:
+            continue
+        rms_j = float(np.sqrt(np.nanmean(residuals[j] ** 2)))
+        if status[k] == CONVERGED:
+            rms_k = float(np.sqrt(np.nanmean(residuals[k] ** 2)))
+            if rms_k <= max(solver.settings.restart_rms, rms_j):
+                continue
+        solver.reset()
+        sol = solver.solve(Q[j], positions[k], visible[k])
+        if sol.status != CONVERGED:  # once more with a QP that carries nothing over
+            sol = FrameSolver(solver.kin, weights, solver.settings).solve(Q[j], positions[k], visible[k])
+        if sol.status != CONVERGED or not solver.observable(sol.q, visible[k]):
+            continue
+        rms = float(np.sqrt(np.nanmean(sol.residuals ** 2)))
+        if status[k] != CONVERGED or rms < rms_k:
+            Q[k], status[k], iterations[k], residuals[k] = sol.q, CONVERGED, sol.iterations, sol.residuals
+            changed[k] = True
+    solver.reset()
+    return changed
 
 
 def _resolve_jump(
