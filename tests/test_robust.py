@@ -271,3 +271,19 @@ def test_cli_reports_corrects_and_draws_the_faults(leg, tmp_path: Path) -> None:
     assert r["outliers"] == [] and r["swaps"] == []
     assert main(["fit", "--urdf", urdf, "--markers", str(trial), "--out", str(out),
                  "--outlier-sigma", "-1", "--quiet"]) == 2
+
+
+def test_leverage_of_markers_that_do_not_fix_every_coordinate() -> None:
+    """A pose where the markers leave a direction free (a zero Jacobian column): the hat blocks are
+    those of the projection onto what the markers fix (pseudo-inverse), not a LinAlgError."""
+    from recon3d.solvers.robust import Leverage
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(5, 3, 4))
+    J[:, :, 3] = 0.0  # nothing sees the fourth coordinate
+    used = np.ones(5, dtype=bool)
+    hat = Leverage(J, np.zeros((0, 4)), used).hat
+    A = J.reshape(-1, 4)[:, :3]
+    P = A @ np.linalg.inv(A.T @ A) @ A.T  # the hat matrix of the coordinates that are seen
+    blocks = np.array([P[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(5)])
+    np.testing.assert_allclose(hat, blocks, atol=1e-10)

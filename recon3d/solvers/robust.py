@@ -126,6 +126,15 @@ def _inverse3(S: np.ndarray) -> np.ndarray:
     return inverse / (a * A + b * B + c * C)[:, None, None]
 
 
+def _inverse(S: np.ndarray) -> np.ndarray:
+    """S⁻¹, or the pseudo-inverse when S is singular (a pose where the markers do not fix every
+    degree of freedom: the hat matrix is then the projection onto what they do fix)."""
+    try:
+        return np.linalg.inv(S)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(S)
+
+
 class Leverage:
     """Diagonal blocks H_ii = J_i (AᵀA)⁻¹ J_iᵀ (m, 3, 3) of the hat matrix of a weighted Jacobian
     ``J`` (m, 3, d) with coordinate-task rows ``tasks`` (t, d), A the rows of the ``used`` markers
@@ -136,7 +145,7 @@ class Leverage:
         A = J[used].reshape(-1, J.shape[2])
         self.J, self.tasks, self.used = J, tasks, used
         self.q: np.ndarray | None = None  # the configuration of J, when known
-        self.JC = J @ np.linalg.inv(A.T @ A + tasks.T @ tasks)
+        self.JC = J @ _inverse(A.T @ A + tasks.T @ tasks)
         self.hat = self.JC @ J.transpose(0, 2, 1)
 
     def blocks(self, used: np.ndarray) -> np.ndarray:
@@ -147,7 +156,7 @@ class Leverage:
             return self.hat
         d = self.J.shape[2]
         X = (self.JC.reshape(-1, d) @ self.J[out].reshape(-1, d).T).reshape(len(used), 3, -1)
-        G = np.linalg.inv(np.eye(X.shape[2]) - X[out].reshape(X.shape[2], -1))
+        G = _inverse(np.eye(X.shape[2]) - X[out].reshape(X.shape[2], -1))
         return self.hat + (X @ G) @ X.transpose(0, 2, 1)
 
 
@@ -404,7 +413,7 @@ class RobustGate:
             self.left_out = self._visible & ~used
             for i in np.flatnonzero(self.left_out):
                 t = decision.statistics[i]
-                sigmas = float(np.sqrt(t)) if np.isfinite(t) else math.nan
+                sigmas = float(np.sqrt(max(t, 0.0))) if np.isfinite(t) else math.nan
                 self.outliers.append(Outlier(k, int(i), float(decision.residuals[i]), sigmas))
             self._record_swaps(k, decision.labels)
         if self.settings.marker_noise is None:
