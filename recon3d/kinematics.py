@@ -12,6 +12,7 @@ increment δ of ``pin.integrate(q, δ)`` (``S_j`` masks the columns that do not 
 
 from __future__ import annotations
 
+import ctypes
 from typing import NamedTuple
 
 import numpy as np
@@ -72,6 +73,17 @@ class Kinematics:
         self._support3 = self._support[:, None, :]
         # References into data.oMi: they stay valid and current after each kinematics update.
         self._placements = [self.data.oMi[j] for j in self._joints]
+        self._placement_rows = _placement_table(self.model, self.data)
+        self._joint_index = np.array(self._joints)
+        # Row k holds [s_k, 1] in the four columns of its joint's slot: the points are
+        # _homogeneous_local @ [M_1 M_2 …][:3].T, one product for all of them.
+        self._homogeneous_local = np.zeros((len(joints), 4 * len(self._joints)))
+        for k, (slot, s) in enumerate(zip(self._slot, self._local, strict=True)):
+            self._homogeneous_local[k, 4 * slot : 4 * slot + 4] = (*s, 1.0)
+        # Point Jacobian = [I | −[r]_×] · J (world-frame spatial Jacobian J, 6 × nv): the left
+        # factor of every point, stacked (3p, 6); its right half is rewritten at each evaluation.
+        self._lever = np.zeros((len(joints), 3, 6))
+        self._lever[:, :, :3] = np.eye(3)
         # −[r]_× as a linear map of r: (r @ _NEG_SKEW).reshape(3, 3) == −skew(r).
         self._neg_skew = -np.stack([pin.skew(e).ravel() for e in np.eye(3)])
         self._no_phi, self._no_phi_jacobian = np.zeros(0), np.zeros((0, self.model.nv))
@@ -110,8 +122,12 @@ class Kinematics:
         return self.model.nv
 
     def _points(self) -> np.ndarray:
-        T = np.array([M.homogeneous for M in self._placements])[self._slot]
-        return (T[:, :3, :3] @ self._local[:, :, None])[:, :, 0] + T[:, :3, 3]
+        if self._placement_rows is not None:
+            # Rows 4i … 4i+3: the rotation's columns, then the translation, of joint slot i.
+            T = self._placement_rows[self._joint_index].reshape(-1, 3)
+            return self._homogeneous_local @ T
+        T = np.concatenate([M.homogeneous for M in self._placements], axis=1)
+        return self._homogeneous_local @ T[:3].T
 
     def points(self, q: np.ndarray) -> np.ndarray:
         """World positions [m] of markers then constraint anchors at ``q``, shape (m + 2c, 3)."""
@@ -171,9 +187,8 @@ class Kinematics:
         """Positions, Jacobians and Φ, Φ_q at ``q`` (one ``computeJointJacobians`` call)."""
         pin.computeJointJacobians(self.model, self.data, q)
         r = self._points()
-        J = self.data.J
-        jac = ((r @ self._neg_skew).reshape(-1, 3) @ J[3:]).reshape(-1, 3, self.nv)
-        jac += J[:3]
+        self._lever[:, :, 3:] = (r @ self._neg_skew).reshape(-1, 3, 3)
+        jac = (self._lever.reshape(-1, 6) @ self.data.J).reshape(-1, 3, self.nv)
         jac *= self._support3
         m = self.n_markers
         if not self.n_phi:
@@ -184,3 +199,27 @@ class Kinematics:
             c_phi, c_jac = self._coupling_rows(q)
             phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
+
+
+def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:
+    """A (njoints, 12) array viewing the memory of ``data.oMi``: per joint, its rotation (column
+    major) then its translation, current after every kinematics update without a Python call per
+    joint. Pinocchio stores the placements contiguously (96 bytes each); the view is used only
+    when that layout is verified here, else None (the placements are then read one by one)."""
+    oMi = data.oMi
+    first = oMi[0].rotation.__array_interface__["data"][0]
+    n = model.njoints
+    for j in range(n):
+        rotation, translation = oMi[j].rotation, oMi[j].translation
+        if (
+            rotation.__array_interface__["data"][0] != first + 96 * j
+            or translation.__array_interface__["data"][0] != first + 96 * j + 72
+            or rotation.strides != (8, 24)
+            or translation.strides != (8,)
+        ):
+            return None
+    table = np.ctypeslib.as_array((ctypes.c_double * (12 * n)).from_address(first)).reshape(n, 12)
+    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+    pin.forwardKinematics(model, data, q)
+    expected = np.array([np.r_[M.rotation.ravel(order="F"), M.translation] for M in oMi])
+    return table if np.array_equal(table, expected) else None

@@ -52,6 +52,13 @@ class JointLimits:
         out[self.q_index] = np.minimum(np.maximum(out[self.q_index], self.lower), self.upper)
         return out
 
+    def clip_in_place(self, q: np.ndarray) -> None:
+        """Clip the limited entries of ``q`` into their range, in place."""
+        values = q[self.q_index]
+        np.minimum(np.maximum(values, self.lower, out=values), self.upper, out=values)
+        if not isinstance(self.q_index, slice):
+            q[self.q_index] = values
+
     def box(self, q: np.ndarray, nv: int, max_step: float) -> tuple[np.ndarray, np.ndarray]:
         """Bounds ``(lo, hi)`` on a tangent step δ that keep q inside its limits, |δ| ≤ ``max_step``."""
         lo = np.full(nv, -max_step)

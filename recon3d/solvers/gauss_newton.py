@@ -15,13 +15,14 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
+import eigenpy
 import numpy as np
 import pinocchio as pin
 from proxsuite import proxqp
 
-from ..kinematics import Kinematics
+from ..kinematics import Evaluation, Kinematics
 from ..limits import JointLimits
 from ..manifold import constraint_rank, null_space
 from ..status import FrameStatus
@@ -113,6 +114,26 @@ class TrajectoryFit:
         return np.array([k for k, s in enumerate(self.status) if s != CONVERGED], dtype=int)
 
 
+class _Visibility(NamedTuple):
+    """What a set of visible markers gives the solver."""
+
+    w: np.ndarray  # √weights of the visible markers, 0 for the others, (m,)
+    w_column: np.ndarray  # the same as a column, (m, 1)
+    dof: int  # residual degrees of freedom: 3 × visible − nv + equality rows (at least 1)
+    hidden: np.ndarray  # the markers not visible, (m,) bool
+
+
+class _Linearisation(NamedTuple):
+    """A kinematics evaluation and the Gauss–Newton matrices assembled from it."""
+
+    evaluation: Evaluation
+    visibility: _Visibility
+    Jw: np.ndarray  # weighted marker Jacobian, (3m, nv)
+    H: np.ndarray  # damped Gauss–Newton matrix J_wᵀJ_w + λI, (nv, nv)
+    factor: eigenpy.LLT  # its Cholesky factorisation
+    finite: bool  # whether H is finite
+
+
 class FrameSolver:
     """Constrained Gauss–Newton for one frame at a time, with a persistent warm-started QP."""
 
@@ -125,15 +146,18 @@ class FrameSolver:
         # Only the weights' ratios matter: markers and coordinate tasks share one scale.
         self.weight_scale = weight_scale(weights)
         self.sqrt_w = np.sqrt(np.asarray(weights, dtype=float) * self.weight_scale)
-        self.n_eq = kin.n_phi
+        self.n_eq = kin.n_phi  # equality rows of Φ
         self.qp = self._new_qp(self.n_eq)
         self.qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         self._initialised = False
-        self._diagonal = np.diag_indices(self.nv)
         self._observable: dict[bytes, bool] = {}
+        self._visibilities: dict[bytes, _Visibility] = {}
+        self._diagonal = np.arange(self.nv) * (self.nv + 1)  # of H.ravel()
         self._carried_rate: float | None = None
         self._elastic: proxqp.dense.QP | None = None
         self._carried_age = 0
+        self._last: _Linearisation | None = None  # the last full evaluation (no loop closures)
+        self._end_q: np.ndarray | None = None  # where the last converged solve ended
 
     def _new_qp(self, n_eq: int) -> proxqp.dense.QP:
         """A dense box-constrained ProxSuite QP with the tolerance and iteration budget of the settings."""
@@ -214,6 +238,17 @@ class FrameSolver:
     def reset(self) -> None:
         """Forget the carried convergence rate (the next frame does not follow the previous one)."""
         self._carried_rate = None
+        self._end_q = None
+
+    def _visibility(self, visible: np.ndarray) -> _Visibility:
+        """The weights and residual degrees of freedom of a visibility set (one object per set)."""
+        key = visible.tobytes()
+        vis = self._visibilities.get(key)
+        if vis is None:
+            w = self.sqrt_w * visible
+            dof = max(3 * int(visible.sum()) - self.nv + self.n_eq, 1)
+            vis = self._visibilities[key] = _Visibility(w, w[:, None], dof, ~visible)
+        return vis
 
     def observable(self, q: np.ndarray, visible: np.ndarray) -> bool:
         """Whether the visible markers determine every degree of freedom (cached per visibility set)."""
@@ -229,72 +264,143 @@ class FrameSolver:
             self._observable[key] = bool(s.size and s.min() > 1e-6 * max(s.max(), 1e-12))
         return self._observable[key]
 
+    def _normal_equations(
+        self,
+        q: np.ndarray,
+        ev: Evaluation,
+        vis: _Visibility,
+        zf: np.ndarray,
+        last: _Linearisation | None = None,
+    ) -> tuple[_Linearisation, np.ndarray, float]:
+        """The damped Gauss–Newton model ½δᵀHδ + gᵀδ of the weighted cost ‖W^½ e‖² [m²] (plus the
+        coordinate tasks' ‖r_t‖²) at the evaluated ``q``: (J_w, H), g and that cost; ``last``: J_w
+        and H reused (same Jacobian and weights). Extra residual rows r(q) ≈ r + R δ (priors, soft
+        tasks) belong here too: H += RᵀR, g += Rᵀr, cost += rᵀr."""
+        e = ev.markers - zf  # model minus measured [m], weighted below: g = J_wᵀ e
+        e *= vis.w_column
+        e = e.ravel()
+        tasks = self.kin.n_tasks
+        if last is None:
+            Jw = (ev.marker_jacobian * vis.w_column[:, :, None]).reshape(-1, self.nv)
+            H = Jw.T @ Jw
+            trace = float(np.vdot(Jw, Jw))  # = trace(H)
+            H.ravel()[self._diagonal] += self.settings.damping * trace / self.nv + 1e-12
+            if tasks:  # coordinate tasks: residual rows r_t + J_t δ, J_t constant
+                J_t = self.kin.task_rows(q)[1]
+                H += self.weight_scale * (J_t.T @ J_t)
+            finite = bool(np.logical_and.reduce(np.isfinite(H), axis=None))
+            last = _Linearisation(ev, vis, Jw, H, eigenpy.LLT(H), finite)
+        g = last.Jw.T @ e
+        cost = float(e @ e)
+        if tasks:
+            r_t, J_t = self.kin.task_rows(q)
+            g += self.weight_scale * (J_t.T @ r_t)
+            cost += self.weight_scale * float(r_t @ r_t)
+        return last, g, cost
+
+    def _model(
+        self, chord: bool, q: np.ndarray, vis: _Visibility, zf: np.ndarray
+    ) -> tuple[Evaluation, _Linearisation, np.ndarray, float]:
+        """Kinematics and the Gauss–Newton model at ``q``.
+
+        A ``chord`` step (the first iteration of a frame that starts where the previous solve
+        ended) keeps the Jacobian of that solve's last evaluation, made within its last, converged
+        step of ``q``, and evaluates only the marker positions. Every later iteration evaluates
+        everything, so the accepted step is always an exact Gauss–Newton step.
+        """
+        last = self._last
+        if chord and last is not None:
+            old = last.evaluation
+            ev = Evaluation(self.kin.marker_positions(q), old.marker_jacobian, old.phi, old.phi_jacobian)
+            lin, g, cost = self._normal_equations(q, ev, vis, zf, last if vis is last.visibility else None)
+            return ev, lin, g, cost
+        ev = self.kin.evaluate(q)
+        lin, g, cost = self._normal_equations(q, ev, vis, zf)
+        self._last = None if self.n_eq else lin
+        return ev, lin, g, cost
+
+    def _step(
+        self, lin: _Linearisation, g: np.ndarray, ev: Evaluation, q: np.ndarray
+    ) -> tuple[np.ndarray | None, bool]:
+        """The Gauss–Newton step δ and whether it is unconstrained: the minimiser −H⁻¹g (Cholesky)
+        when there is no loop closure and it stays inside the box (then it is the QP's solution);
+        the ProxSuite QP otherwise (bounds active, or loop closures Φ_q δ = −Φ)."""
+        if not self.n_eq and lin.factor.info() == eigenpy.ComputationInfo.Success:
+            dq = lin.factor.solve(g)
+            dq *= -1.0
+            if self._inside_box(q, dq):
+                return dq, True
+        lo, hi = self._box(q)
+        if self.n_eq:
+            return self._qp_step(lin.H, g, ev.phi_jacobian, -ev.phi, lo, hi), False
+        return self._qp_step(lin.H, g, None, None, lo, hi), False
+
+    def _inside_box(self, q: np.ndarray, dq: np.ndarray) -> bool:
+        """Whether the step ``dq`` keeps |δ| ≤ max_step and (hard limits) q inside the limits."""
+        s = self.settings
+        # (ufunc reductions: the ndarray methods cost a Python call more)
+        if not np.maximum.reduce(np.abs(dq)) <= s.max_step:
+            return False
+        limits = self.limits
+        if not s.hard_limits or not limits.names:
+            return True
+        moved = q[limits.q_index] + dq[limits.v_index]
+        return bool(np.minimum.reduce(np.minimum(moved - limits.lower, limits.upper - moved)) >= 0.0)
+
     def solve(self, q0: np.ndarray, z: np.ndarray, visible: np.ndarray) -> FrameSolution:
         """Fit one frame.
 
         Args:
-            q0: start configuration (nq,).
+            q0: start configuration (nq,); when it is the ``q`` of the previous converged solution
+                (the same array), the first iteration is a cheap chord step.
             z: measured marker positions [m], world frame, (m, 3); rows of invisible markers ignored.
             visible: (m,) bool, the markers that count.
         """
-        s, kin = self.settings, self.kin
-        w = self.sqrt_w * visible
-        w3 = w[:, None, None]
+        s = self.settings
+        chord = q0 is self._end_q  # then q0 is inside the limits already
+        vis = self._visibility(visible)
         zf = np.where(visible[:, None], z, 0.0)
-        q = self.limits.clip(q0) if s.hard_limits else q0.copy()
-        A = b = None
-        dof = max(3 * int(visible.sum()) - self.nv + self.n_eq, 1)
+        q = q0 if chord or not s.hard_limits else self.limits.clip(q0)
         previous_move = np.inf
         phi_history: list[float] = []
         for it in range(1, s.max_iterations + 1):
-            ev = self.kin.evaluate(q)
-            e = (zf - ev.markers) * w[:, None]
-            Jw = (ev.marker_jacobian * w3).reshape(-1, self.nv)
-            H = Jw.T @ Jw
-            H[self._diagonal] += s.damping * H.trace() / self.nv + 1e-12
-            g = -(Jw.T @ e.ravel())
-            task_cost = 0.0
-            if kin.n_tasks:  # coordinate tasks: residual rows r + J_t δ
-                r_t, J_t = kin.task_rows(q)
-                H += self.weight_scale * (J_t.T @ J_t)
-                g += self.weight_scale * (J_t.T @ r_t)
-                task_cost = self.weight_scale * float(r_t @ r_t)
-            if not (np.isfinite(g).all() and np.isfinite(H).all()):
+            ev, lin, g, residual_cost = self._model(chord and it == 1, q, vis, zf)
+            if not (lin.finite and np.logical_and.reduce(np.isfinite(g))):
                 return FrameSolution(q, it, NON_FINITE, np.full(len(z), np.nan), np.inf)
-            if self.n_eq:
-                A, b = ev.phi_jacobian, -ev.phi
-            lo, hi = self._box(q)
-            dq = self._qp_step(H, g, A, b, lo, hi)
+            dq, unconstrained = self._step(lin, g, ev, q)
             if dq is None:
                 status = _UNSATISFIABLE if self.n_eq else "QP failed"
                 if self.qp.results.info.status == proxqp.PROXQP_MAX_ITER_REACHED:
                     status = QP_BUDGET
                 return FrameSolution(q, it, status, np.full(len(z), np.nan), np.inf)
-            q = pin.integrate(self.model, q, dq)
+            q = pin.integrate(self.model, q, dq)  # a new array: q0 is never modified
             if s.hard_limits:
-                q = self.limits.clip(q)
-            move = float(dq @ (H @ dq))
-            cost = max(float(e.ravel() @ e.ravel()) + task_cost + 2.0 * float(g @ dq) + move, 0.0)
-            relative = s.relative_tolerance**2 * cost / dof
+                self.limits.clip_in_place(q)
+            gd = float(g @ dq)
+            move = -gd if unconstrained else float(dq @ (lin.H @ dq))  # H δ = −g unconstrained
+            cost = max(residual_cost + 2.0 * gd + move, 0.0)  # after the step
+            relative = s.relative_tolerance**2 * cost / vis.dof
             rate = self._rate(it, move, previous_move, carry=relative > s.step_tolerance**2)
             # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
             remaining = move * (rate / (1.0 - rate)) ** 2 if it > 1 else move
             previous_move = move
-            # With loop closures the accepted last step must be small enough that Φ, exact to first
-            # order after it, stays below the tolerance (its second-order change ~ |δ|²).
-            phi = float(np.max(np.abs(ev.phi))) if self.n_eq else 0.0
-            small_phi = not self.n_eq or (
-                phi < s.constraint_tolerance and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance
-            )
+            small_phi = True
             if self.n_eq:
+                # With loop closures the accepted last step must be small enough that Φ, exact to
+                # first order after it, stays below the tolerance (its second-order change ~ |δ|²).
+                phi = float(np.max(np.abs(ev.phi)))
+                small_phi = phi < s.constraint_tolerance and np.max(np.abs(dq)) ** 2 < s.constraint_tolerance
                 phi_history.append(phi)
                 if _stalled(phi_history, s.constraint_tolerance):
                     return FrameSolution(q, it, _UNSATISFIABLE, np.full(len(z), np.nan), np.inf)
             if small_phi and remaining < max(relative, s.step_tolerance**2):
                 # Residuals after the last step, to first order (the step is negligibly small).
-                r = zf - ev.markers - (ev.marker_jacobian.reshape(-1, self.nv) @ dq).reshape(-1, 3)
-                residuals = np.sqrt(np.einsum("ij,ij->i", r, r))
-                residuals[~visible] = np.nan
+                r = (ev.marker_jacobian.reshape(-1, self.nv) @ dq).reshape(-1, 3)
+                r += ev.markers
+                r -= zf
+                residuals = np.sqrt(np.add.reduce(r * r, axis=1))
+                residuals[vis.hidden] = np.nan
+                self._end_q = q
                 return FrameSolution(q, it, CONVERGED, residuals, cost)
             if not math.isfinite(move):
                 break
