@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import ezc3d
@@ -338,6 +340,39 @@ def test_corrupt_parameter_section(tmp_path: Path, offset: int, value: int) -> N
         read_c3d(path)
     except Recon3dError as err:
         assert str(err).startswith(str(path))
+
+
+def test_every_single_byte_corruption_of_the_parameter_section(tmp_path: Path) -> None:
+    """Each byte of the parameter section set to 2, 128 or 255 (type, dimension, length and sign
+    bytes all hit): read_c3d returns or raises Recon3dError, and never crashes or hangs (all
+    files read in one child process, which must exit normally)."""
+    path = tmp_path / "c.c3d"
+    write_c3d(path, list("ABCDE"), 100.0, np.ones((40, 5, 3)))
+    data = path.read_bytes()
+    start = (data[0] - 1) * 512
+    end = start + 512 * data[start + 2]
+    files = []
+    for offset in range(start, end):
+        for value in (2, 128, 255):
+            if data[offset] != value:
+                corrupt = bytearray(data)
+                corrupt[offset] = value
+                files.append(tmp_path / f"{offset}_{value}.c3d")
+                files[-1].write_bytes(bytes(corrupt))
+    child = (
+        "import sys\n"
+        "from recon3d.exceptions import Recon3dError\n"
+        "from recon3d.io import read_c3d\n"
+        "for line in sys.stdin:\n"
+        "    try:\n"
+        "        read_c3d(line.strip())\n"
+        "    except Recon3dError:\n"
+        "        pass\n"
+        "print('done')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", child], input="\n".join(map(str, files)),
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0 and done.stdout.strip() == "done", done.stderr[-2000:]
 
 
 def test_c3d_without_frames(tmp_path: Path) -> None:

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import errno
+import math
 import os
 import re
 import struct
-import subprocess
-import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -32,39 +31,107 @@ NON_MARKER_GROUPS = (
 _UNLABELLED = re.compile(r"\*\d+")
 _BLOCK = 512
 _MAX_WORD = 0xFFFF  # largest frame number of the header and of an integer POINT:FRAMES
-_PROBE_SECONDS = 300
 _PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
 
 
 def _header_frames(path: Path) -> int:
-    """Validate the header and parameter-section bytes before ezc3d sees the file.
+    """Validate the header and the parameter section in Python before ezc3d sees the file (ezc3d
+    can crash the interpreter on a corrupt parameter section).
 
     Returns the number of frames the header announces; a file shorter than they need is an error.
     """
-    size = path.stat().st_size
-    if size == 0:
+    data = path.read_bytes()
+    if not data:
         raise Recon3dError(f"{path}: empty file")
-    with path.open("rb") as f:
-        head = f.read(_BLOCK)
-        if len(head) < _BLOCK or head[1] != 0x50 or head[0] < 2:
-            raise Recon3dError(f"{path}: not a C3D file (bad header)")
-        f.seek((head[0] - 1) * _BLOCK)
-        param = f.read(4)
-    if len(param) < 4 or param[3] not in _PROCESSORS:
+    if len(data) < _BLOCK or data[1] != 0x50 or data[0] < 2:
+        raise Recon3dError(f"{path}: not a C3D file (bad header)")
+    start = (data[0] - 1) * _BLOCK
+    if len(data) < start + 4 or data[start + 3] not in _PROCESSORS:
         raise Recon3dError(f"{path}: not a C3D file (bad parameter section)")
-    order = _PROCESSORS[param[3]]
-    words = struct.unpack(f"{order}12H", head[:24])
+    order = _PROCESSORS[data[start + 3]]
+    words = struct.unpack(f"{order}12H", data[:24])
     n_points, n_analog, first, last, data_start = words[1], words[2], words[3], words[4], words[8]
-    sign_byte = {"<": 15, ">": 12}[order] if param[3] != 85 else 13
-    value_bytes = 4 if head[sign_byte] & 0x80 else 2  # negative scale = float storage
+    sign_byte = {"<": 15, ">": 12}[order] if data[start + 3] != 85 else 13
+    value_bytes = 4 if data[sign_byte] & 0x80 else 2  # negative scale = float storage
     n_frames = last - first + 1
-    if data_start <= head[0]:
+    if data_start <= data[0]:
         raise Recon3dError(f"{path}: not a C3D file (bad data start block {data_start})")
     frame_bytes = (4 * n_points + n_analog) * value_bytes
     expected = (data_start - 1) * _BLOCK + max(n_frames, 0) * frame_bytes
-    if size < expected:
-        raise Recon3dError(f"{path}: truncated C3D file ({size} bytes, expected {expected})")
+    if len(data) < expected:
+        raise Recon3dError(f"{path}: truncated C3D file ({len(data)} bytes, expected {expected})")
+    if _parameter_section(data, start, order, (data_start - 1) * _BLOCK) is None:
+        raise Recon3dError(f"{path}: corrupt C3D file (bad parameter section)")
     return n_frames
+
+
+#: Parameters whose first value ezc3d reads unchecked (a crash when there is none).
+_REQUIRED_VALUES = (
+    ("POINT", ("USED", "FRAMES", "SCALE", "RATE", "DATA_START")),
+    ("ANALOG", ("USED", "RATE")),
+    ("ROTATION", ("USED", "DATA_START", "RATE", "RATIO")),
+)
+
+
+def _parameter_section(data: bytes, start: int, order: str, end: int) -> dict | None:
+    """Walk the parameter section's records (C3D: each record is name length (int8, negative when
+    locked, 0 ends), group id (int8, negative for a group), name, int16 offset to the next record,
+    then for a group a description; for a parameter a type (-1 char, 1 byte, 2 int16, 4 float),
+    dimensions and values, then a description). Every record must lie before ``end`` and be
+    followed directly by the next one, as ezc3d assumes; parameters must belong to a group.
+
+    Returns ``{(group, name): (value count, first int16 value or None)}`` of the parameters, or
+    None if the section is corrupt (ezc3d would crash on it or read it for ever).
+    """
+    int16 = struct.Struct(f"{order}h")
+    groups: dict[int, str] = {}
+    counts: dict[tuple[int, str], tuple[int, int | None]] = {}
+    pos = start + 4
+    while True:
+        if pos + 2 > end:
+            return None
+        length, group = struct.unpack_from("bb", data, pos)
+        if length == 0:
+            break
+        name_end = pos + 2 + abs(length)
+        if group == 0 or name_end + 3 > end:
+            return None
+        name = data[pos + 2 : name_end].decode("latin-1")
+        (offset,) = int16.unpack_from(data, name_end)
+        body = name_end + 2
+        if group < 0:
+            record_end = body + 1 + data[body]
+            groups[-group] = name
+        else:
+            kind, n_dims = struct.unpack_from("bB", data, body)
+            if kind not in (-1, 1, 2, 4) or n_dims > 7 or body + 2 + n_dims > end:
+                return None
+            dims = data[body + 2 : body + 2 + n_dims]
+            count = math.prod(dims)
+            values_end = body + 2 + n_dims + abs(kind) * count
+            if values_end >= end:
+                return None
+            record_end = values_end + 1 + data[values_end]
+            # A character parameter's first dimension is the length of its strings.
+            first = int16.unpack_from(data, values_end - 2 * count)[0] if kind == 2 and count else None
+            counts[(group, name)] = (math.prod(dims[1:]) if kind == -1 else count, first)
+        if record_end > end:
+            return None
+        if offset == 0:
+            break
+        if name_end + offset != record_end:
+            return None
+        pos = record_end
+    if any(group not in groups for group, _ in counts):
+        return None
+    named = {(groups[g], name): value for (g, name), value in counts.items()}
+    for group, names in _REQUIRED_VALUES:
+        if any(named.get((group, name), (1, None))[0] < 1 for name in names):
+            return None
+    ratio = named.get(("ROTATION", "RATIO"), (1, None))[1]  # ezc3d loops for ever when negative
+    if ratio is not None and ratio < 0:
+        return None
+    return named
 
 
 def _strings(point: dict, name: str) -> list[str]:
@@ -77,21 +144,8 @@ def _strings(point: dict, name: str) -> list[str]:
     return values
 
 
-def _probe(path: Path) -> None:
-    """Parse the file with ezc3d in a child process first: a corrupt parameter section can
-    make ezc3d crash the interpreter or run for ever, which must become a ``Recon3dError``."""
-    command = [sys.executable, "-c", "import sys, ezc3d; ezc3d.c3d(sys.argv[1])", str(path)]
-    try:
-        done = subprocess.run(command, capture_output=True, timeout=_PROBE_SECONDS, check=False)
-    except subprocess.TimeoutExpired:
-        raise Recon3dError(f"{path}: corrupt C3D file (ezc3d did not finish reading it)") from None
-    if done.returncode < 0:
-        raise Recon3dError(f"{path}: corrupt C3D file (ezc3d crashed reading it)")
-
-
 def _load(path: Path) -> dict:
-    """Parse with ezc3d, turning its exceptions and crashes into ``Recon3dError``."""
-    _probe(path)
+    """Parse with ezc3d (after ``_header_frames``), turning its exceptions into ``Recon3dError``."""
     try:
         return ezc3d.c3d(str(path))
     except (RuntimeError, OSError, ValueError, IndexError) as err:

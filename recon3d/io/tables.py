@@ -14,11 +14,6 @@ from .atomic import atomic_path
 from .common import require_file
 
 
-def _format(value: float) -> str:
-    """A CSV cell: NaN is an empty cell."""
-    return "" if np.isnan(value) else repr(float(value))
-
-
 def _check_table(path: Path, time: np.ndarray, values: np.ndarray, names: Sequence[str]) -> None:
     """Raise ``Recon3dError`` unless ``values`` is (len(time), len(names))."""
     if values.shape != (len(time), len(names)):
@@ -38,10 +33,12 @@ def write_result_csv(
     path = Path(path)
     time, q = np.asarray(time, dtype=float), np.asarray(q, dtype=float)
     _check_table(path, time, q, names)
-    with atomic_path(path) as tmp, tmp.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f, lineterminator="\n")
-        writer.writerow(["time", *names])
-        writer.writerows([_format(t), *map(_format, row)] for t, row in zip(time, q, strict=True))
+    # Shortest round-trip decimal of every value (repr); NaN ('nan', no other cell contains it)
+    # becomes an empty cell.
+    rows = np.column_stack([time, q]).tolist()
+    body = "\n".join(",".join(map(repr, row)) for row in rows).replace("nan", "")
+    with atomic_path(path) as tmp:
+        tmp.write_text(",".join(["time", *names]) + "\n" + body + ("\n" if rows else ""), encoding="utf-8")
 
 
 def read_result_csv(path: str | os.PathLike) -> tuple[np.ndarray, list[str], np.ndarray]:
