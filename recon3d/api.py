@@ -270,6 +270,7 @@ def fit(
     progress: Callable[[int], None] | None = None,
     match: MarkerMatch | None = None,
     robust: RobustSettings | None = None,
+    jobs: int = 1,
 ) -> Fit:
     """Reconstruct a trial.
 
@@ -280,7 +281,8 @@ def fit(
         rate: sampling rate [Hz] of an array.
         labels: marker names of the array's columns (default: the map's markers in map order).
         method: ``gn``, ``ukf`` or ``smooth``; ``marker_noise``, ``process_noise``, ``settings``,
-            ``progress``, ``robust`` (outliers and label swaps): as ``pipeline.run_fit``.
+            ``progress``, ``robust`` (outliers and label swaps), ``jobs`` (worker processes of
+            the Gauss–Newton solve): as ``pipeline.run_fit``.
         match: the map's markers already matched to the trial (the command line's pre-flight).
 
     Raises:
@@ -294,4 +296,4 @@ def fit(
     trial = as_trial(data, rate, labels, model.marker_names)
     return Fit(run_fit(model.skeleton, model.marker_map, trial, method=method,
                        marker_noise=marker_noise, process_noise=process_noise, settings=settings,
-                       progress=progress, match=match, robust=robust))
+                       progress=progress, match=match, robust=robust, jobs=jobs))

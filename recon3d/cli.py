@@ -88,6 +88,7 @@ def _fit_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--process-noise", type=float, help="process noise for ukf/smooth")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     _add_robust_args(p)
+    _add_jobs_arg(p)
     p.set_defaults(func=cmd_fit)
 
 
@@ -124,6 +125,12 @@ def _robust_settings(args: argparse.Namespace):
     return RobustSettings(enabled=args.robust == "on", outlier_sigma=k)
 
 
+def _add_jobs_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes for the Gauss–Newton solve: a long trial is cut into "
+                        "chunks solved in parallel (default 1)")
+
+
 def cmd_fit(args: argparse.Namespace) -> int:
     """``recon3d fit``: solve, then write every requested output (all or nothing)."""
     from .api import fit
@@ -134,6 +141,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     if args.rrd and args.view:
         raise Recon3dError("use either --rrd or --view, not both")
+    if args.jobs < 1:
+        raise Recon3dError(f"--jobs must be at least 1, got {args.jobs}")
     if args.view:
         from .viz import require_display
 
@@ -152,7 +161,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     _warn("\n".join(report[1:] if args.quiet else report))
     progress = Progress(trial.n_frames, "fit", not args.quiet)
     result = fit(model, trial, method=args.method, marker_noise=args.marker_noise,
-                 process_noise=args.process_noise, progress=progress, match=match, robust=robust)
+                 process_noise=args.process_noise, progress=progress, match=match, robust=robust,
+                 jobs=args.jobs)
     if "--std-out" in outputs:
         result.std  # noqa: B018  (computed before any output is written: it can fail)
     with outputs.commit() as tmp:

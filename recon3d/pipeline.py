@@ -110,6 +110,7 @@ def run_fit(
     progress: Callable[[int], None] | None = None,
     match: MarkerMatch | None = None,
     robust: RobustSettings | None = None,
+    jobs: int = 1,
 ) -> FitResult:
     """Reconstruct ``trial`` with ``method``.
 
@@ -124,6 +125,7 @@ def run_fit(
         progress: called with the number of Gauss–Newton frames done.
         match: the map's markers matched to the trial, when already computed (pre-flight report).
         robust: outlier and swap handling (on by default; σ from ``marker_noise`` when given).
+        jobs: worker processes for the Gauss–Newton solve (a long trial is cut into chunks).
 
     Unless ``trial.meta`` says it was done (``implausible``), the trial is checked first
     (``check_trial``) and coordinates that are non-finite or beyond any laboratory become missing
@@ -148,7 +150,12 @@ def run_fit(
     robust = robust or RobustSettings()
     if robust.marker_noise is None and marker_noise is not None:
         robust = dataclasses.replace(robust, marker_noise=marker_noise)
-    gn = fit_trajectory(kin, measured, weights, settings, progress, robust)
+    if jobs > 1:
+        from .solvers.parallel import fit_trajectory_parallel
+
+        gn = fit_trajectory_parallel(kin, measured, weights, settings, jobs, progress, robust)
+    else:
+        gn = fit_trajectory(kin, measured, weights, settings, progress, robust)
     if len(gn.failed) == trial.n_frames:
         reasons = sorted(set(gn.status))
         raise NoSolution(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})", tuple(reasons))

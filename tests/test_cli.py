@@ -178,6 +178,7 @@ def _bad_files(tmp_path: Path, trial_folder: Path) -> dict[str, list[str]]:
         "not a urdf": ["--urdf", str(tmp_path / "two.yaml"), "--markers", c3d],
         **{name: ["--urdf", LEG, "--markers", c3d, "--map", str(tmp_path / name)] for name in maps},
         "unknown method": ["--urdf", LEG, "--markers", c3d, "--method", "kalman"],
+        "zero jobs": ["--urdf", LEG, "--markers", c3d, "--jobs", "0"],
         "out folder missing": [
             "--urdf",
             LEG,
