@@ -1,8 +1,16 @@
 """Benchmark suite: speed, iterations, memory and accuracy of every method on every bundled model.
 
-    python scripts/bench.py [--quick] [--runs 5] [--seconds 60] [--models leg crank_slider human]
+    python scripts/bench.py [--quick] [--part all|speed|methods] [--jobs 2] [--busy both|no|only]
+                            [--opensim-python /work/venv-peers/bin/python]
+                            [--runs 5] [--seconds 60] [--models leg crank_slider human]
                             [--methods gn ukf smooth] [--scaling 10 60 600] [--long-runs 1]
                             [--long-cases leg:gn leg:smooth …] [--out BENCHMARKS.md]
+
+The first part (``--part speed``, see ``scripts/bench_speed.py``) is Gauss–Newton end to end on
+the leg and the full body: the solve alone, its µs per frame by kinematics / step / Python, file
+IO, ``recon3d fit`` as a process with 1 and ``--jobs`` workers, and OpenSim 4.6's IK on the same
+trial and model in the same run (through ``--opensim-python``), quiet and beside a CPU-bound
+process. The second part (``--part methods``) is described below.
 
 Synthetic trials with known truth at 100 Hz: the leg (``models/leg.urdf``) and the full body
 (``human``) walk a circle (``walking_motion``) seen with 2 mm noise, a 0.6 s occlusion of one
@@ -48,6 +56,9 @@ import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, installed or not
+
+import bench_speed  # noqa: E402
+from bench_speed import PEERS  # noqa: E402
 
 import recon3d  # noqa: E402
 from recon3d.kinematics import Kinematics  # noqa: E402
@@ -282,10 +293,20 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--long-runs", type=int, default=1,
                         help="timed runs for scaling trials longer than --seconds")
     parser.add_argument("--quick", action="store_true", help="smoke run")
+    parser.add_argument("--part", choices=("all", "speed", "methods"), default="all")
+    parser.add_argument("--jobs", type=int, default=2, help="workers of the process run (speed)")
+    parser.add_argument("--busy", choices=("both", "no", "only"), default="both",
+                        help="speed part quiet and/or beside a CPU-bound process")
+    parser.add_argument("--opensim-python", type=Path, default=PEERS,
+                        help="an interpreter with opensim 4.6 for the speed part's comparison")
+    parser.add_argument("--speed-seconds", type=float, default=60.0, help="speed part trials [s]")
     parser.add_argument("--out", type=Path, help="also write the tables to this markdown file")
     args = parser.parse_args()
     if args.quick:
+        args.speed_seconds, args.speed_runs = 20.0, 2
         args.seconds, args.runs, args.scaling, args.long_runs = 3.0, 1, [1.0, 3.0, 6.0], 1
+    else:
+        args.speed_runs = 3
         args.long_cases = [f"{name}:gn" for name in args.models]
     known = {f"{name}:{method}" for name in CASES for method in METHODS}
     if not set(args.long_cases) <= known:
@@ -297,6 +318,14 @@ def parse_args() -> argparse.Namespace:
 def main() -> None:
     """Measure every row (Gauss–Newton first), print the tables, optionally write them."""
     args = parse_args()
+    text = []
+    if args.part in ("all", "speed"):
+        speed_models = [name for name in args.models if name in ("leg", "human")]
+        text += [bench_speed.run(speed_models, args.speed_seconds, args.speed_runs, args.jobs,
+                                 args.busy, args.opensim_python), ""]
+    if args.part == "speed":
+        finish("\n".join(text), args.out)
+        return
     methods = available_methods(args.methods)
     models = {name: Model.load(CASES[name]) for name in args.models}
     pairs = [(name, method) for name in models for method in methods]
@@ -322,7 +351,7 @@ def main() -> None:
 
     main_rows = [rows[(name, method, args.seconds)] for name, method in pairs]
     scaling_rows = [rows[key] for key in scaling]
-    text = [f"recon3d benchmarks, {datetime.date.today().isoformat()}: {machine()}, one core "
+    text += [f"recon3d benchmarks, {datetime.date.today().isoformat()}: {machine()}, one core "
             f"(single-threaded solve); load average {load_start:.2f} at the start, "
             f"{os.getloadavg()[0]:.2f} at the end; {RATE:g} Hz synthetic trials of "
             f"{args.seconds:g} s.", "", main_table(main_rows)]
@@ -330,10 +359,14 @@ def main() -> None:
         text += ["", "Trial-length scaling (runs: timed runs of the row):", "",
                  scaling_table(scaling_rows)]
     text += ["", LEGEND]
-    output = "\n".join(text)
+    finish("\n".join(text), args.out)
+
+
+def finish(output: str, out: Path | None) -> None:
+    """Print the report; also write it to ``out``."""
     print(output)
-    if args.out:
-        args.out.write_text(output + "\n")
+    if out:
+        out.write_text(output + "\n")
 
 
 if __name__ == "__main__":
