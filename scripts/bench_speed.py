@@ -41,6 +41,7 @@ from recon3d.synthetic import simulate, walking_motion
 ROOT = Path(__file__).resolve().parents[1]
 PEERS = Path("/work/venv-peers/bin/python")
 RATE = 100.0
+HUMAN_SECONDS = 20.0  # at most, for the full body: OpenSim solves it at about 50 frames/s
 
 
 @dataclass
@@ -292,7 +293,8 @@ def run(models: list[str], seconds: float, runs: int, jobs: int, busy: str, open
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        trials = [make_trial(name, seconds, folder) for name in models]
+        trials = [make_trial(name, min(seconds, HUMAN_SECONDS) if name == "human" else seconds,
+                             folder) for name in models]
         loads = {"both": ["quiet", "busy"], "no": ["quiet"], "only": ["busy"]}[busy]
         for load in loads:
             burner = None
@@ -310,7 +312,8 @@ def run(models: list[str], seconds: float, runs: int, jobs: int, busy: str, open
                     burner.wait()
     note = ("" if python is not None else
             f"\nOpenSim not measured: no interpreter with opensim at {opensim}.\n")
-    return (f"Gauss–Newton speed, {RATE:g} Hz walking trials of {seconds:g} s, σ 2 mm, gaps; "
+    return (f"Gauss–Newton speed, {RATE:g} Hz walking trials (leg {seconds:g} s, full body "
+            f"{min(seconds, HUMAN_SECONDS):g} s), σ 2 mm, gaps; "
             f"{os.cpu_count()} cores; medians of {runs} paired runs (recon3d and OpenSim "
             f"alternating); 'busy': a CPU-bound process running beside.\n\n{table(rows, jobs)}\n"
             + note)
