@@ -4,9 +4,15 @@ Each iteration solves, at the current q,
 
     min_δ ½‖W^½ (J δ − e)‖² + ½ μ‖δ‖²   s.t.  Φ_q δ = −Φ(q),   lo(q) ≤ δ ≤ hi(q)
 
-with e = z − x(q) the marker residuals [m], then moves q ← integrate(q, δ). One ProxSuite dense QP
-object lives for the whole trial: its matrices are updated in place and its previous result warm
-starts the next solve.
+with e = z − x(q) the marker residuals [m], then moves q ← integrate(q, δ). Without constraints
+Φ, the unconstrained minimiser −H⁻¹g (Cholesky) is the QP's solution whenever it stays inside the
+box, which is the common case; only a step that would cross a bound, or a model with constraints,
+goes to ProxSuite. One ProxSuite dense QP object lives for the whole trial: its matrices are
+updated in place and its previous result warm starts the next solve.
+
+The first iteration of a frame reuses the previous frame's last Jacobian (a chord step: only the
+marker positions are evaluated); the iterations after it, and so the accepted step, are exact
+Gauss–Newton steps.
 """
 
 from __future__ import annotations
