@@ -136,7 +136,7 @@ class _Linearisation(NamedTuple):
     visibility: _Visibility
     Jw: np.ndarray  # weighted marker Jacobian, (3m, nv)
     H: np.ndarray  # damped Gauss–Newton matrix J_wᵀJ_w + λI, (nv, nv)
-    factor: eigenpy.LLT  # its Cholesky factorisation
+    factor: eigenpy.LLT | None  # its Cholesky factorisation (None with constraints Φ or H not finite)
     finite: bool  # whether H is finite
 
 
@@ -295,7 +295,8 @@ class FrameSolver:
                 J_t = self.kin.task_rows(q)[1]
                 H += self.weight_scale * (J_t.T @ J_t)
             finite = bool(np.logical_and.reduce(np.isfinite(H), axis=None))
-            last = _Linearisation(ev, vis, Jw, H, eigenpy.LLT(H), finite)
+            factor = None if self.n_eq or not finite else eigenpy.LLT(H)  # else always the QP
+            last = _Linearisation(ev, vis, Jw, H, factor, finite)
         g = last.Jw.T @ e
         cost = float(e @ e)
         if tasks:
@@ -331,7 +332,7 @@ class FrameSolver:
         """The Gauss–Newton step δ and whether it is unconstrained: the minimiser −H⁻¹g (Cholesky)
         when there is no loop closure and it stays inside the box (then it is the QP's solution);
         the ProxSuite QP otherwise (bounds active, or loop closures Φ_q δ = −Φ)."""
-        if not self.n_eq and lin.factor.info() == eigenpy.ComputationInfo.Success:
+        if lin.factor is not None and lin.factor.info() == eigenpy.ComputationInfo.Success:
             dq = lin.factor.solve(g)
             dq *= -1.0
             if self._inside_box(q, dq):
