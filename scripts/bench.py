@@ -303,7 +303,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--out", type=Path, help="also write the tables to this markdown file")
     args = parser.parse_args()
     if args.quick:
-        args.speed_seconds, args.speed_runs = 10.0, 2
+        args.speed_seconds, args.speed_runs = 10.0, 1
         args.seconds, args.runs, args.scaling, args.long_runs = 3.0, 1, [1.0, 3.0, 6.0], 1
     else:
         args.speed_runs = 3
