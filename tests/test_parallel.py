@@ -10,6 +10,7 @@ from recon3d.io import read_result_csv, write_c3d
 from recon3d.model import models_dir
 from recon3d.solvers.gauss_newton import fit_trajectory
 from recon3d.solvers.parallel import MIN_CHUNK, chunk_bounds, fit_trajectory_parallel
+from recon3d.solvers.robust import RobustSettings
 from recon3d.synthetic import simulate, walking_motion
 
 RATE = 100.0
@@ -35,8 +36,9 @@ def test_chunks_match_the_serial_solve_and_see_a_jump_at_the_border(leg) -> None
     sim = simulate(kin, truth, RATE, noise_m=0.002, gaps=True, dropout=0.005, seed=6)
     positions = sim.trial.positions.copy()
     positions[560:562, 2:] = np.nan  # two frames with only two markers, in the warm-up
-    serial = fit_trajectory(kin, positions, marker_map.weights)
-    chunked = fit_trajectory_parallel(kin, positions, marker_map.weights, jobs=2)
+    robust = RobustSettings(marker_noise=0.002)  # σ given: the outlier test is the same in every chunk
+    serial = fit_trajectory(kin, positions, marker_map.weights, robust=robust)
+    chunked = fit_trajectory_parallel(kin, positions, marker_map.weights, jobs=2, robust=robust)
     assert chunk_bounds(len(positions), 2) == [(0, 600), (600, 1200)]
     assert list(chunked.failed) == list(serial.failed) and {560, 561} <= set(serial.failed)
     assert chunked.status == serial.status

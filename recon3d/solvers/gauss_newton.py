@@ -43,6 +43,7 @@ QP_BUDGET = "QP iteration budget reached"
 NON_FINITE = "residuals too large to evaluate"
 TOO_FEW = "too few visible markers"
 _REFRESH = 25  # frames between fresh measurements of the convergence rate
+_HUGE = 1e150  # [m] measured coordinates beyond this cannot be squared in double precision
 
 
 @dataclass(frozen=True)
@@ -367,6 +368,8 @@ class FrameSolver:
         chord = q0 is self._end_q  # then q0 is inside the limits already
         vis = self._visibility(visible)
         zf = np.where(visible[:, None], z, 0.0)
+        if not np.maximum.reduce(np.abs(zf), axis=None) < _HUGE:  # its squares would overflow
+            return FrameSolution(q0, 0, NON_FINITE, np.full(len(z), np.nan), np.inf)
         q = q0 if chord or not s.hard_limits else self.limits.clip(q0)
         previous_move = np.inf
         phi_history: list[float] = []

@@ -5,7 +5,10 @@ and the jump detector's running scale, both of which forget the past within a fe
 chunk after the first starts ``overlap`` frames early, from scratch; those warm-up frames settle the
 start and the scale and are then dropped. Every frame of the trial is solved by exactly one chunk,
 to the same per-frame optimum as the serial run (within the solver tolerance), and a jump at a
-chunk border is still detected (the warm-up gives the detector its history).
+chunk border is still detected (the warm-up gives the detector its history). The robust gate's
+outlier test is the same in every chunk when the marker noise σ is given; when it is estimated,
+each chunk pools its own frames, so a sample within a few per cent of the threshold can be decided
+differently than in the serial run.
 """
 
 from __future__ import annotations
