@@ -14,7 +14,6 @@ import math
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg.lapack import dpotrf, dtrtrs
 
 SPREAD = math.sqrt(3.0)
 POINT_WEIGHT = 1.0 / 6.0
@@ -26,7 +25,10 @@ MEAN_ITERATIONS = 10
 
 def cholesky(P: np.ndarray) -> np.ndarray:
     """Lower Cholesky factor of the symmetric part of P, with a growing diagonal jitter if needed.
-    (LAPACK is called directly: the matrices are small and the call overhead is the cost.)"""
+    (LAPACK is called directly: the matrices are small and the call overhead is the cost; imported
+    here, as scipy.linalg costs a quarter of a second of the command line's start.)"""
+    from scipy.linalg.lapack import dpotrf
+
     P = 0.5 * (P + P.T)
     chol, info = dpotrf(P, lower=1)
     jitter = 1e-12 * max(float(np.trace(P)) / len(P), 1e-300)
@@ -44,6 +46,8 @@ def kalman(
     """Kalman correction of a state with covariance ``cov``: state–measurement cross covariance
     ``cross``, innovation and its covariance ``S``. Returns the correction K·innovation, the corrected
     covariance cov − K S Kᵀ, the normalised innovation squared and log det S (K = cross S⁻¹)."""
+    from scipy.linalg.lapack import dtrtrs
+
     chol = cholesky(S)
     W = dtrtrs(chol, np.column_stack([cross.T, innovation]), lower=1)[0]
     half_gain, white = W[:, :-1].T, W[:, -1]
