@@ -328,7 +328,12 @@ def test_truncated_c3d(tmp_path: Path, keep: int) -> None:
         read_c3d(path)
 
 
-@pytest.mark.parametrize("offset, value", [(540, 248), (700, 244), (1016, 255), (1086, 128)])
+@pytest.mark.parametrize(
+    "offset, value",
+    # ezc3d 1.7.2 segfaults (the first four, 734) or never finishes (516: no POINT group; 794: an
+    # ANALOG:RATE of 1e9) on these; the Python validation must reject them first.
+    [(540, 248), (700, 244), (1016, 255), (1086, 128), (516, 6), (734, 4), (794, 78)],
+)
 def test_corrupt_parameter_section(tmp_path: Path, offset: int, value: int) -> None:
     """Single-byte corruptions that make ezc3d 1.7.2 segfault: read_c3d must survive them."""
     path = tmp_path / "c.c3d"

@@ -31,6 +31,7 @@ NON_MARKER_GROUPS = (
 _UNLABELLED = re.compile(r"\*\d+")
 _BLOCK = 512
 _MAX_WORD = 0xFFFF  # largest frame number of the header and of an integer POINT:FRAMES
+_MAX_ANALOG_RATIO = 10_000  # analog samples per point frame accepted (real systems: ≤ a few 100)
 _PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
 
 
@@ -68,7 +69,7 @@ def _header_frames(path: Path) -> int:
 #: Parameters whose first value ezc3d reads unchecked (a crash when there is none).
 _REQUIRED_VALUES = (
     ("POINT", ("USED", "FRAMES", "SCALE", "RATE", "DATA_START")),
-    ("ANALOG", ("USED", "RATE")),
+    ("ANALOG", ("USED", "RATE", "GEN_SCALE")),
     ("ROTATION", ("USED", "DATA_START", "RATE", "RATIO")),
 )
 
@@ -80,12 +81,12 @@ def _parameter_section(data: bytes, start: int, order: str, end: int) -> dict | 
     dimensions and values, then a description). Every record must lie before ``end`` and be
     followed directly by the next one, as ezc3d assumes; parameters must belong to a group.
 
-    Returns ``{(group, name): (value count, first int16 value or None)}`` of the parameters, or
+    Returns ``{(group, name): (value count, first int16 or Intel float value or None)}``, or
     None if the section is corrupt (ezc3d would crash on it or read it for ever).
     """
     int16 = struct.Struct(f"{order}h")
     groups: dict[int, str] = {}
-    counts: dict[tuple[int, str], tuple[int, int | None]] = {}
+    counts: dict[tuple[int, str], tuple[int, float | None]] = {}
     pos = start + 4
     while True:
         if pos + 2 > end:
@@ -113,7 +114,11 @@ def _parameter_section(data: bytes, start: int, order: str, end: int) -> dict | 
                 return None
             record_end = values_end + 1 + data[values_end]
             # A character parameter's first dimension is the length of its strings.
-            first = int16.unpack_from(data, values_end - 2 * count)[0] if kind == 2 and count else None
+            first: float | None = None
+            if kind == 2 and count:
+                first = int16.unpack_from(data, values_end - 2 * count)[0]
+            elif kind == 4 and count and order == "<" and data[start + 3] == 84:  # Intel floats
+                first = struct.unpack_from("<f", data, values_end - 4 * count)[0]
             counts[(group, name)] = (math.prod(dims[1:]) if kind == -1 else count, first)
         if record_end > end:
             return None
@@ -122,7 +127,7 @@ def _parameter_section(data: bytes, start: int, order: str, end: int) -> dict | 
         if name_end + offset != record_end:
             return None
         pos = record_end
-    if any(group not in groups for group, _ in counts):
+    if any(group not in groups for group, _ in counts) or "POINT" not in groups.values():
         return None
     named = {(groups[g], name): value for (g, name), value in counts.items()}
     for group, names in _REQUIRED_VALUES:
@@ -130,6 +135,11 @@ def _parameter_section(data: bytes, start: int, order: str, end: int) -> dict | 
             return None
     ratio = named.get(("ROTATION", "RATIO"), (1, None))[1]  # ezc3d loops for ever when negative
     if ratio is not None and ratio < 0:
+        return None
+    # ezc3d sizes the analog block from ANALOG:RATE / POINT:RATE: an absurd ratio never finishes.
+    analog = named.get(("ANALOG", "RATE"), (1, None))[1]
+    point = named.get(("POINT", "RATE"), (1, None))[1]
+    if analog is not None and not (0 <= analog <= _MAX_ANALOG_RATIO * max(point or 0.0, 1.0)):
         return None
     return named
 
