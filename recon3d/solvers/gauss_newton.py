@@ -651,9 +651,15 @@ def _sweep(solver: FrameSolver, positions: np.ndarray, visible: np.ndarray, enou
     found the right one. Returns the frames replaced (n,)."""
     step = order.step
     changed = np.zeros(len(Q), dtype=bool)
+    finite = np.isfinite(residuals)
+    count = finite.sum(axis=1)
+    squares = np.where(finite, residuals, 0.0) ** 2
+    rms = np.sqrt(squares.sum(axis=1) / np.maximum(count, 1))
+    # Only a failed frame or one above restart_rms can be re-solved: the rest are skipped at once.
+    needs = candidates & enough & ((rms > solver.settings.restart_rms) | (count == 0))
     for k in order:
         j = k - step
-        if not (candidates[k] and enough[k] and status[j] == CONVERGED) or status[k] == TOO_FEW:
+        if not needs[k] or status[j] != CONVERGED or status[k] == TOO_FEW:
             continue
         rms_j = float(np.sqrt(np.nanmean(residuals[j] ** 2)))
         if status[k] == CONVERGED:

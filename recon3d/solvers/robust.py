@@ -257,13 +257,17 @@ class RobustGate:
             self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
 
-    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[int, np.ndarray]:
-        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) for the markers ``used``."""
-        entry = (frame, M * (self.weights / self.threshold)[:, None, None])
+    def _keep_screen(
+        self, used: np.ndarray, M: np.ndarray, frame: int
+    ) -> tuple[int, np.ndarray, np.ndarray]:
+        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) for the markers ``used``, and their
+        largest eigenvalues (m,): eᵀ M e ≤ λ_max |e|² bounds each statistic by a residual norm."""
+        scaled = M * (self.weights / self.threshold)[:, None, None]
+        entry = (frame, scaled, np.linalg.eigvalsh(scaled)[:, -1])
         self._screen[used.tobytes()] = entry
         return entry
 
-    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray] | None:
+    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray, np.ndarray] | None:
         """The screen's matrices for ``used``: kept, or from the last exact statistics' hat blocks
         (downdated to fewer markers; no kinematics evaluation)."""
         entry = self._screen.get(used.tobytes())
@@ -286,6 +290,10 @@ class RobustGate:
         entry = None if sigma2 is None else self._screen_for(used)
         if entry is None:
             return False
+        # The solver's residual norms bound every statistic (λ_max |e|²): most clean frames pass
+        # here without evaluating the markers again.
+        if float(np.max(entry[2] * np.where(used, sol.residuals, 0.0) ** 2)) <= sigma2:
+            return True
         e = np.where(used[:, None], z - self.kin.marker_positions(sol.q), 0.0)
         return bool(np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2)
 
