@@ -37,7 +37,20 @@ FAILED = [*range(0, 4), *range(25, 29), *range(56, 60)]  # no marker at all: sta
 ABSENT = ["LMEL", "RMEL", "LMC5", "RMC5"]  # map markers the trial never has
 # A new viewer each time (not the one listening on the default port), 640x400 points (the
 # screenshot has twice as many pixels each way).
-_SCREENSHOT = ["--new", "--window-size", "640x400", "--screenshot-to"]
+_SCREENSHOT = ["--window-size", "640x400", "--screenshot-to"]
+_PORTS: set[int] = set()  # viewer server ports handed out (viewers run side by side)
+
+
+def _viewer_port() -> int:
+    """A free TCP port for one viewer's own server, never one handed out before: viewers started
+    together with ``--new`` race for the same port ("Address already in use")."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _PORTS:
+            _PORTS.add(port)
+            return port
 
 
 def _rerun() -> Path:
@@ -123,7 +136,8 @@ def recordings(tmp_path_factory) -> dict[str, Path]:
 
 def _screenshot(display: str, rrd: Path, png: Path) -> subprocess.Popen:
     """``rerun RRD --screenshot-to PNG`` on ``display``, started (stderr piped as text)."""
-    return subprocess.Popen([str(_rerun()), str(rrd), *_SCREENSHOT, str(png)],
+    return subprocess.Popen([str(_rerun()), str(rrd), "--port", str(_viewer_port()), *_SCREENSHOT,
+                             str(png)],
                             env={**os.environ, "DISPLAY": display}, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
 
@@ -191,9 +205,7 @@ def viewer(display):
     """A viewer in a 1200x750 window of the X server, driven through rerun's viewer API."""
     from rerun.experimental import ViewerClient
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _viewer_port()
     process = subprocess.Popen([str(_rerun()), "--port", str(port), "--window-size", "1200x750",
                                 "--hide-welcome-screen"], env={**os.environ, "DISPLAY": display},
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
