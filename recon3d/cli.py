@@ -367,11 +367,13 @@ def _static_pose(value: str | None) -> dict[str, float] | None:
         return {}
     import yaml
 
+    from .markers import MapLoader
+
     path = Path(value)
     if not path.is_file():
         raise Recon3dError(f"--static-pose {value}: not 'zero' and no such file")
-    try:
-        doc = yaml.safe_load(path.read_text())
+    try:  # the marker maps' loader: duplicate keys are errors, YAML 1.2 numbers (1e-3) are numbers
+        doc = yaml.load(path.read_text(encoding="utf-8-sig"), Loader=MapLoader)  # noqa: S506
     except yaml.YAMLError as exc:
         raise Recon3dError(f"--static-pose {path}: malformed YAML ({exc})") from None
     doc = doc.get("coordinates", doc) if isinstance(doc, dict) else doc

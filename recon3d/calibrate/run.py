@@ -18,7 +18,7 @@ from ..exceptions import Recon3dError, suggest
 from ..kinematics import Kinematics
 from ..limits import JointLimits
 from ..markers import MarkerMap, MarkerSpec
-from ..model import Skeleton
+from ..model import Skeleton, frame_id
 from ..pipeline import measured_in_map_order
 from ..preflight import match_markers, require_markers
 from ..trial import Trial
@@ -190,7 +190,7 @@ def _check_observable(skeleton: Skeleton, marker_map: MarkerMap, seen: np.ndarra
     model = skeleton.model
     covered = np.zeros(model.njoints, dtype=bool)
     for spec in np.array(marker_map.markers, dtype=object)[seen]:
-        j = model.frames[int(model.getFrameId(spec.frame))].parentJoint
+        j = model.frames[frame_id(model, spec.frame)].parentJoint
         while j > 0:
             covered[j] = True
             j = model.parents[j]
@@ -206,21 +206,25 @@ def _check_observable(skeleton: Skeleton, marker_map: MarkerMap, seen: np.ndarra
 def _place_unpositioned(kin: Kinematics, markers: list[MarkerSpec], Qs: list[np.ndarray],
                         measured: list[np.ndarray]) -> list[MarkerSpec]:
     """Markers without a map position get the mean of their measured positions in their frame."""
-    out = []
-    for m, spec in enumerate(markers):
-        if np.all(np.isfinite(spec.position)):
-            out.append(spec)
-            continue
-        fid = int(kin.model.getFrameId(spec.frame))
-        local = []
-        for Q, Z in zip(Qs, measured, strict=True):
-            for q, z in zip(Q, Z[:, m], strict=True):
-                if np.all(np.isfinite(q)) and np.all(np.isfinite(z)):
-                    pin.framesForwardKinematics(kin.model, kin.data, q)
-                    local.append(kin.data.oMf[fid].actInv(z))
-        if not local:
+    missing = [m for m, spec in enumerate(markers) if not np.all(np.isfinite(spec.position))]
+    if not missing:
+        return list(markers)
+    fids = {m: frame_id(kin.model, markers[m].frame) for m in missing}
+    local: dict[int, list[np.ndarray]] = {m: [] for m in missing}
+    for Q, Z in zip(Qs, measured, strict=True):
+        for q, z in zip(Q, Z, strict=True):  # one forward kinematics per frame for every marker
+            seen = [m for m in missing if np.all(np.isfinite(z[m]))]
+            if not seen or not np.all(np.isfinite(q)):
+                continue
+            pin.framesForwardKinematics(kin.model, kin.data, q)
+            for m in seen:
+                local[m].append(kin.data.oMf[fids[m]].actInv(z[m]))
+    out = list(markers)
+    for m in missing:
+        spec = markers[m]
+        if not local[m]:
             raise Recon3dError(f"marker {spec.name}: no position in the map and never seen")
-        out.append(MarkerSpec(spec.name, spec.frame, np.mean(local, axis=0), spec.weight, spec.fixed))
+        out[m] = MarkerSpec(spec.name, spec.frame, np.mean(local[m], axis=0), spec.weight, spec.fixed)
     return out
 
 

@@ -20,7 +20,7 @@ import pinocchio as pin
 
 from ..exceptions import Recon3dError
 from ..markers import MarkerMap
-from ..model import ROOT_JOINT, Skeleton
+from ..model import ROOT_JOINT, Skeleton, frame_id
 from .urdf_writer import read_urdf_xml, scaled_urdf
 
 
@@ -136,7 +136,7 @@ class ScalableModel:
         self.marker_map = marker_map
         model = skeleton.model
         self.xml = read_urdf_xml(Path(skeleton.urdf))
-        frame_ids = [int(model.getFrameId(m.frame)) for m in marker_map.markers]
+        frame_ids = [frame_id(model, m.frame) for m in marker_map.markers]
         self.marker_link = [frame_link(model, f) for f in frame_ids]
         self.segments = find_segments(self.xml, set(self.marker_link))
         free = skeleton.root == "free"

@@ -12,10 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..kinematics import Kinematics
-from ..limits import JointLimits
 from ..solvers.blas import one_blas_thread
-from ..solvers.gauss_newton import (FrameSolver, GNSettings, initial_configuration,
-                                     start_configurations)
+from ..solvers.gauss_newton import FrameSolver, GNSettings, initial_configuration, start_configurations
 
 # A few iterations per frame: the joint solve refines every pose with the calibrated model.
 _SETTINGS = GNSettings(max_iterations=12, relative_tolerance=5e-2)
@@ -30,8 +28,8 @@ def _fit_rms(kin: Kinematics, q: np.ndarray, z: np.ndarray, w: np.ndarray) -> fl
 def _starts(kin: Kinematics, z: np.ndarray, visible: np.ndarray, rng: np.random.Generator,
             n_random: int) -> list[np.ndarray]:
     seed = int(rng.integers(1 << 31))
-    return [initial_configuration(kin, z, visible),
-            *start_configurations(kin, z, visible, n_random + 1, seed)]
+    root = initial_configuration(kin, z, visible)
+    return [root, *start_configurations(kin, z, visible, n_random + 1, seed, root)]
 
 
 class PoseTracker:
@@ -41,7 +39,6 @@ class PoseTracker:
         self.kin = kin
         self.weights = np.asarray(weights, dtype=float)
         self.solver = FrameSolver(kin, weights, _SETTINGS)
-        self.limits = JointLimits.from_model(kin.model)
         self.rng = np.random.default_rng(seed)
         self.restarts = restarts
 
@@ -78,8 +75,9 @@ class PoseTracker:
                 q, r = self.solve_from([prev], z, vis)
                 typical = float(np.median(recent[-20:]))
                 if r > 2.0 * typical + 0.005:  # much worse than its predecessors: a bad basin?
-                    starts = [prev, *_starts(self.kin, z, vis, self.rng, self.restarts)]
-                    q, r = self.solve_from(starts, z, vis)
+                    q2, r2 = self.solve_from(_starts(self.kin, z, vis, self.rng, self.restarts), z, vis)
+                    if r2 < r:
+                        q, r = q2, r2
             else:
                 starts = _starts(self.kin, z, vis, self.rng, self.restarts)
                 q, r = self.solve_from(starts, z, vis)

@@ -63,15 +63,6 @@ def _axis_transform(axis: Axis, value: float) -> pin.SE3:
     return pin.SE3(np.eye(3), axis.axis * value)
 
 
-def joint_transform(joint: Joint, values: dict[str, float]) -> pin.SE3:
-    """X_FM of an OpenSim joint at coordinate ``values`` (independent evaluation, for checks)."""
-    M = pin.SE3.Identity()
-    for axis in joint.axes:
-        x = values[axis.coordinates[0]] if axis.coordinates else 0.0
-        M = M * _axis_transform(axis, axis.function.value(x))
-    return M
-
-
 def _is_free(joint: Joint) -> bool:
     """A joint with three identity translations and three identity orthonormal rotations."""
     coords = {c.name: c for c in joint.coordinates}

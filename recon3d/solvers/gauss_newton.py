@@ -461,11 +461,12 @@ def initial_configuration(kin: Kinematics, z: np.ndarray, visible: np.ndarray) -
 
 
 def start_configurations(kin: Kinematics, z: np.ndarray, visible: np.ndarray, count: int,
-                         seed: int = 0) -> list[np.ndarray]:
-    """``count`` more start poses after ``initial_configuration``, the root placed the same way:
-    the joints at mid-range, then seeded random joint angles in the middle half of their ranges."""
+                         seed: int = 0, root: np.ndarray | None = None) -> list[np.ndarray]:
+    """``count`` more start poses after ``initial_configuration`` (``root``, when already
+    computed), the root placed the same way: the joints at mid-range, then seeded random joint
+    angles in the middle half of their ranges."""
     limits = JointLimits.from_model(kin.model)
-    root = initial_configuration(kin, z, visible)
+    root = initial_configuration(kin, z, visible) if root is None else root
     rng = np.random.default_rng(seed)
     starts = []
     for k in range(count):
@@ -661,20 +662,17 @@ def _sweep(solver: FrameSolver, positions: np.ndarray, visible: np.ndarray, enou
         j = k - step
         if not needs[k] or status[j] != CONVERGED or status[k] == TOO_FEW:
             continue
-        rms_j = float(np.sqrt(np.nanmean(residuals[j] ** 2)))
-        if status[k] == CONVERGED:
-            rms_k = float(np.sqrt(np.nanmean(residuals[k] ** 2)))
-            if rms_k <= max(solver.settings.restart_rms, rms_j):
-                continue
+        if status[k] == CONVERGED and rms[k] <= max(solver.settings.restart_rms, rms[j]):
+            continue
         solver.reset()
         sol = solver.solve(Q[j], positions[k], visible[k])
         if sol.status != CONVERGED:  # once more with a QP that carries nothing over
             sol = FrameSolver(solver.kin, weights, solver.settings).solve(Q[j], positions[k], visible[k])
         if sol.status != CONVERGED or not solver.observable(sol.q, visible[k]):
             continue
-        rms = float(np.sqrt(np.nanmean(sol.residuals ** 2)))
-        if status[k] != CONVERGED or rms < rms_k:
+        if status[k] != CONVERGED or _rms(sol) < rms[k]:
             Q[k], status[k], iterations[k], residuals[k] = sol.q, CONVERGED, sol.iterations, sol.residuals
+            rms[k] = _rms(sol)
             changed[k] = True
     solver.reset()
     return changed
