@@ -1,89 +1,105 @@
-"""Robust reconstruction on real trials: what is left out, which labels are exchanged back, and the
-joint angles with and without it (``--robust on`` vs ``off``), as a table and a figure.
+"""Robust reconstruction on real trials after subject calibration: what is left out, which labels
+are exchanged back, and the joint angles with and without it (robust on vs ``--robust off``), as a
+table and a figure.
 
     python scripts/robust_real.py [--data /work/shared/data/c3d] [--figure docs/robust_real.png]
 
-The trials are kineticstoolkit's tennis serve and pycgm's stair-descent movement trial, fitted with
-the bundled full body (``--urdf human``, its default map) by Gauss–Newton. The model is not scaled
-to the subjects (no calibration yet), so the marker residuals are tens of millimetres and σ, the
-noise the gate measures against, is estimated from them.
+The trials are kineticstoolkit's tennis serve and pycgm's stair-descent movement trial. The bundled
+full body (``human``, its default map) is first calibrated to each subject as
+``scripts/calibrate_real.py`` does: on pycgm's static trial for the stair descent, on the first half
+of the serve (motion only, the serve has no static trial). The calibrated model then fits the whole
+trial by Gauss–Newton with the gate on (σ estimated from the residuals) and off. The generic model's
+rows (no calibration) are printed too, for comparison.
 """
 
 from __future__ import annotations
 
-import argparse
-from collections import Counter
-from pathlib import Path
+import os
 
-import matplotlib
+for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from collections import Counter  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from recon3d.calibrate.run import calibrate  # noqa: E402
 from recon3d.io import read_trial  # noqa: E402
 from recon3d.markers import load_marker_map  # noqa: E402
 from recon3d.model import default_map_path, load_skeleton, resolve_urdf  # noqa: E402
 from recon3d.pipeline import FitResult, run_fit  # noqa: E402
 from recon3d.solvers.robust import RobustSettings  # noqa: E402
+from recon3d.trial import Trial  # noqa: E402
 
-TRIALS = {
-    "tennis serve": "kineticstoolkit/kinematics_tennis_serve.c3d",
-    "stair descent": "pycgm/Movement_trial.c3d",
-}
+SERVE = "kineticstoolkit/kinematics_tennis_serve.c3d"
+MOVEMENT, STATIC = "pycgm/Movement_trial.c3d", "pycgm/Static_trial.c3d"
 JOINTS = ("right_shoulder_Z", "right_elbow_Z", "right_hip_Z", "right_knee_Z", "left_knee_Z")
+HEADER = ("| trial | model | frames | failed (on / off) | samples left out | most left out | worst "
+          "left out (frame: mm, σ) | swaps undone (frames) | σ mm | marker RMS mm (on / off) | "
+          "joint-angle change median / max |\n|---|---|---|---|---|---|---|---|---|---|---|")
 
 
-def _summary(name: str, on: FitResult, off: FitResult) -> str:
-    """One markdown table row: frames, failed (on/off), samples left out, the most flagged markers,
-    swaps, marker RMS (on/off), frames/s (on/off), largest joint-angle difference."""
-    names = on.kin.marker_map.names
-    samples = int(np.isfinite(on.measured).all(axis=2).sum())
-    per_marker = Counter(names[o.marker] for o in on.outliers).most_common(3)
-    swaps = ", ".join(f"{names[s.markers[0]]}↔{names[s.markers[1]]} {s.first}–{s.last}"
-                      for s in on.swaps) or "none"
-    both = np.isfinite(on.q).all(axis=1) & np.isfinite(off.q).all(axis=1)
-    diff = np.degrees(np.abs(_angles(on)[both] - _angles(off)[both]))
-    rms = [1000 * np.sqrt(np.nanmean(r.residuals**2)) for r in (on, off)]
-    fps = [r.trial.n_frames / r.solve_seconds for r in (on, off)]
-    return (
-        f"| {name} | {on.trial.n_frames} | {len(on.failed)} / {len(off.failed)} | "
-        f"{len(on.outliers)} ({100 * len(on.outliers) / samples:.2f} %) | "
-        f"{', '.join(f'{m} {c}' for m, c in per_marker) or 'none'} | {swaps} | "
-        f"{rms[0]:.1f} / {rms[1]:.1f} | {fps[0]:.0f} / {fps[1]:.0f} | "
-        f"{np.median(diff):.2f}° / {diff.max():.1f}° |"
-    )
+def first_half(trial: Trial) -> Trial:
+    """The first half of a trial (the serve's calibration frames)."""
+    n = trial.n_frames // 2
+    return Trial(trial.labels, trial.time[:n], trial.positions[:n], f"{trial.source} [first half]")
 
 
-def _angles(result: FitResult) -> np.ndarray:
+def angles(result: FitResult) -> np.ndarray:
     """The ``JOINTS`` angles [rad] (n, len(JOINTS)), their q columns."""
     return result.q[:, [result.skeleton.q_names.index(j) for j in JOINTS]]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", default="/work/shared/data/c3d", help="folder of the C3D samples")
-    parser.add_argument("--figure", default="docs/robust_real.png")
-    args = parser.parse_args()
-    urdf = resolve_urdf("human")
-    skeleton = load_skeleton(urdf)
-    marker_map = load_marker_map(default_map_path(urdf, "human"))
-    fits = {}
-    for name, path in TRIALS.items():
-        trial = read_trial(Path(args.data) / path)
-        fits[name] = [run_fit(skeleton, marker_map, trial, robust=RobustSettings(enabled=enabled))
-                      for enabled in (True, False)]
-    print("| trial | frames | failed (on / off) | samples left out | most left out | swaps "
-          "undone (frames) | marker RMS mm (on / off) | frames/s (on / off) | "
-          "joint-angle change median / max |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, (on, off) in fits.items():
-        print(_summary(name, on, off))
+def sigma_mm(result: FitResult) -> float:
+    """σ [mm] of a unit-weight marker from the gate's kept residuals (pooled, dof-corrected)."""
+    from recon3d.uncertainty import estimate_marker_noise
 
-    fig, axes = plt.subplots(len(JOINTS), len(TRIALS), figsize=(12, 2.2 * len(JOINTS)), sharex="col")
+    return 1000 * estimate_marker_noise(result.gn, result.kin.marker_map.weights, result.kin.nv)
+
+
+def row(name: str, model: str, on: FitResult, off: FitResult) -> str:
+    """One markdown table row (see ``HEADER``)."""
+    names = on.kin.marker_map.names
+    samples = int(np.isfinite(on.measured).all(axis=2).sum())
+    per_marker = Counter(names[o.marker] for o in on.outliers).most_common(3)
+    worst = sorted(on.outliers, key=lambda o: -o.residual_m)[:3]
+    swaps = ", ".join(f"{names[s.markers[0]]}↔{names[s.markers[1]]} {s.first}–{s.last}"
+                      for s in on.swaps) or "none"
+    both = np.isfinite(on.q).all(axis=1) & np.isfinite(off.q).all(axis=1)
+    diff = np.degrees(np.abs(angles(on)[both] - angles(off)[both]))
+    rms = [1000 * np.sqrt(np.nanmean(r.residuals**2)) for r in (on, off)]
+    return (
+        f"| {name} | {model} | {on.trial.n_frames} | {len(on.failed)} / {len(off.failed)} | "
+        f"{len(on.outliers)} ({100 * len(on.outliers) / samples:.2f} %) | "
+        f"{', '.join(f'{m} {c}' for m, c in per_marker) or 'none'} | "
+        f"{', '.join(f'{names[o.marker]} {o.frame}: {1000 * o.residual_m:.0f}, {o.residual_sigma:.0f}' for o in worst) or 'none'} | "
+        f"{swaps} | {sigma_mm(on):.1f} | {rms[0]:.1f} / {rms[1]:.1f} | "
+        f"{np.median(diff):.2f}° / {diff.max():.1f}° |"
+    )
+
+
+def fit_pair(skeleton, marker_map, trial: Trial) -> tuple[FitResult, FitResult]:
+    """Gauss–Newton with the gate on and off."""
+    return tuple(run_fit(skeleton, marker_map, trial, robust=RobustSettings(enabled=enabled))
+                 for enabled in (True, False))
+
+
+def figure(fits: dict[str, tuple[FitResult, FitResult]], path: str) -> None:
+    """Joint angles robust vs ``--robust off`` per trial (columns), frames with a sample left out
+    ticked at the bottom, swapped stretches shaded."""
+    fig, axes = plt.subplots(len(JOINTS), len(fits), figsize=(12, 2.2 * len(JOINTS)), sharex="col")
     for c, (name, (on, off)) in enumerate(fits.items()):
         time = on.trial.time - on.trial.time[0]
-        a_on, a_off = np.degrees(_angles(on)), np.degrees(_angles(off))
+        a_on, a_off = np.degrees(angles(on)), np.degrees(angles(off))
         flagged = np.zeros(on.trial.n_frames, bool)
         flagged[[o.frame for o in on.outliers]] = True
         for r, joint in enumerate(JOINTS):
@@ -93,14 +109,43 @@ def main() -> None:
             low, high = ax.get_ylim()
             ax.vlines(time[flagged], low, low + 0.04 * (high - low), color="k", lw=0.5,
                       label="frame with a sample left out")
+            for s in on.swaps:
+                ax.axvspan(time[s.first], time[s.last], color="tab:orange", alpha=0.25, lw=0)
             ax.set_ylim(low, high)
             ax.set_ylabel(f"{joint} [°]", fontsize=8)
             if r == 0:
-                ax.set_title(f"{name} ({on.trial.n_frames} frames, {on.trial.rate:g} Hz)")
+                ax.set_title(f"{name}, calibrated ({on.trial.n_frames} frames, {on.trial.rate:g} Hz)",
+                             fontsize=9)
         axes[-1, c].set_xlabel("time [s]")
     axes[0, 0].legend(fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(args.figure, dpi=110)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="/work/shared/data/c3d", help="folder of the C3D samples")
+    parser.add_argument("--figure", default="docs/robust_real.png")
+    args = parser.parse_args()
+    data = Path(args.data)
+    urdf = resolve_urdf("human")
+    skeleton = load_skeleton(urdf)
+    marker_map = load_marker_map(default_map_path(urdf, "human"))
+    serve, movement = read_trial(data / SERVE), read_trial(data / MOVEMENT)
+    calibrations = {
+        "tennis serve": (serve, [first_half(serve)], None, "first half of the serve"),
+        "stair descent": (movement, [read_trial(data / STATIC)], 0, "Static_trial.c3d"),
+    }
+    rows, fits = [], {}
+    for name, (trial, trials, static, used) in calibrations.items():
+        cal = calibrate(skeleton, marker_map, trials, static=static)
+        print(f"{name}: calibrated on {used} in {cal.seconds:.1f} s", flush=True)
+        fits[name] = fit_pair(cal.skeleton(), cal.marker_map, trial)
+        rows.append(row(name, "calibrated", *fits[name]))
+        rows.append(row(name, "generic", *fit_pair(skeleton, marker_map, trial)))
+        print(rows[-2], rows[-1], sep="\n", flush=True)
+    print(HEADER, *rows, sep="\n")
+    figure(fits, args.figure)
     print(f"wrote {args.figure}")
 
 

@@ -287,3 +287,70 @@ def test_leverage_of_markers_that_do_not_fix_every_coordinate() -> None:
     P = A @ np.linalg.inv(A.T @ A) @ A.T  # the hat matrix of the coordinates that are seen
     blocks = np.array([P[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(5)])
     np.testing.assert_allclose(hat, blocks, atol=1e-10)
+
+
+def _leg_with_tasks(leg) -> tuple[Kinematics, np.ndarray]:
+    """The leg with two coordinate tasks (ankle, subtalar) and marker weights averaging 4 (the
+    solver's weight_scale is 1/4: markers and tasks must then both be scaled by it)."""
+    import yaml
+
+    from recon3d.markers import marker_map_from_dict
+
+    doc = yaml.safe_load((models_dir() / "leg.yaml").read_text())
+    for k, spec in enumerate(doc["markers"].values()):
+        spec["weight"] = 2.0 if k % 2 else 6.0
+    doc["coordinates"] = {"subtalar_angle_r": {"value": 0.0, "weight": 0.2},
+                          "ankle_angle_r": {"value": 0.1, "weight": 0.5}}
+    marker_map = marker_map_from_dict(doc, "leg with tasks")
+    assert abs(np.mean(marker_map.weights) - 4.0) < 0.3
+    return Kinematics(leg[0], marker_map), marker_map.weights
+
+
+def test_gate_hat_matrix_is_the_solvers_normal_matrix(leg) -> None:
+    """With coordinate tasks and marker weights not averaging 1, the gate's AᵀA (weighted marker
+    rows of the markers used and the task rows) equals the solver's Gauss–Newton matrix H without
+    its damping, to 1e-9."""
+    from recon3d.solvers.gauss_newton import GNSettings
+    from recon3d.solvers.robust import RobustGate
+
+    kin, weights = _leg_with_tasks(leg)
+    truth = walking_motion(kin.skeleton, 0.5, RATE, seed=11)
+    z = simulate(kin, truth, RATE, noise_m=SIGMA, seed=12).trial.positions[20]
+    solver = FrameSolver(kin, weights, GNSettings(damping=0.0))
+    assert abs(solver.weight_scale - 1.0 / np.mean(weights)) < 1e-12
+    used = np.ones(kin.n_markers, bool)
+    used[3] = False
+    sol = solver.solve(truth[20], z, used)
+    assert sol.status == CONVERGED
+    gate = RobustGate(solver, RobustSettings(marker_noise=SIGMA))
+    gate._statistics(sol.q, z, used, ~used)
+    leverage = gate._leverage[1]
+    A = np.vstack([leverage.J[used].reshape(-1, kin.nv), leverage.tasks])
+    H = solver._normal_equations(sol.q, kin.evaluate(sol.q), solver._visibility(used), z)[0].H
+    np.testing.assert_allclose(A.T @ A + 1e-12 * np.eye(kin.nv), H, rtol=0, atol=1e-9)
+
+
+def test_statistic_with_coordinate_tasks_equals_leave_one_out(leg) -> None:
+    """With coordinate tasks weighted as strongly as the foot markers, a foot marker's leave-one-out
+    statistic at the fit with every marker equals its predicted-residual statistic at the fit
+    without it (the identity holds only when the gate weighs the tasks as the solver does)."""
+    from recon3d.solvers.robust import RobustGate
+
+    kin, weights = _leg_with_tasks(leg)
+    truth = walking_motion(kin.skeleton, 1.0, RATE, seed=13)
+    positions = simulate(kin, truth, RATE, noise_m=SIGMA, seed=14).trial.positions
+    solver = FrameSolver(kin, weights)
+    gate = RobustGate(solver, RobustSettings(marker_noise=SIGMA))
+    everyone = np.ones(kin.n_markers, bool)
+    i = kin.marker_map.names.index("RMT5")
+    without = everyone.copy()
+    without[i] = False
+    ratios = []
+    for k in (10, 40, 70):
+        full = solver.solve(truth[k], positions[k], everyone)
+        left = solver.solve(truth[k], positions[k], without)
+        assert full.status == left.status == CONVERGED
+        t_full = gate._statistics(full.q, positions[k], everyone, ~everyone)[0][i]
+        t_left = gate._statistics(left.q, positions[k], without, ~without)[0][i]
+        ratios.append(t_left / t_full)
+    np.testing.assert_allclose(ratios, 1.0, atol=0.01)

@@ -102,14 +102,15 @@ class FrameDecision:
 
 
 def weighted_jacobian(
-    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray
+    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray, weight_scale: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Model markers (m, 3) [m], the weighted marker Jacobian W^½ J N (m, 3, d) and the
-    coordinate-task rows J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
-    identity without them)."""
+    coordinate-task rows √s J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
+    identity without them). With the solver's ``sqrt_w`` and ``weight_scale`` s (``FrameSolver``:
+    markers and tasks both scaled by s), AᵀA is its normal matrix H without the damping."""
     ev = kin.evaluate(q)
     J = ev.marker_jacobian * sqrt_w[:, None, None]
-    tasks = kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
+    tasks = math.sqrt(weight_scale) * kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
     if len(ev.phi):
         N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
         J, tasks = J @ N, tasks @ N
@@ -178,6 +179,7 @@ def marker_statistics(
     used: np.ndarray,
     tested: np.ndarray,
     sqrt_w: np.ndarray,
+    weight_scale: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Leverage]:
     """Unnormalised statistics σ² t (m,) [m²] and residual norms (m,) [m] at ``q``: leave-one-out for
     the ``used`` markers, predicted residual for the ``tested`` ones left out; NaN elsewhere. Also
@@ -189,9 +191,10 @@ def marker_statistics(
         z: measured markers [m], world frame, (m, 3).
         used: (m,) bool, markers the solution used.
         tested: (m,) bool, markers left out to be tested.
-        sqrt_w: √ of the marker weights (m,).
+        sqrt_w: √ of the marker weights (m,), as the solver scales them.
+        weight_scale: the solver's scale of the coordinate-task weights (``FrameSolver.weight_scale``).
     """
-    markers, J, tasks = weighted_jacobian(kin, q, sqrt_w)
+    markers, J, tasks = weighted_jacobian(kin, q, sqrt_w, weight_scale)
     leverage = Leverage(J, tasks, used)
     M = statistic_matrices(leverage.hat, used, tested)
     e = (z - markers) * sqrt_w[:, None]
@@ -250,7 +253,8 @@ class RobustGate:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
         of a frame without left-out markers, are kept for the screen."""
-        stat, res, M, leverage = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w)
+        stat, res, M, leverage = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w,
+                                                   self.solver.weight_scale)
         leverage.q = q
         self._leverage = (self._frame, leverage)
         if not tested.any():
