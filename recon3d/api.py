@@ -237,8 +237,7 @@ class Fit:
         """A C3D of the model's markers at the solution (NaN frames are missing samples)."""
         from .io import write_c3d
 
-        kin = self.result.kin
-        write_c3d(path, kin.marker_map.names, self.time, kin.marker_trajectory(self.q))
+        write_c3d(path, self.result.kin.marker_map.names, self.time, self.result.model_markers)
 
     def write_corrected_c3d(self, path: str | os.PathLike) -> None:
         """A C3D of the measured markers with label swaps undone and left-out samples replaced by
@@ -248,7 +247,7 @@ class Fit:
 
         r = self.result
         write_c3d(path, r.kin.marker_map.names, self.time,
-                  corrected_markers(r.measured, r.swaps, r.outliers, r.kin.marker_trajectory(self.q)))
+                  corrected_markers(r.measured, r.swaps, r.outliers, r.model_markers))
 
     def write_report(self, path: str | os.PathLike) -> None:
         """The JSON report."""

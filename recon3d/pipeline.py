@@ -41,6 +41,8 @@ class FitResult:
         filter: the filter's result for ukf/smooth (noise values, diagnostics).
         outliers: marker samples left out, by Gauss–Newton and (ukf/smooth) the innovation gate.
         swaps: label exchanges undone.
+        model_markers: the model's markers at ``q`` [m] (n, m, 3), world frame, NaN rows where
+            unsolved; computed once, when first needed (``--markers-out``, ``--corrected-out``).
     """
 
     method: str
@@ -57,6 +59,14 @@ class FitResult:
     filter: object | None = field(default=None, repr=False)
     outliers: list[Outlier] = field(default_factory=list)
     swaps: list[Swap] = field(default_factory=list)
+    _model_markers: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def model_markers(self) -> np.ndarray:
+        """The model's markers at ``q`` [m] (n, m, 3) (see the class's attributes)."""
+        if self._model_markers is None:
+            self._model_markers = self.kin.marker_trajectory(self.q)
+        return self._model_markers
 
     @property
     def skeleton(self) -> Skeleton:
@@ -185,6 +195,7 @@ def run_fit(
     )
     # Frames before the filter could start (no three solved Gauss–Newton frames yet) are NaN rows.
     status = [CONVERGED if np.isfinite(row).all() else FrameStatus.NOT_STARTED for row in fr.q]
+    model_markers = kin.marker_trajectory(fr.q)
     return FitResult(
         method,
         kin,
@@ -193,11 +204,12 @@ def run_fit(
         measured,
         fr.q,
         status,
-        marker_residuals(kin, fr.q, clean_positions(used, [], list(fr.outliers))),
+        np.linalg.norm(clean_positions(used, [], list(fr.outliers)) - model_markers, axis=2),
         gn,
         gn.solve_seconds + fr.solve_seconds,
         std=fr.std,
         filter=fr,
         outliers=sorted([*gn.outliers, *fr.outliers], key=lambda o: (o.frame, o.marker)),
         swaps=list(gn.swaps),
+        _model_markers=model_markers,
     )

@@ -354,3 +354,35 @@ def test_statistic_with_coordinate_tasks_equals_leave_one_out(leg) -> None:
         t_left = gate._statistics(left.q, positions[k], without, ~without)[0][i]
         ratios.append(t_left / t_full)
     np.testing.assert_allclose(ratios, 1.0, atol=0.01)
+
+
+@pytest.mark.parametrize("method", ["gn", "ukf"])
+def test_model_markers_computed_once_for_both_marker_outputs(leg, tmp_path: Path, monkeypatch,
+                                                             method: str) -> None:
+    """``--markers-out`` and ``--corrected-out`` share one model marker trajectory (gn: computed by
+    the first writer; ukf: by the fit, for its residuals); the corrected file holds the model's
+    marker at the left-out spike and the measured markers elsewhere."""
+    import recon3d
+
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 0.6, RATE, seed=15)
+    trial = simulate(kin, truth, RATE, noise_m=SIGMA, seed=16).trial
+    positions = trial.positions.copy()
+    positions[30, 5] += [0.0, 0.25, 0.0]
+    trial = Trial(trial.labels, trial.time, positions, source="spiked")
+    calls = []
+    original = Kinematics.marker_trajectory
+    monkeypatch.setattr(Kinematics, "marker_trajectory",
+                        lambda self, Q: calls.append(len(Q)) or original(self, Q))
+    fit = recon3d.fit(recon3d.Model(skeleton, marker_map, kin), trial, method=method,
+                      marker_noise=SIGMA, process_noise=PROCESS_NOISE)
+    assert calls == ([] if method == "gn" else [len(truth)])
+    fit.write_c3d(tmp_path / "model.c3d")
+    fit.write_corrected_c3d(tmp_path / "corrected.c3d")
+    assert calls == [len(truth)]
+    model, corrected = (read_trial(tmp_path / f"{n}.c3d").positions for n in ("model", "corrected"))
+    assert [(o.frame, o.marker) for o in fit.result.outliers] == [(30, 5)]
+    np.testing.assert_allclose(corrected[30, 5], model[30, 5], atol=1e-6)
+    others = np.ones(positions.shape[:2], bool)
+    others[30, 5] = False
+    np.testing.assert_allclose(corrected[others], positions[others], atol=1e-6)
