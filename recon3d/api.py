@@ -247,7 +247,8 @@ class Fit:
 
         r = self.result
         write_c3d(path, r.kin.marker_map.names, self.time,
-                  corrected_markers(r.measured, r.swaps, r.outliers, r.model_markers))
+                  corrected_markers(r.measured, r.swaps, r.outliers, r.model_markers,
+                                    r.trial.unlabelled))
 
     def write_report(self, path: str | os.PathLike) -> None:
         """The JSON report."""

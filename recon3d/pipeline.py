@@ -163,9 +163,10 @@ def run_fit(
     if jobs > 1:
         from .solvers.parallel import fit_trajectory_parallel
 
-        gn = fit_trajectory_parallel(kin, measured, weights, settings, jobs, progress, robust)
+        gn = fit_trajectory_parallel(kin, measured, weights, settings, jobs, progress, robust,
+                                     trial.unlabelled)
     else:
-        gn = fit_trajectory(kin, measured, weights, settings, progress, robust)
+        gn = fit_trajectory(kin, measured, weights, settings, progress, robust, trial.unlabelled)
     if len(gn.failed) == trial.n_frames:
         reasons = sorted(set(gn.status))
         raise NoSolution(f"{trial.source}: no frame could be solved ({'; '.join(reasons)})", tuple(reasons))
@@ -180,7 +181,7 @@ def run_fit(
     if rate <= 0:
         raise Recon3dError(f"{trial.source}: the filters need at least two frames")
     # The filter measures what Gauss–Newton kept (swaps undone, left-out samples removed).
-    used = clean_positions(measured, gn.swaps, gn.outliers)
+    used = clean_positions(measured, gn.swaps, gn.outliers, trial.unlabelled)
     fr = run_filter(
         kin,
         used,

@@ -35,8 +35,10 @@ def _clean(value: object) -> object:
 
 
 def _outliers(result: FitResult) -> list[dict]:
-    """The left-out samples: frame, time [s], marker, residual [mm] and [σ], the stage."""
+    """The left-out samples: frame, time [s], marker, residual [mm] and [σ], the stage, and (only
+    when the fit used one in the sample's place) the unlabelled point's label."""
     names, time = result.kin.marker_map.names, result.trial.time
+    points = result.trial.meta.get("unlabelled_labels", ())
     return [
         {
             "frame": o.frame,
@@ -45,6 +47,8 @@ def _outliers(result: FitResult) -> list[dict]:
             "residual_mm": 1000 * o.residual_m,
             "residual_sigma": o.residual_sigma,
             "stage": o.stage,
+            **({} if o.point is None else
+               {"unlabelled": points[o.point] if o.point < len(points) else f"#{o.point}"}),
         }
         for o in result.outliers
     ]
@@ -192,6 +196,9 @@ def _robust_rows(result: FitResult) -> list[tuple[str, str]]:
         text = ", ".join(f"{names[o.marker]} {1000 * o.residual_m:.0f} mm at frame {o.frame}" for o in worst)
         rows.append(("outliers", f"{len(result.outliers)} samples left out "
                                  f"({100 * len(result.outliers) / max(samples, 1):.2f} %); worst {text}"))
+        replaced = sum(o.point is not None for o in result.outliers)
+        if replaced:
+            rows.append(("relabelled", f"{replaced} of them measured by a nearby unlabelled point"))
     if result.swaps:
         text = ", ".join(f"{names[s.markers[0]]}<->{names[s.markers[1]]} frames {s.first}-{s.last}"
                          for s in sorted(result.swaps, key=lambda s: s.first - s.last)[:3])

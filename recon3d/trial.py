@@ -19,6 +19,9 @@ class Trial:
         time: sample times [s], shape (n,).
         positions: marker positions [m] in the laboratory frame, shape (n, m, 3); NaN = missing.
         source: where the trial came from (a path), for messages.
+        meta: what the reader found (unit, rate, skipped labels, …).
+        unlabelled: positions [m] of the trial's unlabelled points (C3D ``*NN`` or empty labels),
+            shape (n, u, 3), NaN = missing; None when the trial has none.
     """
 
     labels: tuple[str, ...]
@@ -26,6 +29,7 @@ class Trial:
     positions: np.ndarray
     source: str = ""
     meta: dict = field(default_factory=dict, compare=False)
+    unlabelled: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         n = len(self.time)
@@ -34,6 +38,10 @@ class Trial:
                 f"{self.source or 'trial'}: positions shape {self.positions.shape} does not match "
                 f"{n} frames and {len(self.labels)} labels"
             )
+        if self.unlabelled is not None and (self.unlabelled.ndim != 3
+                                            or self.unlabelled.shape[::2] != (n, 3)):
+            raise Recon3dError(f"{self.source or 'trial'}: unlabelled points of shape "
+                               f"{self.unlabelled.shape} do not match {n} frames")
         step = np.diff(self.time)
         if not np.isfinite(self.time).all() or (step <= 0).any():
             bad = np.flatnonzero(~np.isfinite(self.time))

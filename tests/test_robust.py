@@ -386,3 +386,50 @@ def test_model_markers_computed_once_for_both_marker_outputs(leg, tmp_path: Path
     others = np.ones(positions.shape[:2], bool)
     others[30, 5] = False
     np.testing.assert_allclose(corrected[others], positions[others], atol=1e-6)
+
+
+def test_ghost_is_replaced_by_the_unlabelled_true_point(leg, tmp_path: Path) -> None:
+    """A C3D whose RTIB is a ghost 20 cm away for 0.5 s while its true position is an unlabelled
+    point ``*12`` (and ``*13`` is a stray reflection far from every marker): the reader keeps both
+    apart from the markers; the fit measures RTIB by ``*12`` in every ghost frame (reported with the
+    outlier), so its configurations there equal those of the clean trial, and ``--corrected-out``
+    holds the true RTIB. Without the unlabelled points the ghost is only left out: further from
+    the clean fit."""
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 2.0, RATE, seed=17)
+    clean = simulate(kin, truth, RATE, noise_m=SIGMA, seed=18).trial
+    n, i = clean.n_frames, marker_map.names.index("RTIB")
+    ghost = slice(80, 130)
+    positions = clean.positions.copy()
+    add_ghost(positions, i, ghost, 0.2, np.random.default_rng(19))
+    points = np.full((n, 2, 3), np.nan)
+    points[ghost, 0] = clean.positions[ghost, i]
+    points[:, 1] = [2.0, 3.0, 0.5]
+    path = tmp_path / "ghost.c3d"
+    write_c3d(path, [*clean.labels, "*12", "*13"], clean.time, np.concatenate([positions, points], 1))
+    trial = read_trial(path)
+    assert trial.labels == clean.labels and trial.meta["unlabelled_labels"] == ("*12", "*13")
+    np.testing.assert_allclose(trial.unlabelled, points, atol=1e-5)
+
+    report, corrected, out = tmp_path / "r.json", tmp_path / "c.c3d", tmp_path / "r.csv"
+    urdf = str(models_dir() / "leg.urdf")
+    assert main(["fit", "--urdf", urdf, "--markers", str(path), "--out", str(out), "--report",
+                 str(report), "--corrected-out", str(corrected), "--quiet"]) == 0
+    outliers = json.loads(report.read_text())["outliers"]
+    relabelled = {o["frame"] for o in outliers if o.get("unlabelled") == "*12" and o["marker"] == "RTIB"}
+    assert relabelled == set(range(ghost.start, ghost.stop)), sorted(relabelled)
+    assert all(o["residual_mm"] > 150 for o in outliers if o.get("unlabelled"))
+    assert not any(o.get("unlabelled") == "*13" for o in outliers)
+    fixed = read_trial(corrected).positions
+    np.testing.assert_allclose(fixed[ghost, i], clean.positions[ghost, i], atol=1e-5)
+
+    def fit(t: Trial) -> FitResult:
+        return run_fit(skeleton, marker_map, t, robust=RobustSettings(marker_noise=SIGMA))
+
+    write_c3d(tmp_path / "clean.c3d", list(clean.labels), clean.time, clean.positions)
+    reference = fit(read_trial(tmp_path / "clean.c3d")).q[ghost]  # the same float32 rounding
+    with_points = np.abs(tangent_errors(skeleton.model, reference, fit(trial).q[ghost])).max()
+    left_out = np.abs(tangent_errors(skeleton.model, reference, fit(
+        Trial(trial.labels, trial.time, trial.positions, "no unlabelled")).q[ghost])).max()
+    # equal up to the solver's convergence tolerance (2 % of the statistical error, ~1e-2 rad here)
+    assert with_points < 5e-4 < 0.1 * left_out, (with_points, left_out)

@@ -200,8 +200,9 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     """Read the markers of a C3D file; positions in metres in the lab frame, NaN = missing.
 
     Time [s] starts at ``first_frame / rate`` so the lab software's frame numbers are kept.
-    Model outputs stored as points (``POINT:ANGLES``, ``FORCES``, …) and unlabelled ``*NN``
-    trajectories are skipped; vendor prefixes (``Subject:RASI``) are stripped.
+    Model outputs stored as points (``POINT:ANGLES``, ``FORCES``, …) are skipped; unlabelled
+    ``*NN`` (or empty-label) trajectories are not markers but kept apart (``Trial.unlabelled``,
+    their labels in ``meta["unlabelled_labels"]``); vendor prefixes (``Subject:RASI``) are stripped.
     """
     path = require_file(path)
     if _header_frames(path) <= 0:
@@ -227,6 +228,8 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     unlabelled = [not name or bool(_UNLABELLED.fullmatch(name)) for name in names]
     keep = [i for i, n in enumerate(names) if n not in non_markers and not unlabelled[i]]
     labels, prefixes, duplicates = clean_labels([raw[i] for i in keep])
+    extra = _unlabelled_points(names, unlabelled, non_markers)
+    keep += extra  # read with the markers, split off below
 
     long_frames = _extended_frame_count(c3d)
     if long_frames > n_frames:
@@ -238,6 +241,7 @@ def read_c3d(path: str | os.PathLike) -> Trial:
         residuals = c3d["data"]["meta_points"]["residuals"][0, keep, :].T
     missing = np.isnan(xyz).any(axis=2) | (xyz == 0).all(axis=2) | (residuals < 0)
     xyz[missing] = np.nan
+    keep, xyz, free = keep[: len(labels)], xyz[:, : len(labels)], xyz[:, len(labels) :]
     first_frame = int(c3d["header"]["points"]["first_frame"])
     meta = {
         "format": "c3d",
@@ -249,9 +253,17 @@ def read_c3d(path: str | os.PathLike) -> Trial:
         "duplicates": duplicates,
         "skipped": tuple(raw[i] for i in range(n_points) if names[i] in non_markers),
         "unlabelled": sum(unlabelled),
+        "unlabelled_labels": tuple(raw[i] for i in extra),
     }
     time = (first_frame + np.arange(n_frames)) / rate
-    return Trial(tuple(labels), time, xyz, source=str(path), meta=meta)
+    return Trial(tuple(labels), time, xyz, source=str(path), meta=meta,
+                 unlabelled=free if extra else None)
+
+
+def _unlabelled_points(names: list[str], unlabelled: list[bool], non_markers: set[str]) -> list[int]:
+    """Indices of the unlabelled points (``*NN`` or empty labels, not model outputs): their
+    positions [m] become ``Trial.unlabelled``, candidates for a marker the robust fit leaves out."""
+    return [i for i, name in enumerate(names) if unlabelled[i] and name not in non_markers]
 
 
 def _rate_and_first_frame(

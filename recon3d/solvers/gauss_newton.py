@@ -514,7 +514,7 @@ class FrameTracker:
     over a trial; the online filter calls ``step`` on each incoming frame."""
 
     def __init__(self, kin: Kinematics, weights: np.ndarray, settings: GNSettings | None = None,
-                 robust: RobustSettings | None = None) -> None:
+                 robust: RobustSettings | None = None, unlabelled: np.ndarray | None = None) -> None:
         from .robust import RobustGate, RobustSettings
 
         self.kin = kin
@@ -522,7 +522,7 @@ class FrameTracker:
         self.solver = FrameSolver(kin, weights, self.settings)
         robust = robust or RobustSettings()
         # outliers and label swaps (``robust.RobustGate``): its solve, and what it decided
-        self.gate = RobustGate(self.solver, robust) if robust.enabled else None
+        self.gate = RobustGate(self.solver, robust, unlabelled) if robust.enabled else None
         self.solve = self.gate.solve if self.gate else self.solver.solve
         self.positive = np.asarray(weights) > 0
         self.scale = np.zeros(kin.nv)  # running mean of |frame-to-frame change| per coordinate
@@ -585,6 +585,7 @@ def fit_trajectory(
     settings: GNSettings | None = None,
     progress: Callable[[int], None] | None = None,
     robust: RobustSettings | None = None,
+    unlabelled: np.ndarray | None = None,
 ) -> TrajectoryFit:
     """Reconstruct every frame of a trial (``FrameTracker`` over its frames).
 
@@ -595,12 +596,14 @@ def fit_trajectory(
         settings: solver options.
         progress: called with the number of frames done, now and then.
         robust: outlier and swap handling (``robust.RobustSettings``; on by default).
+        unlabelled: the trial's unlabelled points [m] (n, u, 3), NaN = missing: the gate tries the
+            nearest in place of a marker it leaves out.
 
     A frame with too few visible markers, or that does not converge, is a NaN row with its reason in
     ``status``; the next frame starts afresh. Each frame starts from the previous solution (a
     constant-velocity prediction would amplify the previous frames' noise and cost iterations).
     """
-    tracker = FrameTracker(kin, weights, settings, robust)
+    tracker = FrameTracker(kin, weights, settings, robust, unlabelled)
     n, m = positions.shape[:2]
     from_previous = np.zeros(n, dtype=bool)  # frames started from the previous frame's solution
     Q = np.full((n, kin.nq), np.nan)

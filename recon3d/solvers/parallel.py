@@ -29,7 +29,8 @@ OVERLAP = 50  # warm-up frames solved before a chunk's first frame and dropped
 MIN_CHUNK = 500  # fewer frames per chunk than this are not worth a process
 
 # The problem, inherited by forked workers (never pickled: Pinocchio models do not need to be).
-_PROBLEM: tuple[Kinematics, np.ndarray, np.ndarray, GNSettings | None, RobustSettings | None] | None = None
+_PROBLEM: tuple[Kinematics, np.ndarray, np.ndarray, GNSettings | None, RobustSettings | None,
+                np.ndarray | None] | None = None
 
 
 def chunk_bounds(n: int, jobs: int) -> list[tuple[int, int]]:
@@ -43,10 +44,12 @@ def _solve_chunk(bounds: tuple[int, int]) -> tuple[int, TrajectoryFit]:
     """Solve frames [start − OVERLAP, stop) of the inherited problem; return the offset of the
     first frame kept and the fit."""
     assert _PROBLEM is not None
-    kin, positions, weights, settings, robust = _PROBLEM
+    kin, positions, weights, settings, robust, unlabelled = _PROBLEM
     start, stop = bounds
     first = max(start - OVERLAP, 0)
-    return start - first, fit_trajectory(kin, positions[first:stop], weights, settings, None, robust)
+    points = None if unlabelled is None else unlabelled[first:stop]
+    return start - first, fit_trajectory(kin, positions[first:stop], weights, settings, None, robust,
+                                         points)
 
 
 def _quaternions(kin: Kinematics) -> list[slice]:
@@ -93,6 +96,7 @@ def fit_trajectory_parallel(
     jobs: int = 2,
     progress: Callable[[int], None] | None = None,
     robust: RobustSettings | None = None,
+    unlabelled: np.ndarray | None = None,
 ) -> TrajectoryFit:
     """``fit_trajectory`` with the trial cut into chunks solved by ``jobs`` worker processes.
 
@@ -103,9 +107,9 @@ def fit_trajectory_parallel(
     n = len(positions)
     bounds = chunk_bounds(n, jobs)
     if len(bounds) == 1 or "fork" not in multiprocessing.get_all_start_methods():
-        return fit_trajectory(kin, positions, weights, settings, progress, robust)
+        return fit_trajectory(kin, positions, weights, settings, progress, robust, unlabelled)
     t0 = time.perf_counter()
-    _PROBLEM = (kin, positions, weights, settings, robust)
+    _PROBLEM = (kin, positions, weights, settings, robust, unlabelled)
     fits: dict[int, tuple[int, TrajectoryFit]] = {}
     done = 0
     try:

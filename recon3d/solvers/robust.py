@@ -16,7 +16,10 @@ K², their labels are exchanged first and the exchange kept if both then fit. A 
 converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
 carry over to the next frame, where they are tested again: a left-out marker that fits is taken
 back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
-frame cannot be solved with them).
+frame cannot be solved with them). When the trial has unlabelled points (C3D ``*NN``), a marker
+still left out once the frame fits is tried with the nearest of them within ``RELABEL_RADIUS`` · K σ
+of its model position: the point takes the sample's place when the frame solved with it has every
+statistic below K² (the labelled sample stays an outlier, recorded with the point).
 
 The cheap path of a clean frame is one solve and a screen without a Jacobian: the statistics with
 the matrices M_i of the same markers from a Jacobian at most ``REFRESH`` frames old (for a new set
@@ -52,6 +55,9 @@ REFRESH = 100
 POOL_EVERY = 25  # accepted frames between updates of the pooled σ
 CHI2_3_MEDIAN = float(chi2_quantile(0.5, [3])[0])
 UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i determines weigh 1/ε
+# An unlabelled point is tried in place of a left-out marker within RELABEL_RADIUS · K σ/√w_i of the
+# model marker (the fit with it then decides).
+RELABEL_RADIUS = 3.0
 
 
 @dataclass(frozen=True)
@@ -71,14 +77,16 @@ class RobustSettings:
 
 @dataclass(frozen=True)
 class Outlier:
-    """A marker sample left out: frame, marker index (map order), residual [m], √t [σ], and the
-    ``stage`` that left it out (``gn``, or ``filter`` for the innovation gate)."""
+    """A marker sample left out: frame, marker index (map order), residual [m], √t [σ], the
+    ``stage`` that left it out (``gn``, or ``filter`` for the innovation gate), and the unlabelled
+    ``point`` (index in ``Trial.unlabelled``) the fit used in its place, if any."""
 
     frame: int
     marker: int
     residual_m: float
     residual_sigma: float
     stage: str = "gn"
+    point: int | None = None
 
 
 @dataclass
@@ -93,12 +101,15 @@ class Swap:
 @dataclass(frozen=True)
 class FrameDecision:
     """How a frame's solution used the measurements: ``labels`` (m,) measured row per map marker
-    (the identity without swaps), ``used`` (m,) markers in the solution, ``statistics`` (m,) t."""
+    (the identity without swaps), ``used`` (m,) markers in the solution, ``statistics`` (m,) t and
+    ``residuals`` (m,) [m] (of the labelled samples), ``points`` (m,) the unlabelled point used in
+    place of a marker's labelled sample (−1: none)."""
 
     labels: np.ndarray
     used: np.ndarray
     statistics: np.ndarray
     residuals: np.ndarray
+    points: np.ndarray
 
 
 def weighted_jacobian(
@@ -211,9 +222,11 @@ class RobustGate:
     left-out markers of the last accepted frame, so a frame may be solved more than once);
     ``accept`` commits the solution frame k keeps, records it and carries it to the next frame."""
 
-    def __init__(self, solver: FrameSolver, settings: RobustSettings) -> None:
+    def __init__(self, solver: FrameSolver, settings: RobustSettings,
+                 unlabelled: np.ndarray | None = None) -> None:
         self.solver = solver
         self.settings = settings
+        self.unlabelled = unlabelled  # (n, u, 3) [m] the trial's unlabelled points, or None
         self.kin = solver.kin
         m = self.kin.n_markers
         self.outliers: list[Outlier] = []
@@ -341,6 +354,7 @@ class RobustGate:
         solver, K2 = self.solver, self.threshold
         rejected = np.zeros_like(used)  # left out in this frame: not re-admitted in it
         stat = np.full(len(zl), np.nan)
+        points = np.full(len(zl), -1)
         res = sol.residuals
         best: tuple[FrameSolution, np.ndarray, np.ndarray, np.ndarray] | None = None
         for _ in range(2 * self.max_left_out + 2):
@@ -383,11 +397,14 @@ class RobustGate:
                 continue
             back = left & ~rejected & (np.nan_to_num(stat, nan=np.inf) <= K2)
             if not back.any():
+                if self.unlabelled is not None and left.any():
+                    sol, zl, used, stat, res = self._try_unlabelled(sol, zl, used, left, stat, res,
+                                                                    points)
                 break
             used |= back
             sol = solver.solve(q0, zl, used)
         sol.residuals = np.where(used, sol.residuals, np.nan)
-        return self._decided(sol, FrameDecision(labels, used, stat, res))
+        return self._decided(sol, FrameDecision(labels, used, stat, res, points))
 
     def _decided(self, sol: FrameSolution, decision: FrameDecision | None) -> FrameSolution:
         self._decisions[id(sol)] = (sol, decision)
@@ -405,6 +422,45 @@ class RobustGate:
         stat, _ = self._statistics(sol.q, zs, used, np.zeros_like(used))
         return (sol, zs) if max(stat[i], stat[j]) <= self.threshold else None
 
+    def _try_unlabelled(
+        self,
+        sol: FrameSolution,
+        zl: np.ndarray,
+        used: np.ndarray,
+        left: np.ndarray,
+        stat: np.ndarray,
+        res: np.ndarray,
+        points: np.ndarray,
+    ) -> tuple[FrameSolution, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Each ``left`` marker's nearest unlabelled point of the frame, within ``RELABEL_RADIUS``
+        · K σ/√w_i of the model marker at ``sol``, in place of its labelled sample: kept (its index
+        in ``points``) when the frame solved with it has every statistic below K². Returns the
+        solution, measurements, used markers, and the statistics and residuals (the labelled
+        sample's for a replaced marker, for its outlier record)."""
+        cloud = self.unlabelled[self._frame]
+        seen = np.flatnonzero(np.isfinite(cloud).all(axis=1))
+        if not len(seen):
+            return sol, zl, used, stat, res
+        radius = RELABEL_RADIUS * self.settings.outlier_sigma * math.sqrt(self._sigma2())
+        model = self.kin.marker_positions(sol.q)
+        for i in np.flatnonzero(left):
+            distance = np.linalg.norm(cloud[seen] - model[i], axis=1)
+            j = int(np.argmin(distance))
+            if distance[j] * self.solver.sqrt_w[i] > radius:
+                continue
+            z_try, used_try = zl.copy(), used.copy()
+            z_try[i], used_try[i] = cloud[seen[j]], True
+            trial = self.solver.solve(sol.q, z_try, used_try)
+            if trial.status != CONVERGED:
+                continue
+            t, r = self._statistics(trial.q, z_try, used_try, self._visible & ~used_try)
+            if np.max(np.where(used_try, t, -np.inf)) > self.threshold:
+                continue
+            t[i], r[i] = stat[i], res[i]
+            sol, zl, used, stat, res = trial, z_try, used_try, t, r
+            points[i] = seen[j]
+        return sol, zl, used, stat, res
+
     def accept(self, k: int, sol: FrameSolution) -> None:
         """Frame k keeps ``sol`` (one of this frame's ``solve`` results): record its left-out markers
         and exchanges, carry them to the next frame, pool its residuals into σ."""
@@ -421,12 +477,16 @@ class RobustGate:
         if decision is None:
             used = self._visible
         else:
-            used = decision.used
-            self.left_out = self._visible & ~used
+            used, points = decision.used, decision.points
+            # A marker measured by an unlabelled point stays left out: its own sample is tested
+            # again in the next frame.
+            self.left_out = (self._visible & ~used) | (points >= 0)
             for i in np.flatnonzero(self.left_out):
                 t = decision.statistics[i]
                 sigmas = float(np.sqrt(max(t, 0.0))) if np.isfinite(t) else math.nan
-                self.outliers.append(Outlier(k, int(i), float(decision.residuals[i]), sigmas))
+                point = int(points[i]) if points[i] >= 0 else None
+                self.outliers.append(Outlier(k, int(i), float(decision.residuals[i]), sigmas,
+                                             point=point))
             self._record_swaps(k, decision.labels)
         if self.settings.marker_noise is None:
             self._pending.append(sol.residuals)  # NaN where unused
@@ -474,21 +534,41 @@ def undo_swaps(positions: np.ndarray, swaps: list[Swap]) -> np.ndarray:
     return out
 
 
-def clean_positions(positions: np.ndarray, swaps: list[Swap], outliers: list[Outlier]) -> np.ndarray:
-    """``positions`` (n, m, 3) [m] as the fit used them: swaps undone, left-out samples NaN."""
+def clean_positions(
+    positions: np.ndarray,
+    swaps: list[Swap],
+    outliers: list[Outlier],
+    unlabelled: np.ndarray | None = None,
+) -> np.ndarray:
+    """``positions`` (n, m, 3) [m] as the fit used them: swaps undone, left-out samples NaN, or the
+    ``unlabelled`` point (n, u, 3) [m] used in their place."""
     out = undo_swaps(positions, swaps)
     if outliers:
         out[[o.frame for o in outliers], [o.marker for o in outliers]] = np.nan
-    return out
+    return _with_points(out, outliers, unlabelled)
 
 
 def corrected_markers(
-    positions: np.ndarray, swaps: list[Swap], outliers: list[Outlier], model_markers: np.ndarray
+    positions: np.ndarray,
+    swaps: list[Swap],
+    outliers: list[Outlier],
+    model_markers: np.ndarray,
+    unlabelled: np.ndarray | None = None,
 ) -> np.ndarray:
     """The measured markers (n, m, 3) [m] corrected: swaps undone and each left-out sample replaced
-    by the model's marker ``model_markers`` (n, m, 3) at the solution (NaN where unsolved)."""
+    by the ``unlabelled`` point (n, u, 3) [m] the fit used in its place, else by the model's marker
+    ``model_markers`` (n, m, 3) at the solution (NaN where unsolved)."""
     out = undo_swaps(positions, swaps)
     if outliers:
         frames, markers = [o.frame for o in outliers], [o.marker for o in outliers]
         out[frames, markers] = model_markers[frames, markers]
+    return _with_points(out, outliers, unlabelled)
+
+
+def _with_points(out: np.ndarray, outliers: list[Outlier], unlabelled: np.ndarray | None) -> np.ndarray:
+    """``out`` (n, m, 3) with each outlier that has a ``point`` set to that unlabelled point."""
+    replaced = [o for o in outliers if o.point is not None]
+    if replaced and unlabelled is not None:
+        frames = [o.frame for o in replaced]
+        out[frames, [o.marker for o in replaced]] = unlabelled[frames, [o.point for o in replaced]]
     return out
