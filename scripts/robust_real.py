@@ -147,8 +147,9 @@ def figure(fits: dict[str, dict[str, FitResult]], path: str) -> None:
                 ax.set_title(f"{name}, calibrated ({on.trial.n_frames} frames, {on.trial.rate:g} Hz)",
                              fontsize=9)
         axes[-1, c].set_xlabel("time [s]")
-    axes[0, 0].legend(fontsize=7, loc="best")
-    fig.tight_layout()
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=110)
 
 
