@@ -47,11 +47,15 @@ def _outliers(result: FitResult) -> list[dict]:
             "residual_mm": 1000 * o.residual_m,
             "residual_sigma": o.residual_sigma,
             "stage": o.stage,
-            **({} if o.point is None else
-               {"unlabelled": points[o.point] if o.point < len(points) else f"#{o.point}"}),
+            **({} if o.point is None else {"unlabelled": _point_label(points, o.point)}),
         }
         for o in result.outliers
     ]
+
+
+def _point_label(labels: tuple[str, ...], point: int) -> str:
+    """The label of unlabelled point ``point`` (``#k``, k counted from 1, when it has none)."""
+    return labels[point] if point < len(labels) and labels[point] else f"#{point + 1}"
 
 
 def _swaps(result: FitResult) -> list[dict]:

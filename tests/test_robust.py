@@ -428,8 +428,39 @@ def test_ghost_is_replaced_by_the_unlabelled_true_point(leg, tmp_path: Path) -> 
 
     write_c3d(tmp_path / "clean.c3d", list(clean.labels), clean.time, clean.positions)
     reference = fit(read_trial(tmp_path / "clean.c3d")).q[ghost]  # the same float32 rounding
-    with_points = np.abs(tangent_errors(skeleton.model, reference, fit(trial).q[ghost])).max()
+    relabelled_fit = fit(trial)
+    from recon3d.report import summary
+
+    assert "50 of them measured by a nearby unlabelled point" in summary(relabelled_fit)
+    with_points = np.abs(tangent_errors(skeleton.model, reference, relabelled_fit.q[ghost])).max()
     left_out = np.abs(tangent_errors(skeleton.model, reference, fit(
         Trial(trial.labels, trial.time, trial.positions, "no unlabelled")).q[ghost])).max()
     # equal up to the solver's convergence tolerance (2 % of the statistical error, ~1e-2 rad here)
     assert with_points < 5e-4 < 0.1 * left_out, (with_points, left_out)
+
+
+def test_c3d_reader_keeps_unlabelled_points_apart(tmp_path: Path) -> None:
+    """A C3D written by ezc3d with a marker, an empty-label point, a ``*7`` point and a model output
+    (``POINT:ANGLES``): the marker is the trial's only label, the two unlabelled points are
+    ``Trial.unlabelled`` in file order (missing samples NaN), the angle is neither."""
+    import ezc3d
+
+    rng = np.random.default_rng(20)
+    xyz = rng.uniform(100, 900, (3, 4, 6))  # [mm]
+    residuals = np.zeros((1, 4, 6))
+    residuals[0, 2, 3] = -1.0  # a missing sample of *7
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [100.0]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = ("RASI", "", "*7", "LKneeAngles")
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c3d.add_parameter("POINT", "ANGLES", ["LKneeAngles"])
+    c3d["data"]["points"] = np.concatenate([xyz, np.ones((1, 4, 6))])
+    c3d["data"]["meta_points"] = {"residuals": residuals}
+    path = tmp_path / "points.c3d"
+    c3d.write(str(path))
+    trial = read_trial(path)
+    assert trial.labels == ("RASI",) and trial.meta["unlabelled_labels"] == ("", "*7")
+    expected = xyz[:, 1:3].transpose(2, 1, 0) / 1000
+    expected[3, 1] = np.nan
+    np.testing.assert_allclose(trial.unlabelled, expected, atol=1e-6)
+    np.testing.assert_allclose(trial.positions[:, 0], xyz[:, 0].T / 1000, atol=1e-6)
