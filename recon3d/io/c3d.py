@@ -229,6 +229,7 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     keep = [i for i, n in enumerate(names) if n not in non_markers and not unlabelled[i]]
     labels, prefixes, duplicates = clean_labels([raw[i] for i in keep])
     extra = _unlabelled_points(names, unlabelled, non_markers)
+    n_markers = len(keep)
     keep += extra  # read with the markers, split off below
 
     long_frames = _extended_frame_count(c3d)
@@ -241,7 +242,7 @@ def read_c3d(path: str | os.PathLike) -> Trial:
         residuals = c3d["data"]["meta_points"]["residuals"][0, keep, :].T
     missing = np.isnan(xyz).any(axis=2) | (xyz == 0).all(axis=2) | (residuals < 0)
     xyz[missing] = np.nan
-    keep, xyz, free = keep[: len(labels)], xyz[:, : len(labels)], xyz[:, len(labels) :]
+    keep, xyz, free = keep[:n_markers], xyz[:, :n_markers], xyz[:, n_markers:]
     first_frame = int(c3d["header"]["points"]["first_frame"])
     meta = {
         "format": "c3d",

@@ -445,6 +445,7 @@ class RobustGate:
         model = self.kin.marker_positions(sol.q)
         for i in np.flatnonzero(left):
             distance = np.linalg.norm(cloud[seen] - model[i], axis=1)
+            distance[np.isin(seen, points)] = np.inf  # a point measures one marker at most
             j = int(np.argmin(distance))
             if distance[j] * self.solver.sqrt_w[i] > radius:
                 continue
@@ -566,8 +567,10 @@ def corrected_markers(
 
 
 def _with_points(out: np.ndarray, outliers: list[Outlier], unlabelled: np.ndarray | None) -> np.ndarray:
-    """``out`` (n, m, 3) with each outlier that has a ``point`` set to that unlabelled point."""
-    replaced = [o for o in outliers if o.point is not None]
+    """``out`` (n, m, 3) with each outlier that has a ``point`` set to that unlabelled point, unless
+    the innovation gate left the point out too."""
+    gated = {(o.frame, o.marker) for o in outliers if o.point is None}
+    replaced = [o for o in outliers if o.point is not None and (o.frame, o.marker) not in gated]
     if replaced and unlabelled is not None:
         frames = [o.frame for o in replaced]
         out[frames, [o.marker for o in replaced]] = unlabelled[frames, [o.point for o in replaced]]
