@@ -102,7 +102,8 @@ class Swap:
 class FrameDecision:
     """How a frame's solution used the measurements: ``labels`` (m,) measured row per map marker
     (the identity without swaps), ``used`` (m,) markers in the solution, ``statistics`` (m,) t and
-    ``residuals`` (m,) [m] (of the labelled samples), ``points`` (m,) the unlabelled point used in
+    ``residuals`` (m,) [m] of the labelled samples (for a marker left out in this frame, t is the
+    statistic that left it out), ``points`` (m,) the unlabelled point used in
     place of a marker's labelled sample (−1: none)."""
 
     labels: np.ndarray
@@ -354,6 +355,7 @@ class RobustGate:
         solver, K2 = self.solver, self.threshold
         rejected = np.zeros_like(used)  # left out in this frame: not re-admitted in it
         stat = np.full(len(zl), np.nan)
+        decided = np.full(len(zl), np.nan)  # the statistic that left a marker out in this frame
         points = np.full(len(zl), -1)
         res = sol.residuals
         best: tuple[FrameSolution, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -393,6 +395,7 @@ class RobustGate:
                 if not self._can_leave_out(q0, used, worst):
                     break
                 used[worst], rejected[worst] = False, True
+                decided[worst] = inside[worst]
                 sol = solver.solve(q0, zl, used)
                 continue
             back = left & ~rejected & (np.nan_to_num(stat, nan=np.inf) <= K2)
@@ -404,6 +407,7 @@ class RobustGate:
             used |= back
             sol = solver.solve(q0, zl, used)
         sol.residuals = np.where(used, sol.residuals, np.nan)
+        stat = np.where(np.isnan(decided), stat, decided)
         return self._decided(sol, FrameDecision(labels, used, stat, res, points))
 
     def _decided(self, sol: FrameSolution, decision: FrameDecision | None) -> FrameSolution:
