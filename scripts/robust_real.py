@@ -50,8 +50,8 @@ PIG = {"left_hip_Z": "LHipAngles", "right_hip_Z": "RHipAngles", "left_knee_Z": "
        "right_knee_Z": "RKneeAngles"}  # our flexion coordinate: Plug-in-Gait's angle point (x)
 SIGMAS = (4.5, 8.0)  # --outlier-sigma of the robust fits
 HEADER = ("| trial | model | K | frames | failed (on / off) | samples left out | most left out | worst "
-          "left out (frame: mm, σ) | by an unlabelled point | swaps undone (frames) | σ mm | marker RMS mm (on / off) | "
-          "joint-angle change median / max | frames > 20° apart |\n"
+          "left out (frame: mm, σ) | by an unlabelled point | swaps undone (frames) | σ mm | "
+          "marker RMS mm (on / off) | joint-angle change median / max | frames > 20° apart |\n"
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
@@ -90,7 +90,8 @@ def row(name: str, model: str, K: float, on: FitResult, off: FitResult) -> str:
         f"| {name} | {model} | {K:g} | {on.trial.n_frames} | {len(on.failed)} / {len(off.failed)} | "
         f"{len(on.outliers)} ({100 * len(on.outliers) / samples:.2f} %) | "
         f"{', '.join(f'{m} {c}' for m, c in per_marker) or 'none'} | {worst_text} | "
-        f"{sum(o.point is not None for o in on.outliers)} | {swaps} | {sigma_mm(on):.1f} | {rms[0]:.1f} / {rms[1]:.1f} | "
+        f"{sum(o.point is not None for o in on.outliers)} | {swaps} | {sigma_mm(on):.1f} | "
+        f"{rms[0]:.1f} / {rms[1]:.1f} | "
         f"{np.median(diff):.2f}° / {diff.max():.1f}° | {int((diff.max(axis=1) > 20).sum())} |"
     )
 
