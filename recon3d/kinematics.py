@@ -74,7 +74,10 @@ class Kinematics:
         # References into data.oMi: they stay valid and current after each kinematics update.
         self._placements = [self.data.oMi[j] for j in self._joints]
         self._placement_rows = _placement_table(self.model, self.data)
-        self._joint_index = np.array(self._joints)
+        # the joints' rows of the placement table: a slice (a view, no copy) when consecutive
+        first = self._joints[0] if self._joints else 0
+        consecutive = self._joints == list(range(first, first + len(self._joints)))
+        self._joint_index = slice(first, first + len(self._joints)) if consecutive else np.array(self._joints)
         # Row k holds [s_k, 1] in the four columns of its joint's slot: the points are
         # _homogeneous_local @ [M_1 M_2 …][:3].T, one product for all of them.
         self._homogeneous_local = np.zeros((len(joints), 4 * len(self._joints)))

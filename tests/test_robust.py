@@ -307,11 +307,14 @@ def _leg_with_tasks(leg) -> tuple[Kinematics, np.ndarray]:
 
 
 def test_gate_hat_matrix_is_the_solvers_normal_matrix(leg) -> None:
-    """With coordinate tasks and marker weights not averaging 1, the gate's AᵀA (weighted marker
-    rows of the markers used and the task rows) equals the solver's Gauss–Newton matrix H without
-    its damping, to 1e-9."""
+    """With coordinate tasks and marker weights not averaging 1, ``weighted_jacobian``'s AᵀA
+    (weighted marker rows of the markers used and the task rows) equals the solver's Gauss–Newton
+    matrix H without its damping, to 1e-9; and the gate's statistic matrices, made from the
+    solver's last Gauss–Newton model, equal those from A at the solution (``marker_statistics``)
+    to 2e-3 relative (that model's Jacobian is the one before the last, converged step; a task
+    weighed differently moves them by tens of per cent)."""
     from recon3d.solvers.gauss_newton import GNSettings
-    from recon3d.solvers.robust import RobustGate
+    from recon3d.solvers.robust import RobustGate, weighted_jacobian
 
     kin, weights = _leg_with_tasks(leg)
     truth = walking_motion(kin.skeleton, 0.5, RATE, seed=11)
@@ -322,12 +325,14 @@ def test_gate_hat_matrix_is_the_solvers_normal_matrix(leg) -> None:
     used[3] = False
     sol = solver.solve(truth[20], z, used)
     assert sol.status == CONVERGED
-    gate = RobustGate(solver, RobustSettings(marker_noise=SIGMA))
-    gate._statistics(sol.q, z, used, ~used)
-    leverage = gate._leverage[1]
-    A = np.vstack([leverage.J[used].reshape(-1, kin.nv), leverage.tasks])
+    _, J, tasks = weighted_jacobian(kin, sol.q, solver.sqrt_w, solver.weight_scale)
+    A = np.vstack([J[used].reshape(-1, kin.nv), tasks])
     H = solver._normal_equations(sol.q, kin.evaluate(sol.q), solver._visibility(used), z)[0].H
     np.testing.assert_allclose(A.T @ A + 1e-12 * np.eye(kin.nv), H, rtol=0, atol=1e-9)
+    gate = RobustGate(solver, RobustSettings(marker_noise=SIGMA))
+    fast = gate._matrices(sol, z, used, ~used)
+    exact = marker_statistics(kin, sol.q, z, used, ~used, solver.sqrt_w, solver.weight_scale)[2]
+    assert np.abs(fast - exact).max() < 2e-3 * np.abs(exact).max()
 
 
 def test_statistic_with_coordinate_tasks_equals_leave_one_out(leg) -> None:
@@ -350,8 +355,8 @@ def test_statistic_with_coordinate_tasks_equals_leave_one_out(leg) -> None:
         full = solver.solve(truth[k], positions[k], everyone)
         left = solver.solve(truth[k], positions[k], without)
         assert full.status == left.status == CONVERGED
-        t_full = gate._statistics(full.q, positions[k], everyone, ~everyone)[0][i]
-        t_left = gate._statistics(left.q, positions[k], without, ~without)[0][i]
+        t_full = gate._statistics(full, positions[k], everyone, ~everyone)[0][i]
+        t_left = gate._statistics(left, positions[k], without, ~without)[0][i]
         ratios.append(t_left / t_full)
     np.testing.assert_allclose(ratios, 1.0, atol=0.01)
 

@@ -80,13 +80,20 @@ class GNSettings:
 
 @dataclass
 class FrameSolution:
-    """Result of one frame: ``q`` (nq,), iterations used, ``status`` (``converged`` or why not)."""
+    """Result of one frame: ``q`` (nq,), iterations used, ``status`` (``converged`` or why not),
+    marker ``residuals`` |x(q) − z| [m] (m,) (NaN where not used), the weighted ``cost`` [m²]; a
+    converged frame also keeps the Gauss–Newton model of its last iteration (``linearisation``,
+    within that negligible last step of ``q``) and, to first order at ``q``, the residual vectors
+    x(q) − z of the markers used and the model markers x(q) of the others [m] (m, 3), so the frame
+    can be judged without another kinematics evaluation."""
 
     q: np.ndarray
     iterations: int
     status: str
     residuals: np.ndarray
     cost: float
+    linearisation: Linearisation | None = None
+    residual_vectors: np.ndarray | None = None
 
 
 @dataclass
@@ -130,14 +137,15 @@ class _Visibility(NamedTuple):
     hidden: np.ndarray  # the markers not visible, (m,) bool
 
 
-class _Linearisation(NamedTuple):
-    """A kinematics evaluation and the Gauss–Newton matrices assembled from it."""
+class Linearisation(NamedTuple):
+    """A kinematics evaluation and the Gauss–Newton matrices assembled from it (weights scaled by
+    ``weight_scale``; coordinate-task rows included in H)."""
 
     evaluation: Evaluation
     visibility: _Visibility
     Jw: np.ndarray  # weighted marker Jacobian, (3m, nv)
     H: np.ndarray  # damped Gauss–Newton matrix J_wᵀJ_w + λI, (nv, nv)
-    factor: eigenpy.LLT | None  # its Cholesky factorisation (None with constraints Φ or H not finite)
+    factor: eigenpy.LLT | None  # its Cholesky factor (None with constraints Φ, H not finite or not PD)
     finite: bool  # whether H is finite
 
 
@@ -163,7 +171,7 @@ class FrameSolver:
         self._carried_rate: float | None = None
         self._elastic: proxqp.dense.QP | None = None
         self._carried_age = 0
-        self._last: _Linearisation | None = None  # the last full evaluation (no loop closures)
+        self._last: Linearisation | None = None  # the last full evaluation (no loop closures)
         self._end_q: np.ndarray | None = None  # where the last converged solve ended
 
     def _new_qp(self, n_eq: int) -> proxqp.dense.QP:
@@ -257,19 +265,29 @@ class FrameSolver:
             vis = self._visibilities[key] = _Visibility(w, w[:, None], dof, ~visible)
         return vis
 
-    def observable(self, q: np.ndarray, visible: np.ndarray) -> bool:
-        """Whether the visible markers determine every degree of freedom (cached per visibility set)."""
+    def observable(self, q: np.ndarray, visible: np.ndarray,
+                   linearisation: Linearisation | None = None) -> bool:
+        """Whether the visible markers determine every degree of freedom (cached per visibility set):
+        the smallest eigenvalue of AᵀA above 10⁻¹² times the largest, A the weighted marker
+        Jacobian (and coordinate-task rows) at ``q`` in the directions the constraints allow; the
+        Jacobian of ``linearisation`` (a solution's, made with the same markers) when given."""
         key = visible.tobytes()
-        if key not in self._observable:
-            ev = self.kin.evaluate(q)
-            Jw = (ev.marker_jacobian * (self.sqrt_w * visible)[:, None, None]).reshape(-1, self.nv)
+        known = self._observable.get(key)
+        if known is None:
+            lin = linearisation
+            if lin is not None and not self.n_eq and lin.visibility is self._visibility(visible):
+                Jw = lin.Jw
+            else:
+                ev = self.kin.evaluate(q)
+                Jw = (ev.marker_jacobian * (self.sqrt_w * visible)[:, None, None]).reshape(-1, self.nv)
             if self.kin.n_tasks:  # coordinate tasks determine their coordinates too
                 Jw = np.vstack([Jw, np.sqrt(self.weight_scale) * self.kin.task_rows(q)[1]])
             if self.n_eq:
                 Jw = Jw @ null_space(ev.phi_jacobian, self.nv - constraint_rank(ev.phi_jacobian))
-            s = np.linalg.svd(Jw, compute_uv=False)
-            self._observable[key] = bool(s.size and s.min() > 1e-6 * max(s.max(), 1e-12))
-        return self._observable[key]
+            eigenvalues = np.linalg.eigvalsh(Jw.T @ Jw)  # the squared singular values of Jw
+            known = bool(eigenvalues.size and eigenvalues[0] > 1e-12 * max(eigenvalues[-1], 1e-24))
+            self._observable[key] = known
+        return known
 
     def _normal_equations(
         self,
@@ -277,38 +295,43 @@ class FrameSolver:
         ev: Evaluation,
         vis: _Visibility,
         zf: np.ndarray,
-        last: _Linearisation | None = None,
-    ) -> tuple[_Linearisation, np.ndarray, float]:
-        """The damped Gauss–Newton model ½δᵀHδ + gᵀδ of the weighted cost ‖W^½ e‖² [m²] (plus the
-        coordinate tasks' ‖r_t‖²) at the evaluated ``q``: (J_w, H), g and that cost; ``last``: J_w
-        and H reused (same Jacobian and weights). Extra residual rows r(q) ≈ r + R δ (priors, soft
-        tasks) belong here too: H += RᵀR, g += Rᵀr, cost += rᵀr."""
-        e = ev.markers - zf  # model minus measured [m], weighted below: g = J_wᵀ e
+        last: Linearisation | None = None,
+    ) -> tuple[Linearisation, np.ndarray, float]:
+        """The damped Gauss–Newton model ½δᵀHδ − gᵀδ of the weighted cost ‖W^½ e‖² [m²] (plus the
+        coordinate tasks' ‖r_t‖²) at the evaluated ``q``: (J_w, H), g = J_wᵀ W^½ (z − x) (minus the
+        gradient; so the unconstrained step is H⁻¹g) and that cost; ``last``: J_w and H reused (same
+        Jacobian and weights). Extra residual rows r(q) ≈ r + R δ (priors, soft tasks) belong here
+        too: H += RᵀR, g −= Rᵀr, cost += rᵀr."""
+        e = zf - ev.markers  # measured minus model [m], weighted below: g = J_wᵀ e
         e *= vis.w_column
         e = e.ravel()
         tasks = self.kin.n_tasks
         if last is None:
             Jw = (ev.marker_jacobian * vis.w_column[:, :, None]).reshape(-1, self.nv)
             H = Jw.T @ Jw
-            trace = float(np.vdot(Jw, Jw))  # = trace(H)
+            trace = float(np.vdot(Jw, Jw))  # = trace(H); finite iff every entry of H is (|H_ij|² ≤ H_ii H_jj)
             H.ravel()[self._diagonal] += self.settings.damping * trace / self.nv + 1e-12
             if tasks:  # coordinate tasks: residual rows r_t + J_t δ, J_t constant
                 J_t = self.kin.task_rows(q)[1]
                 H += self.weight_scale * (J_t.T @ J_t)
-            finite = bool(np.logical_and.reduce(np.isfinite(H), axis=None))
-            factor = None if self.n_eq or not finite else eigenpy.LLT(H)  # else always the QP
-            last = _Linearisation(ev, vis, Jw, H, factor, finite)
+            finite = math.isfinite(trace)
+            factor = None
+            if finite and not self.n_eq:  # with constraints always the QP
+                factor = eigenpy.LLT(H)
+                if factor.info() != eigenpy.ComputationInfo.Success:
+                    factor = None
+            last = Linearisation(ev, vis, Jw, H, factor, finite)
         g = last.Jw.T @ e
         cost = float(e @ e)
         if tasks:
             r_t, J_t = self.kin.task_rows(q)
-            g += self.weight_scale * (J_t.T @ r_t)
+            g -= self.weight_scale * (J_t.T @ r_t)
             cost += self.weight_scale * float(r_t @ r_t)
         return last, g, cost
 
     def _model(
         self, chord: bool, q: np.ndarray, vis: _Visibility, zf: np.ndarray
-    ) -> tuple[Evaluation, _Linearisation, np.ndarray, float]:
+    ) -> tuple[Evaluation, Linearisation, np.ndarray, float]:
         """Kinematics and the Gauss–Newton model at ``q``.
 
         A ``chord`` step (the first iteration of a frame that starts where the previous solve
@@ -328,20 +351,19 @@ class FrameSolver:
         return ev, lin, g, cost
 
     def _step(
-        self, lin: _Linearisation, g: np.ndarray, ev: Evaluation, q: np.ndarray
+        self, lin: Linearisation, g: np.ndarray, ev: Evaluation, q: np.ndarray
     ) -> tuple[np.ndarray | None, bool]:
-        """The Gauss–Newton step δ and whether it is unconstrained: the minimiser −H⁻¹g (Cholesky)
+        """The Gauss–Newton step δ and whether it is unconstrained: the minimiser H⁻¹g (Cholesky)
         when there is no loop closure and it stays inside the box (then it is the QP's solution);
         the ProxSuite QP otherwise (bounds active, or loop closures Φ_q δ = −Φ)."""
-        if lin.factor is not None and lin.factor.info() == eigenpy.ComputationInfo.Success:
+        if lin.factor is not None:
             dq = lin.factor.solve(g)
-            dq *= -1.0
             if self._inside_box(q, dq):
                 return dq, True
         lo, hi = self._box(q)
         if self.n_eq:
-            return self._qp_step(lin.H, g, ev.phi_jacobian, -ev.phi, lo, hi), False
-        return self._qp_step(lin.H, g, None, None, lo, hi), False
+            return self._qp_step(lin.H, -g, ev.phi_jacobian, -ev.phi, lo, hi), False
+        return self._qp_step(lin.H, -g, None, None, lo, hi), False
 
     def _inside_box(self, q: np.ndarray, dq: np.ndarray) -> bool:
         """Whether the step ``dq`` keeps |δ| ≤ max_step and (hard limits) q inside the limits."""
@@ -375,7 +397,8 @@ class FrameSolver:
         phi_history: list[float] = []
         for it in range(1, s.max_iterations + 1):
             ev, lin, g, residual_cost = self._model(chord and it == 1, q, vis, zf)
-            if not (lin.finite and np.logical_and.reduce(np.isfinite(g))):
+            # (a finite cost and H make g finite too: |g_j|² ≤ H_jj · cost)
+            if not (lin.finite and math.isfinite(residual_cost)):
                 return FrameSolution(q, it, NON_FINITE, np.full(len(z), np.nan), np.inf)
             dq, unconstrained = self._step(lin, g, ev, q)
             if dq is None:
@@ -384,11 +407,11 @@ class FrameSolver:
                     status = QP_BUDGET
                 return FrameSolution(q, it, status, np.full(len(z), np.nan), np.inf)
             q = pin.integrate(self.model, q, dq)  # a new array: q0 is never modified
-            if s.hard_limits:
+            if s.hard_limits and not unconstrained:  # (inside the box, q + δ is within the limits)
                 self.limits.clip_in_place(q)
             gd = float(g @ dq)
-            move = -gd if unconstrained else float(dq @ (lin.H @ dq))  # H δ = −g unconstrained
-            cost = max(residual_cost + 2.0 * gd + move, 0.0)  # after the step
+            move = gd if unconstrained else float(dq @ (lin.H @ dq))  # H δ = g unconstrained
+            cost = max(residual_cost - 2.0 * gd + move, 0.0)  # after the step
             relative = s.relative_tolerance**2 * cost / vis.dof
             rate = self._rate(it, move, previous_move, carry=relative > s.step_tolerance**2)
             # Linear convergence at rate r leaves an error of about r / (1 − r) times the last step.
@@ -407,11 +430,11 @@ class FrameSolver:
                 # Residuals after the last step, to first order (the step is negligibly small).
                 r = (ev.marker_jacobian.reshape(-1, self.nv) @ dq).reshape(-1, 3)
                 r += ev.markers
-                r -= zf
+                r -= zf  # x − z to first order at the new q
                 residuals = np.sqrt(np.add.reduce(r * r, axis=1))
                 residuals[vis.hidden] = np.nan
                 self._end_q = q
-                return FrameSolution(q, it, CONVERGED, residuals, cost)
+                return FrameSolution(q, it, CONVERGED, residuals, cost, lin, r)
             if not math.isfinite(move):
                 break
         return FrameSolution(q, s.max_iterations, "did not converge", np.full(len(z), np.nan), np.inf)
@@ -525,6 +548,7 @@ class FrameTracker:
         self.gate = RobustGate(self.solver, robust, unlabelled) if robust.enabled else None
         self.solve = self.gate.solve if self.gate else self.solver.solve
         self.positive = np.asarray(weights) > 0
+        self.needed = kin.nv - kin.n_phi  # 3 × visible markers needed at least
         self.scale = np.zeros(kin.nv)  # running mean of |frame-to-frame change| per coordinate
         self.settled = 0
         self.prev: np.ndarray | None = None
@@ -538,26 +562,26 @@ class FrameTracker:
         kin, solver, settings, model = self.kin, self.solver, self.settings, self.kin.model
         k = self.frames
         self.frames += 1
-        vis = np.all(np.isfinite(z), axis=1) & self.positive
-        nothing = np.full(kin.nq, np.nan), np.full(len(z), np.nan)
+        vis = np.logical_and.reduce(np.isfinite(z), axis=1)
+        vis &= self.positive
         prev = self.prev
         self.from_previous = prev is not None
-        if 3 * vis.sum() < kin.nv - kin.n_phi or (
+        if 3 * np.count_nonzero(vis) < self.needed or (
             prev is None and not solver.observable(initial := initial_configuration(kin, z, vis), vis)
         ):
-            sol = FrameSolution(nothing[0], 0, TOO_FEW, nothing[1], np.inf)
+            sol = FrameSolution(np.full(kin.nq, np.nan), 0, TOO_FEW, np.full(len(z), np.nan), np.inf)
         elif prev is None:
             sol = _solve_afresh(solver, self.solve, initial, z, vis,
                                 restart=not self.solved_any and self.fresh < 3)
             self.fresh += 1
         else:
             sol = self.solve(prev, z, vis)
-            if sol.status == CONVERGED and not solver.observable(sol.q, vis):
+            if sol.status == CONVERGED and not solver.observable(sol.q, vis, sol.linearisation):
                 sol.status = TOO_FEW
         if sol.status == CONVERGED and prev is not None:
             step = np.abs(pin.difference(model, prev, sol.q))
             bad = step > np.maximum(settings.jump_factor * self.scale, settings.jump_floor)
-            if self.settled >= 5 and bad.any():
+            if self.settled >= 5 and np.logical_or.reduce(bad):
                 sol, step = _resolve_jump(solver, self.solve, sol, prev, z, vis, step, bad, k,
                                           self.jumps)
             if self.settled >= 5:
@@ -671,7 +695,7 @@ def _sweep(solver: FrameSolver, positions: np.ndarray, visible: np.ndarray, enou
         sol = solver.solve(Q[j], positions[k], visible[k])
         if sol.status != CONVERGED:  # once more with a QP that carries nothing over
             sol = FrameSolver(solver.kin, weights, solver.settings).solve(Q[j], positions[k], visible[k])
-        if sol.status != CONVERGED or not solver.observable(sol.q, visible[k]):
+        if sol.status != CONVERGED or not solver.observable(sol.q, visible[k], sol.linearisation):
             continue
         if status[k] != CONVERGED or _rms(sol) < rms[k]:
             Q[k], status[k], iterations[k], residuals[k] = sol.q, CONVERGED, sol.iterations, sol.residuals

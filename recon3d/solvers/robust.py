@@ -21,12 +21,15 @@ still left out once the frame fits is tried with the nearest of them within ``RE
 of its model position: the point takes the sample's place when the frame solved with it has every
 statistic below K² (the labelled sample stays an outlier, recorded with the point).
 
-The cheap path of a clean frame is one solve and a screen without a Jacobian: the statistics with
-the matrices M_i of the same markers from a Jacobian at most ``REFRESH`` frames old (for a new set
-of visible markers, downdated from the last exact ones); only a frame with one of them above K²
-gets the exact statistics. (The matrices drift with the posture: on clean walking the stale t is
-within 0.65–1.5× the exact one for 98 % of the samples, and an outlier's within 0.4–2.6×, so a
-sample up to a few times beyond K² can pass a screen; the faults this gate is for are hundreds of
+Every statistic comes from the frame's last Gauss–Newton model (its Jacobian and normal matrix,
+within the negligible last step of the solution) and the solver's first-order residuals: judging a
+frame costs no kinematics evaluation (with loop closures: one, at the solution, for the directions
+they allow). The cheap path of a clean frame is one solve and a screen:
+its statistics with the matrices M_i kept for the same visible markers (at most ``REFRESH`` frames
+old); a frame they do not pass is tested with its own, and only a frame with a t above K² by its
+own matrices is gated. (Kept matrices drift with the
+posture: on clean walking a stale t is within 0.65–1.5× the exact one for 98 % of the samples, so a
+sample up to a few times beyond K² can pass the screen; the faults this gate is for are hundreds of
 σ² away.)
 
 σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
@@ -49,10 +52,8 @@ from .unscented import chi2_quantile
 OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
 MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
 MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
-# A converged frame passes without its Jacobian when every ẽ_iᵀ M_i ẽ_i is below K² σ², M_i of the
-# same markers from a Jacobian at most REFRESH frames old (see the module's docstring).
-REFRESH = 100
-POOL_EVERY = 25  # accepted frames between updates of the pooled σ
+REFRESH = 100  # frames the screen's matrices of a visibility set are kept (module docstring)
+POOL_EVERY = 100  # accepted frames between updates of the pooled σ
 CHI2_3_MEDIAN = float(chi2_quantile(0.5, [3])[0])
 UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i determines weigh 1/ε
 # An unlabelled point is tried in place of a left-out marker within RELABEL_RADIUS · K σ/√w_i of the
@@ -129,16 +130,6 @@ def weighted_jacobian(
     return ev.markers, J, tasks
 
 
-def _inverse3(S: np.ndarray) -> np.ndarray:
-    """Inverses of symmetric 3×3 matrices (k, 3, 3), by cofactors."""
-    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
-    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
-    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
-    inverse = np.stack([A, B, C, B, D, E, C, E, F], axis=1).reshape(-1, 3, 3)
-    return inverse / (a * A + b * B + c * C)[:, None, None]
-
-
 def _inverse(S: np.ndarray) -> np.ndarray:
     """S⁻¹, or the pseudo-inverse when S is singular (a pose where the markers do not fix every
     degree of freedom: the hat matrix is then the projection onto what they do fix)."""
@@ -148,29 +139,24 @@ def _inverse(S: np.ndarray) -> np.ndarray:
         return np.linalg.pinv(S)
 
 
+def hat_blocks(J: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Diagonal blocks J_i N⁻¹ J_iᵀ (m, 3, 3) of the rows of ``J`` (m, 3, d) with the normal matrix
+    ``normal`` N (d, d) (its pseudo-inverse when singular: a pose where the markers do not fix
+    every degree of freedom gives the projection onto what they do fix)."""
+    m, _, d = J.shape
+    JC = (J.reshape(-1, d) @ _inverse(normal)).reshape(m, 3, d)
+    return JC @ J.transpose(0, 2, 1)
+
+
 class Leverage:
     """Diagonal blocks H_ii = J_i (AᵀA)⁻¹ J_iᵀ (m, 3, 3) of the hat matrix of a weighted Jacobian
     ``J`` (m, 3, d) with coordinate-task rows ``tasks`` (t, d), A the rows of the ``used`` markers
-    and the tasks; for a marker outside A, the same form gives its predicted-residual block. With
-    fewer markers, ``blocks`` downdates them (Woodbury) instead of inverting AᵀA again."""
+    and the tasks; for a marker outside A, the same form gives its predicted-residual block."""
 
     def __init__(self, J: np.ndarray, tasks: np.ndarray, used: np.ndarray) -> None:
         A = J[used].reshape(-1, J.shape[2])
         self.J, self.tasks, self.used = J, tasks, used
-        self.q: np.ndarray | None = None  # the configuration of J, when known
-        self.JC = J @ _inverse(A.T @ A + tasks.T @ tasks)
-        self.hat = self.JC @ J.transpose(0, 2, 1)
-
-    def blocks(self, used: np.ndarray) -> np.ndarray:
-        """H_ii (m, 3, 3) with only the ``used`` markers (a subset of this one's) in A:
-        H' = H + H_·R (I − H_RR)⁻¹ H_R·, R the markers taken out."""
-        out = self.used & ~used
-        if not out.any():
-            return self.hat
-        d = self.J.shape[2]
-        X = (self.JC.reshape(-1, d) @ self.J[out].reshape(-1, d).T).reshape(len(used), 3, -1)
-        G = _inverse(np.eye(X.shape[2]) - X[out].reshape(X.shape[2], -1))
-        return self.hat + (X @ G) @ X.transpose(0, 2, 1)
+        self.hat = hat_blocks(J, A.T @ A + tasks.T @ tasks)
 
 
 def statistic_matrices(hat: np.ndarray, used: np.ndarray, tested: np.ndarray) -> np.ndarray:
@@ -179,7 +165,7 @@ def statistic_matrices(hat: np.ndarray, used: np.ndarray, tested: np.ndarray) ->
     i determines, where its residual is zero), (I₃ + H_ii)⁻¹ for the ``tested`` ones left out, 0
     elsewhere."""
     sign = np.where(used, -1.0, 1.0)[:, None, None]
-    M = _inverse3(sign * hat + (1.0 + UNTESTABLE * used)[:, None, None] * np.eye(3))
+    M = np.linalg.inv(sign * hat + (1.0 + UNTESTABLE * used)[:, None, None] * np.eye(3))  # all PD
     M[~(used | tested)] = 0.0
     return M
 
@@ -243,10 +229,11 @@ class RobustGate:
         self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
-        self._screen: dict[bytes, tuple[int, np.ndarray]] = {}
-        self._leverage: tuple[int, Leverage] | None = None  # of the last exact statistics
+        self._screen: dict[bytes, tuple[int, np.ndarray]] = {}  # (frame, matrices) per marker set
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
+        self._nobody = np.zeros(m, dtype=bool)  # no marker tested
+        self._identity = np.eye(self.kin.nv)
         self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
         self._carried = False  # a swap or a left-out marker carries over to the next frame
         # σ² once it no longer depends on the frame (given, or pooled over MIN_DOF), else None.
@@ -262,58 +249,64 @@ class RobustGate:
             sigma2 = float(np.median(stat[used])) / CHI2_3_MEDIAN if used.any() else 0.0
         return max(sigma2, MIN_SIGMA**2)
 
+    def _matrices(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray,
+                  tested: np.ndarray) -> np.ndarray:
+        """The statistic matrices M (m, 3, 3) (``statistic_matrices``) of a converged frame: from
+        its last Gauss–Newton model (Jacobian and the factorised normal matrix, coordinate tasks
+        included; no kinematics evaluation), or, with loop closures, at its ``q`` in the
+        directions they allow."""
+        lin = sol.linearisation
+        if lin is None or lin.factor is None:
+            return marker_statistics(self.kin, sol.q, z, used, tested, self.solver.sqrt_w,
+                                     self.solver.weight_scale)[2]
+        J = lin.evaluation.marker_jacobian * self.solver.sqrt_w[:, None, None]
+        m, _, d = J.shape
+        JC = (J.reshape(-1, d) @ lin.factor.solve(self._identity)).reshape(m, 3, d)
+        return statistic_matrices(JC @ J.transpose(0, 2, 1), used, tested)
+
     def _statistics(
-        self, q: np.ndarray, z: np.ndarray, used: np.ndarray, tested: np.ndarray
+        self, sol: FrameSolution, z: np.ndarray, used: np.ndarray, tested: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Statistics t (m,) in units of σ² and residual norms [m]; the Jacobian, and the matrices
-        of a frame without left-out markers, are kept for the screen."""
-        stat, res, M, leverage = marker_statistics(self.kin, q, z, used, tested, self.solver.sqrt_w,
-                                                   self.solver.weight_scale)
-        leverage.q = q
-        self._leverage = (self._frame, leverage)
+        """Statistics t (m,) in units of σ² and residual norms [m] of a converged frame (NaN for
+        markers neither ``used`` nor ``tested``), to first order at its solution; the matrices of a
+        frame without left-out markers are kept for the screen."""
+        M = self._matrices(sol, z, used, tested)
+        r = sol.residual_vectors.copy()  # x − z where used, x elsewhere
+        r[tested] -= z[tested]
+        considered = used | tested
+        r[~considered] = 0.0
+        e = r * self.solver.sqrt_w[:, None]
+        stat = np.einsum("ij,ijk,ik->i", e, M, e)
+        stat[~considered] = np.nan
+        res = np.sqrt(np.add.reduce(r * r, axis=1))
+        res[~considered] = np.nan
         if not tested.any():
             self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
 
-    def _keep_screen(
-        self, used: np.ndarray, M: np.ndarray, frame: int
-    ) -> tuple[int, np.ndarray, np.ndarray]:
-        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) for the markers ``used``, and their
-        largest eigenvalues (m,): eᵀ M e ≤ λ_max |e|² bounds each statistic by a residual norm."""
-        scaled = M * (self.weights / self.threshold)[:, None, None]
-        entry = (frame, scaled, np.linalg.eigvalsh(scaled)[:, -1])
+    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[int, np.ndarray]:
+        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) of frame ``frame`` for the markers
+        ``used``: eᵀ (w_i M_i / K²) e ≤ σ² for every residual e [m] means every t ≤ K²."""
+        entry = (frame, M * (self.weights / self.threshold)[:, None, None])
         self._screen[used.tobytes()] = entry
         return entry
 
-    def _screen_for(self, used: np.ndarray) -> tuple[int, np.ndarray, np.ndarray] | None:
-        """The screen's matrices for ``used``: kept, or from the last exact statistics' hat blocks
-        (downdated to fewer markers; no kinematics evaluation)."""
+    def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
+        """Whether a converged frame without left-out markers has every t below K²: with the kept
+        matrices of the same markers (at most ``REFRESH`` frames old), else, or when those do not
+        pass it, with its own."""
+        sigma2 = self._settled_sigma2
+        if sigma2 is None:
+            return False
+        e = sol.residual_vectors  # the rows of unused markers meet zero matrices
         entry = self._screen.get(used.tobytes())
         if entry is not None and self._frame - entry[0] <= REFRESH:
-            return entry
-        if self._leverage is None or self._frame - self._leverage[0] > REFRESH:
-            return None
-        frame, leverage = self._leverage
-        if not self.solver.observable(leverage.q, used):
-            return None  # the caller reports the frame; nothing to screen
-        if np.any(used & ~leverage.used):  # a marker the last exact statistics did not use
-            leverage = Leverage(leverage.J, leverage.tasks, used)
-        M = statistic_matrices(leverage.blocks(used), used, np.zeros_like(used))
-        return self._keep_screen(used, M, frame)
-
-    def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
-        """Whether a converged frame without left-out markers has every t below K², with recent
-        statistic matrices of the same markers (no Jacobian at the solution)."""
-        sigma2 = self._settled_sigma2
-        entry = None if sigma2 is None else self._screen_for(used)
-        if entry is None:
-            return False
-        # The solver's residual norms bound every statistic (λ_max |e|²): most clean frames pass
-        # here without evaluating the markers again.
-        if float(np.max(entry[2] * np.where(used, sol.residuals, 0.0) ** 2)) <= sigma2:
-            return True
-        e = np.where(used[:, None], z - self.kin.marker_positions(sol.q), 0.0)
-        return bool(np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2)
+            if np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2:
+                return True
+        if not self.solver.observable(sol.q, used, sol.linearisation):
+            return False  # the caller reports the frame; nothing to screen
+        M = self._keep_screen(used, self._matrices(sol, z, used, self._nobody), self._frame)[1]
+        return bool(np.einsum("ij,ijk,ik->i", e, M, e).max() <= sigma2)
 
     def _can_leave_out(self, q0: np.ndarray, used: np.ndarray, i: int) -> bool:
         """Whether marker i may be left out too: within the per-frame limit and still observable."""
@@ -377,10 +370,10 @@ class RobustGate:
                 used[i], rejected[i] = False, True
                 sol = solver.solve(q0, zl, used)
                 continue
-            if not solver.observable(sol.q, used):
+            if not solver.observable(sol.q, used, sol.linearisation):
                 break  # the caller reports the frame; nothing can be tested
             left = self._visible & ~used
-            stat, res = self._statistics(sol.q, zl, used, left)
+            stat, res = self._statistics(sol, zl, used, left)
             best = (sol, used.copy(), stat, res)
             inside = np.where(used, stat, -np.inf)
             order = np.argsort(inside)[::-1]
@@ -423,7 +416,7 @@ class RobustGate:
         sol = self.solver.solve(q0, zs, used)
         if sol.status != CONVERGED:
             return None
-        stat, _ = self._statistics(sol.q, zs, used, np.zeros_like(used))
+        stat, _ = self._statistics(sol, zs, used, np.zeros_like(used))
         return (sol, zs) if max(stat[i], stat[j]) <= self.threshold else None
 
     def _try_unlabelled(
@@ -458,7 +451,7 @@ class RobustGate:
             trial = self.solver.solve(sol.q, z_try, used_try)
             if trial.status != CONVERGED:
                 continue
-            t, r = self._statistics(trial.q, z_try, used_try, self._visible & ~used_try)
+            t, r = self._statistics(trial, z_try, used_try, self._visible & ~used_try)
             if np.max(np.where(used_try, t, -np.inf)) > self.threshold:
                 continue
             t[i], r[i] = stat[i], res[i]
