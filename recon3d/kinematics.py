@@ -61,7 +61,9 @@ class Kinematics:
             local.append(f.placement.act(np.asarray(point, dtype=float)))
         self.n_markers = len(marker_map.markers)
         self.n_constraints = len(marker_map.constraints)
-        self._joints = sorted(set(joints))
+        # every joint from the first to the last that carries a point: their rows of the placement
+        # table are then a slice (a view, no copy); joints without points get zero columns below
+        self._joints = list(range(min(joints), max(joints) + 1)) if joints else []
         self._slot = np.array([self._joints.index(j) for j in joints], dtype=int)
         self._local = np.array(local).reshape(-1, 3)
         self._support = np.zeros((len(joints), self.model.nv))
@@ -74,10 +76,7 @@ class Kinematics:
         # References into data.oMi: they stay valid and current after each kinematics update.
         self._placements = [self.data.oMi[j] for j in self._joints]
         self._placement_rows = _placement_table(self.model, self.data)
-        # the joints' rows of the placement table: a slice (a view, no copy) when consecutive
-        first = self._joints[0] if self._joints else 0
-        consecutive = self._joints == list(range(first, first + len(self._joints)))
-        self._joint_index = slice(first, first + len(self._joints)) if consecutive else np.array(self._joints)
+        self._joint_index = slice(self._joints[0], self._joints[-1] + 1) if joints else slice(0, 0)
         # Row k holds [s_k, 1] in the four columns of its joint's slot: the points are
         # _homogeneous_local @ [M_1 M_2 …][:3].T, one product for all of them.
         self._homogeneous_local = np.zeros((len(joints), 4 * len(self._joints)))
@@ -144,11 +143,19 @@ class Kinematics:
     def marker_positions_many(self, Q: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at each configuration of ``Q`` (k, nq), shape (k, m, 3): one
         forward-kinematics call per configuration, the point transforms batched."""
+        m = self.n_markers
+        if self._placement_rows is not None:
+            rows = self._placement_rows[self._joint_index]
+            T = np.empty((len(Q), *rows.shape))
+            for k, q in enumerate(Q):
+                pin.forwardKinematics(self.model, self.data, q)
+                T[k] = rows
+            return self._homogeneous_local[:m] @ T.reshape(len(Q), -1, 3)
         T = np.empty((len(Q), len(self._joints), 4, 4))
         for k, q in enumerate(Q):
             pin.forwardKinematics(self.model, self.data, q)
             T[k] = [M.homogeneous for M in self._placements]
-        T = T[:, self._slot[: self.n_markers]]
+        T = T[:, self._slot[:m]]
         return (T[..., :3, :3] @ self.marker_local[:, :, None])[..., 0] + T[..., :3, 3]
 
     def marker_trajectory(self, Q: np.ndarray) -> np.ndarray:

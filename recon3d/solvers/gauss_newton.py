@@ -5,7 +5,7 @@ Each iteration solves, at the current q,
     min_δ ½‖W^½ (J δ − e)‖² + ½ μ‖δ‖²   s.t.  Φ_q δ = −Φ(q),   lo(q) ≤ δ ≤ hi(q)
 
 with e = z − x(q) the marker residuals [m], then moves q ← integrate(q, δ). Without constraints
-Φ, the unconstrained minimiser −H⁻¹g (Cholesky) is the QP's solution whenever it stays inside the
+Φ, the unconstrained minimiser (Cholesky) is the QP's solution whenever it stays inside the
 box, which is the common case; only a step that would cross a bound, or a model with constraints,
 goes to ProxSuite. One ProxSuite dense QP object lives for the whole trial: its matrices are
 updated in place and its previous result warm starts the next solve.
@@ -167,12 +167,13 @@ class FrameSolver:
         self._initialised = False
         self._observable: dict[bytes, bool] = {}
         self._visibilities: dict[bytes, _Visibility] = {}
-        self._diagonal = np.arange(self.nv) * (self.nv + 1)  # of H.ravel()
+        self._eye = np.eye(self.nv)
         self._carried_rate: float | None = None
         self._elastic: proxqp.dense.QP | None = None
         self._carried_age = 0
         self._last: Linearisation | None = None  # the last full evaluation (no loop closures)
         self._end_q: np.ndarray | None = None  # where the last converged solve ended
+        self._end_slack = -1.0  # a lower bound on its distance to the nearest limit (< 0: unknown)
 
     def _new_qp(self, n_eq: int) -> proxqp.dense.QP:
         """A dense box-constrained ProxSuite QP with the tolerance and iteration budget of the settings."""
@@ -310,7 +311,7 @@ class FrameSolver:
             Jw = (ev.marker_jacobian * vis.w_column[:, :, None]).reshape(-1, self.nv)
             H = Jw.T @ Jw
             trace = float(np.vdot(Jw, Jw))  # = trace(H); finite iff every entry of H is (|H_ij|² ≤ H_ii H_jj)
-            H.ravel()[self._diagonal] += self.settings.damping * trace / self.nv + 1e-12
+            H += (self.settings.damping * trace / self.nv + 1e-12) * self._eye
             if tasks:  # coordinate tasks: residual rows r_t + J_t δ, J_t constant
                 J_t = self.kin.task_rows(q)[1]
                 H += self.weight_scale * (J_t.T @ J_t)
@@ -351,31 +352,40 @@ class FrameSolver:
         return ev, lin, g, cost
 
     def _step(
-        self, lin: Linearisation, g: np.ndarray, ev: Evaluation, q: np.ndarray
-    ) -> tuple[np.ndarray | None, bool]:
-        """The Gauss–Newton step δ and whether it is unconstrained: the minimiser H⁻¹g (Cholesky)
-        when there is no loop closure and it stays inside the box (then it is the QP's solution);
-        the ProxSuite QP otherwise (bounds active, or loop closures Φ_q δ = −Φ)."""
+        self, lin: Linearisation, g: np.ndarray, ev: Evaluation, q: np.ndarray, slack: float
+    ) -> tuple[np.ndarray | None, float | None]:
+        """The Gauss–Newton step δ, and when it is unconstrained the ``_inside_box`` slack of q + δ
+        (else None): the minimiser H⁻¹g (Cholesky) when there is no loop closure and it stays
+        inside the box (then it is the QP's solution); the ProxSuite QP otherwise (bounds active,
+        or loop closures Φ_q δ = −Φ)."""
         if lin.factor is not None:
             dq = lin.factor.solve(g)
-            if self._inside_box(q, dq):
-                return dq, True
+            inside = self._inside_box(q, dq, slack)
+            if inside is not None:
+                return dq, inside
         lo, hi = self._box(q)
         if self.n_eq:
-            return self._qp_step(lin.H, -g, ev.phi_jacobian, -ev.phi, lo, hi), False
-        return self._qp_step(lin.H, -g, None, None, lo, hi), False
+            return self._qp_step(lin.H, -g, ev.phi_jacobian, -ev.phi, lo, hi), None
+        return self._qp_step(lin.H, -g, None, None, lo, hi), None
 
-    def _inside_box(self, q: np.ndarray, dq: np.ndarray) -> bool:
-        """Whether the step ``dq`` keeps |δ| ≤ max_step and (hard limits) q inside the limits."""
+    def _inside_box(self, q: np.ndarray, dq: np.ndarray, slack: float) -> float | None:
+        """Whether the step ``dq`` keeps |δ| ≤ max_step and (hard limits) q inside the limits: None
+        when not, else the slack of q + δ, a lower bound [rad or m] on its distance to the nearest
+        limit. ``slack`` is that of q (negative: unknown); a step no larger than it needs no test
+        of the coordinates, each of which moves by at most max |δ|."""
         s = self.settings
         # (ufunc reductions: the ndarray methods cost a Python call more)
-        if not np.maximum.reduce(np.abs(dq)) <= s.max_step:
-            return False
+        size = float(np.maximum.reduce(np.abs(dq)))
+        if not size <= s.max_step:
+            return None
         limits = self.limits
         if not s.hard_limits or not limits.names:
-            return True
+            return math.inf
+        if size <= slack:
+            return slack - size
         moved = q[limits.q_index] + dq[limits.v_index]
-        return bool(np.minimum.reduce(np.minimum(moved - limits.lower, limits.upper - moved)) >= 0.0)
+        margin = float(np.minimum.reduce(np.minimum(moved - limits.lower, limits.upper - moved)))
+        return margin if margin >= 0.0 else None
 
     def solve(self, q0: np.ndarray, z: np.ndarray, visible: np.ndarray) -> FrameSolution:
         """Fit one frame.
@@ -394,13 +404,16 @@ class FrameSolver:
             return FrameSolution(q0, 0, NON_FINITE, np.full(len(z), np.nan), np.inf)
         q = q0 if chord or not s.hard_limits else self.limits.clip(q0)
         previous_move = np.inf
+        slack = self._end_slack if chord else -1.0
         phi_history: list[float] = []
         for it in range(1, s.max_iterations + 1):
             ev, lin, g, residual_cost = self._model(chord and it == 1, q, vis, zf)
             # (a finite cost and H make g finite too: |g_j|² ≤ H_jj · cost)
             if not (lin.finite and math.isfinite(residual_cost)):
                 return FrameSolution(q, it, NON_FINITE, np.full(len(z), np.nan), np.inf)
-            dq, unconstrained = self._step(lin, g, ev, q)
+            dq, inside = self._step(lin, g, ev, q, slack)
+            unconstrained = inside is not None
+            slack = inside if unconstrained else -1.0
             if dq is None:
                 status = _UNSATISFIABLE if self.n_eq else "QP failed"
                 if self.qp.results.info.status == proxqp.PROXQP_MAX_ITER_REACHED:
@@ -433,7 +446,7 @@ class FrameSolver:
                 r -= zf  # x − z to first order at the new q
                 residuals = np.sqrt(np.add.reduce(r * r, axis=1))
                 residuals[vis.hidden] = np.nan
-                self._end_q = q
+                self._end_q, self._end_slack = q, slack
                 return FrameSolution(q, it, CONVERGED, residuals, cost, lin, r)
             if not math.isfinite(move):
                 break
@@ -580,10 +593,12 @@ class FrameTracker:
                 sol.status = TOO_FEW
         if sol.status == CONVERGED and prev is not None:
             step = np.abs(pin.difference(model, prev, sol.q))
-            bad = step > np.maximum(settings.jump_factor * self.scale, settings.jump_floor)
-            if self.settled >= 5 and np.logical_or.reduce(bad):
-                sol, step = _resolve_jump(solver, self.solve, sol, prev, z, vis, step, bad, k,
-                                          self.jumps)
+            # (a jump exceeds jump_floor: a smaller change needs no test per coordinate)
+            if self.settled >= 5 and np.maximum.reduce(step) > settings.jump_floor:
+                bad = step > np.maximum(settings.jump_factor * self.scale, settings.jump_floor)
+                if np.logical_or.reduce(bad):
+                    sol, step = _resolve_jump(solver, self.solve, sol, prev, z, vis, step, bad, k,
+                                              self.jumps)
             if self.settled >= 5:
                 self.scale += 0.1 * (step - self.scale)
             else:
