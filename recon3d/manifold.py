@@ -6,6 +6,7 @@ the Gauss–Newton observability check, the covariances and the filters."""
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -34,6 +35,24 @@ def null_space(phi_jacobian: np.ndarray, dimension: int) -> np.ndarray:
     if dimension == nv:
         return np.eye(nv)
     return np.linalg.svd(phi_jacobian)[2][nv - dimension :].T
+
+
+def weighted_jacobian(
+    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray, weight_scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Model markers (m, 3) [m], the weighted marker Jacobian W^½ J N (m, 3, d) and the
+    coordinate-task rows √s J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
+    identity without them), ``sqrt_w`` the √ of the marker weights (0 for markers left out). With
+    the Gauss–Newton solver's ``sqrt_w`` and ``weight_scale`` s (markers and tasks both scaled by
+    s), AᵀA is its normal matrix H without the damping. The one construction of A, used by the
+    observability check, the robust gate's statistics and the covariances."""
+    ev = kin.evaluate(q)
+    J = ev.marker_jacobian * sqrt_w[:, None, None]
+    tasks = math.sqrt(weight_scale) * kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
+    if len(ev.phi):
+        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
+        J, tasks = J @ N, tasks @ N
+    return ev.markers, J, tasks
 
 
 def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:

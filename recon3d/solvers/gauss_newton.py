@@ -30,7 +30,7 @@ from proxsuite import proxqp
 
 from ..kinematics import Evaluation, Kinematics
 from ..limits import JointLimits
-from ..manifold import constraint_rank, null_space
+from ..manifold import weighted_jacobian
 from ..status import FrameStatus
 from .blas import one_blas_thread
 
@@ -147,6 +147,7 @@ class Linearisation(NamedTuple):
     H: np.ndarray  # damped Gauss–Newton matrix J_wᵀJ_w + λI, (nv, nv)
     factor: eigenpy.LLT | None  # its Cholesky factor (None with constraints Φ, H not finite or not PD)
     finite: bool  # whether H is finite
+    damping: float  # λ [m²]
 
 
 class FrameSolver:
@@ -168,6 +169,8 @@ class FrameSolver:
         self._observable: dict[bytes, bool] = {}
         self._visibilities: dict[bytes, _Visibility] = {}
         self._eye = np.eye(self.nv)
+        J_t = kin.task_rows(pin.neutral(kin.model))[1]  # constant
+        self._task_normal = self.weight_scale * (J_t.T @ J_t)  # the tasks' part of H
         self._carried_rate: float | None = None
         self._elastic: proxqp.dense.QP | None = None
         self._carried_age = 0
@@ -277,15 +280,12 @@ class FrameSolver:
         if known is None:
             lin = linearisation
             if lin is not None and not self.n_eq and lin.visibility is self._visibility(visible):
-                Jw = lin.Jw
+                A = lin.H - lin.damping * self._eye  # (coordinate tasks included)
             else:
-                ev = self.kin.evaluate(q)
-                Jw = (ev.marker_jacobian * (self.sqrt_w * visible)[:, None, None]).reshape(-1, self.nv)
-            if self.kin.n_tasks:  # coordinate tasks determine their coordinates too
-                Jw = np.vstack([Jw, np.sqrt(self.weight_scale) * self.kin.task_rows(q)[1]])
-            if self.n_eq:
-                Jw = Jw @ null_space(ev.phi_jacobian, self.nv - constraint_rank(ev.phi_jacobian))
-            eigenvalues = np.linalg.eigvalsh(Jw.T @ Jw)  # the squared singular values of Jw
+                _, J, tasks = weighted_jacobian(self.kin, q, self.sqrt_w * visible, self.weight_scale)
+                A = np.vstack([J.reshape(-1, J.shape[2]), tasks])  # tasks fix their coordinates too
+                A = A.T @ A
+            eigenvalues = np.linalg.eigvalsh(A)  # the squared singular values of the weighted Jacobian
             known = bool(eigenvalues.size and eigenvalues[0] > 1e-12 * max(eigenvalues[-1], 1e-24))
             self._observable[key] = known
         return known
@@ -311,17 +311,17 @@ class FrameSolver:
             Jw = (ev.marker_jacobian * vis.w_column[:, :, None]).reshape(-1, self.nv)
             H = Jw.T @ Jw
             trace = float(np.vdot(Jw, Jw))  # = trace(H); finite iff every entry of H is (|H_ij|² ≤ H_ii H_jj)
-            H += (self.settings.damping * trace / self.nv + 1e-12) * self._eye
+            damping = self.settings.damping * trace / self.nv + 1e-12
+            H += damping * self._eye
             if tasks:  # coordinate tasks: residual rows r_t + J_t δ, J_t constant
-                J_t = self.kin.task_rows(q)[1]
-                H += self.weight_scale * (J_t.T @ J_t)
+                H += self._task_normal
             finite = math.isfinite(trace)
             factor = None
             if finite and not self.n_eq:  # with constraints always the QP
                 factor = eigenpy.LLT(H)
                 if factor.info() != eigenpy.ComputationInfo.Success:
                     factor = None
-            last = Linearisation(ev, vis, Jw, H, factor, finite)
+            last = Linearisation(ev, vis, Jw, H, factor, finite, damping)
         g = last.Jw.T @ e
         cost = float(e @ e)
         if tasks:

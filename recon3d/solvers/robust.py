@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..kinematics import Kinematics
-from ..manifold import constraint_rank, loop_dimension, null_space
+from ..manifold import loop_dimension, weighted_jacobian
 from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
 from .unscented import chi2_quantile
 
@@ -112,22 +112,6 @@ class FrameDecision:
     statistics: np.ndarray
     residuals: np.ndarray
     points: np.ndarray
-
-
-def weighted_jacobian(
-    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray, weight_scale: float = 1.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Model markers (m, 3) [m], the weighted marker Jacobian W^½ J N (m, 3, d) and the
-    coordinate-task rows √s J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
-    identity without them). With the solver's ``sqrt_w`` and ``weight_scale`` s (``FrameSolver``:
-    markers and tasks both scaled by s), AᵀA is its normal matrix H without the damping."""
-    ev = kin.evaluate(q)
-    J = ev.marker_jacobian * sqrt_w[:, None, None]
-    tasks = math.sqrt(weight_scale) * kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
-    if len(ev.phi):
-        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
-        J, tasks = J @ N, tasks @ N
-    return ev.markers, J, tasks
 
 
 def _inverse(S: np.ndarray) -> np.ndarray:
