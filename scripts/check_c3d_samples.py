@@ -1,4 +1,6 @@
-"""Read every C3D sample with ``read_c3d`` and print what it found, one row per file.
+"""Read every C3D sample with ``read_c3d`` and print what it found, one row per file, with the
+largest difference to ezc3d's points on the kept markers (the NumPy reader against ezc3d; NaN
+masks compared too).
 
 Usage: ``python scripts/check_c3d_samples.py [FOLDER]`` (default: ``../shared/data/c3d``).
 """
@@ -8,10 +10,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import ezc3d
 import numpy as np
 
 from recon3d.exceptions import Recon3dError
 from recon3d.io import read_c3d
+from recon3d.io.common import unit_scale
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared/data/c3d"
 COLUMNS = (
@@ -24,7 +28,28 @@ COLUMNS = (
     "missing %",
     "skipped",
     "prefixes",
+    "vs ezc3d",
 )
+
+
+def versus_ezc3d(path: Path, trial) -> str:
+    """Largest |read_c3d − ezc3d| [m] over the kept markers, or how the NaN masks differ."""
+    c3d = ezc3d.c3d(str(path))
+    point = c3d["parameters"]["POINT"]
+    labels = list(point["LABELS"]["value"])
+    for k in range(2, 100):
+        if f"LABELS{k}" not in point:
+            break
+        labels += list(point[f"LABELS{k}"]["value"])
+    columns = [labels.index(raw) for raw in trial.meta["raw_labels"]]
+    xyz = c3d["data"]["points"][:3, columns].transpose(2, 1, 0) * unit_scale(trial.meta["unit"], path)
+    xyz[(xyz == 0).all(axis=2) | np.isnan(xyz).any(axis=2)] = np.nan
+    if xyz.shape != trial.positions.shape:
+        return f"shape {xyz.shape} vs {trial.positions.shape}"
+    masks = np.isnan(xyz) != np.isnan(trial.positions)
+    if masks.any():
+        return f"{int(masks.any(axis=2).sum())} NaN differences"
+    return f"{np.nanmax(np.abs(xyz - trial.positions), initial=0.0):.1e} m"
 
 
 def row(path: Path, root: Path) -> tuple[str, ...]:
@@ -46,6 +71,7 @@ def row(path: Path, root: Path) -> tuple[str, ...]:
         f"{100 * np.isnan(trial.positions[..., 0]).mean():.1f}",
         skipped,
         " ".join(meta["prefixes"]) or "-",
+        versus_ezc3d(path, trial),
     )
 
 

@@ -148,6 +148,116 @@ def test_c3d_zero_point_and_negative_residual_are_missing(tmp_path: Path) -> Non
     np.testing.assert_allclose(trial.positions[2, 1], [0.0, 0.0, 0.005])
 
 
+def ezc3d_markers(path: Path) -> tuple[list[str], np.ndarray]:
+    """The labels and the points [m] (n, m, 3) of a C3D file as ezc3d reads them (NaN, a negative
+    residual or exactly (0, 0, 0) = missing): the reference of the NumPy reader."""
+    c3d = ezc3d.c3d(str(path))
+    point = c3d["parameters"]["POINT"]
+    scale = {"mm": 1e-3, "m": 1.0}[point["UNITS"]["value"][0]]
+    xyz = c3d["data"]["points"][:3].transpose(2, 1, 0) * scale
+    xyz[(xyz == 0).all(axis=2)] = np.nan
+    xyz[np.isnan(xyz).any(axis=2)] = np.nan
+    return list(point["LABELS"]["value"]), xyz
+
+
+def with_analogs(path: Path, n: int, channels: int = 3, ratio: int = 10, seed: int = 2) -> Path:
+    """An ezc3d-written 100 Hz float C3D (mm) with NaN gaps, points given residual -1, and
+    ``channels`` analog channels at ``ratio`` samples per frame (interleaved in each frame)."""
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-1500, 1500, (n, 5, 3))
+    xyz[3:7, 1] = np.nan
+    residuals = np.zeros((n, 5))
+    residuals[10:12, 3] = -1.0
+    c3d = ezc3d.c3d()
+    c3d["parameters"]["POINT"]["RATE"]["value"] = [100.0]
+    c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(LABELS)
+    c3d["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c3d["parameters"]["ANALOG"]["RATE"]["value"] = [100.0 * ratio]
+    c3d["parameters"]["ANALOG"]["LABELS"]["value"] = tuple(f"A{k}" for k in range(channels))
+    c3d["parameters"]["ANALOG"]["USED"]["value"] = [channels]
+    points = np.ones((4, 5, n))
+    points[:3] = xyz.transpose(2, 1, 0)
+    c3d["data"]["points"] = points
+    c3d["data"]["meta_points"] = {"residuals": residuals.T[np.newaxis]}
+    c3d["data"]["analogs"] = rng.normal(0, 100, (1, channels, n * ratio))
+    c3d.write(str(path))
+    return path
+
+
+def rewritten(source: Path, path: Path, *, int_scale: float | None = None, dec: bool = False) -> Path:
+    """``source`` (an Intel float C3D) stored as int16 values times ``int_scale`` (POINT:SCALE
+    and the header's scale made positive; residual word: a camera mask and residual, or -1) or
+    as a DEC file (processor type 85, every float of the header, parameters and data block in
+    DEC format); ezc3d reads both."""
+    from recon3d.io.c3d import _INTEL, _Parameters
+
+    data = bytearray(source.read_bytes())
+    start = (data[0] - 1) * 512
+    offset = (struct.unpack_from("<H", data, 16)[0] - 1) * 512
+    parameters = _Parameters(bytes(data[start:offset]), _INTEL)
+    n_frames = parameters.records[("POINT", "FRAMES")]
+    n = struct.unpack_from("<H", data, start + n_frames.at)[0]
+    m, analog = struct.unpack_from("<2H", data, 2)
+    block = np.frombuffer(bytes(data[offset:]), "<f4", n * (4 * m + analog)).reshape(n, -1)
+    floats = [12, 20] + [start + r.at + 4 * k for r in parameters.records.values() if r.kind == 4
+                         for k in range(r.count)]
+    if int_scale is not None:
+        ints = np.rint(np.nan_to_num(block)).astype("<i2")  # analog samples
+        points = block[:, : 4 * m].reshape(n, m, 4)
+        invalid = (points[..., 3] < 0) | np.isnan(points[..., :3]).any(axis=2)
+        stored = ints[:, : 4 * m].reshape(n, m, 4)
+        stored[..., :3] = np.rint(np.nan_to_num(points[..., :3]) / int_scale)
+        stored[..., 3] = np.where(invalid, -1, 0x0305)
+        at = start + parameters.records[("POINT", "SCALE")].at
+        for position in (12, at):
+            struct.pack_into("<f", data, position, int_scale)
+        return _write(path, bytes(data[:offset]) + ints.tobytes())
+    assert dec
+    data[start + 3] = 85
+    for position in floats:
+        (value,) = struct.unpack_from("<f", data, position)
+        lo, hi = struct.unpack("<2H", struct.pack("<f", 4 * value))
+        struct.pack_into("<2H", data, position, hi, lo)
+    block = block.copy()  # DEC floats have no NaN: a NaN point becomes (0, 0, 0), residual -1
+    points = block[:, : 4 * m].reshape(n, m, 4)
+    points[np.isnan(points).any(axis=2)] = (0.0, 0.0, 0.0, -1.0)
+    words = (block * 4).astype("<f4").view("<u2").reshape(n, -1, 2)[..., ::-1]
+    return _write(path, bytes(data[:offset]) + np.ascontiguousarray(words).tobytes())
+
+
+def _write(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("storage", ["float", "int16", "dec"])
+def test_numpy_reader_matches_ezc3d(tmp_path: Path, storage: str) -> None:
+    """Float (Intel), int16 with a scale factor and DEC-float files with gaps, invalid residuals
+    and interleaved analog samples: the positions equal ezc3d's bit for bit, NaN masks too."""
+    path = with_analogs(tmp_path / "float.c3d", 60)
+    if storage == "int16":
+        path = rewritten(path, tmp_path / "int.c3d", int_scale=0.1)
+    elif storage == "dec":
+        path = rewritten(path, tmp_path / "dec.c3d", dec=True)
+    labels, expected = ezc3d_markers(path)
+    trial = read_c3d(path)
+    assert list(trial.labels) == labels == LABELS
+    assert trial.meta["rate"] == 100.0
+    assert np.isnan(expected[3:7, 1]).all() and np.isnan(expected[10:12, 3]).all()
+    assert_same(trial.positions, expected, atol=0)
+    if storage == "int16":  # the values are the stored integers times the scale
+        truth = read_c3d(tmp_path / "float.c3d").positions
+        assert np.nanmax(np.abs(trial.positions - truth)) <= 1.01 * 0.05e-3  # half a step
+
+
+def test_mips_c3d_is_a_clean_error(tmp_path: Path) -> None:
+    data = bytearray(valid_c3d(tmp_path / "t.c3d").read_bytes())
+    data[(data[0] - 1) * 512 + 3] = 86
+    path = _write(tmp_path / "mips.c3d", bytes(data))
+    with pytest.raises(Recon3dError, match=r"mips\.c3d: .*MIPS \(big-endian\).*not supported"):
+        read_c3d(path)
+
+
 # --- TRC ---------------------------------------------------------------------------------
 
 

@@ -1,4 +1,5 @@
-"""C3D marker files (ezc3d): read into a ``Trial`` [m], write from positions [m]."""
+"""C3D marker files: read into a ``Trial`` [m] (NumPy: header, parameter section and POINT block),
+written from positions [m] (ezc3d writes the header and parameters)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,10 @@ import math
 import os
 import re
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-import ezc3d
 import numpy as np
 
 from ..exceptions import Recon3dError
@@ -31,169 +32,263 @@ NON_MARKER_GROUPS = (
 _UNLABELLED = re.compile(r"\*\d+")
 _BLOCK = 512
 _MAX_WORD = 0xFFFF  # largest frame number of the header and of an integer POINT:FRAMES
-_MAX_ANALOG_RATIO = 10_000  # analog samples per point frame accepted (real systems: ≤ a few 100)
-_PROCESSORS = {84: "<", 85: "<", 86: ">"}  # Intel, DEC (little-endian words), MIPS
+_INTEL, _DEC, _MIPS = 84, 85, 86  # parameter section byte 4: the processor that wrote the file
 
 
-def _header_frames(path: Path) -> int:
-    """Validate the header and the parameter section in Python before ezc3d sees the file (ezc3d
-    can crash the interpreter on a corrupt parameter section).
+class _Corrupt(Exception):
+    """A parameter section whose records do not chain up inside it."""
 
-    Returns the number of frames the header announces; a file shorter than they need is an error.
+
+@dataclass(frozen=True)
+class _Record:
+    """One parameter: type (-1 char, 1 byte, 2 int16, 4 float), dimensions, and the byte offset
+    of its first value in the parameter section."""
+
+    kind: int
+    dims: tuple[int, ...]
+    at: int
+
+    @property
+    def count(self) -> int:
+        """Number of values (characters for a char parameter)."""
+        return math.prod(self.dims)
+
+
+def _dec_floats(raw: np.ndarray) -> np.ndarray:
+    """DEC (VAX F) floats, given as little-endian 32-bit words, as IEEE float32: the two 16-bit
+    halves swapped and the value divided by 4 (the exponent bias differs by 2)."""
+    halves = raw.view("<u2").reshape(raw.shape + (2,))[..., ::-1]
+    return np.ascontiguousarray(halves).view("<f4").reshape(raw.shape) * np.float32(0.25)
+
+
+class _Parameters:
+    """The parameter section of a C3D file: every record walked once (C3D: name length (int8,
+    negative when locked, 0 ends), group id (int8, negative for a group), name, int16 offset to
+    the next record, then for a parameter a type, dimensions and values; a description ends
+    both). Every record must lie inside the section and be followed directly by the next one.
+
+    Raises:
+        _Corrupt: the records do not chain up, a parameter has no group, or there is no POINT
+            group.
     """
-    data = path.read_bytes()
-    if not data:
+
+    def __init__(self, section: bytes, processor: int) -> None:
+        self.section, self.processor = section, processor
+        groups: dict[int, str] = {}
+        found: dict[tuple[int, str], _Record] = {}
+        end, pos = len(section), 4
+        while True:
+            if pos + 2 > end:
+                raise _Corrupt
+            length, group = struct.unpack_from("bb", section, pos)
+            if length == 0:
+                break
+            name_end = pos + 2 + abs(length)
+            if group == 0 or name_end + 3 > end:
+                raise _Corrupt
+            name = section[pos + 2 : name_end].decode("latin-1").upper()
+            (offset,) = struct.unpack_from("<h", section, name_end)
+            body = name_end + 2
+            if group < 0:
+                record_end = body + 1 + section[body]
+                groups[-group] = name
+            else:
+                kind, n_dims = struct.unpack_from("bB", section, body)
+                if kind not in (-1, 1, 2, 4) or n_dims > 7 or body + 2 + n_dims > end:
+                    raise _Corrupt
+                record = _Record(kind, tuple(section[body + 2 : body + 2 + n_dims]),
+                                 body + 2 + n_dims)
+                values_end = record.at + abs(kind) * record.count
+                if values_end >= end:
+                    raise _Corrupt
+                record_end = values_end + 1 + section[values_end]
+                found[(group, name)] = record
+            if record_end > end:
+                raise _Corrupt
+            if offset == 0:
+                break
+            if name_end + offset != record_end:
+                raise _Corrupt
+            pos = record_end
+        if any(g not in groups for g, _ in found) or "POINT" not in groups.values():
+            raise _Corrupt
+        self.records = {(groups[g], name): record for (g, name), record in found.items()}
+
+    def numbers(self, group: str, name: str) -> np.ndarray:
+        """The values of a numeric parameter as float64 (empty when absent or a char one)."""
+        record = self.records.get((group, name))
+        if record is None or record.kind == -1:
+            return np.empty(0)
+        raw = np.frombuffer(self.section, {1: "i1", 2: "<i2", 4: "<u4"}[record.kind],
+                            record.count, record.at)
+        if record.kind != 4:
+            return raw.astype(float)
+        return (_dec_floats(raw) if self.processor == _DEC else raw.view("<f4")).astype(float)
+
+    def first(self, group: str, name: str, default: float = 0.0) -> float:
+        """The first value of a numeric parameter, or ``default`` when it has none."""
+        values = self.numbers(group, name)
+        return float(values[0]) if len(values) else default
+
+    def strings(self, name: str, group: str = "POINT") -> list[str]:
+        """A char parameter and its continuations ``name2``, ``name3``, … as strings (the first
+        dimension is the length of each; NUL characters dropped, trailing spaces removed)."""
+        values: list[str] = []
+        for key in [name] + [f"{name}{k}" for k in range(2, 100)]:
+            record = self.records.get((group, key))
+            if record is None:
+                break
+            if record.kind != -1 or not record.count:
+                continue
+            width = record.dims[0] if record.dims else 1
+            data = self.section[record.at : record.at + record.count]
+            for k in range(0, len(data), width):
+                values.append(_text(data[k : k + width]))
+        return values
+
+
+def _text(raw: bytes) -> str:
+    """A parameter string: UTF-8 (Latin-1 if it is not), NULs dropped, trailing spaces removed."""
+    raw = raw.replace(b"\0", b"")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    return text.rstrip(" ")
+
+
+@dataclass(frozen=True)
+class _C3D:
+    """What ``read_c3d`` needs of a C3D file: its parameters and the layout of the POINT block.
+
+    Attributes:
+        parameters: the parameter section.
+        n_frames, n_points: frames and points stored (POINT:FRAMES / POINT:USED over the header,
+            the TRIAL extended count beyond 65,535 frames).
+        first_frame: the first frame's number (0-based).
+        rate: point rate [Hz].
+        scale: POINT:SCALE; negative = 32-bit floats, else int16 values times ``scale``.
+        frame_values: values (4 per point, then the analog samples) per frame.
+        offset: byte offset of the first frame.
+    """
+
+    parameters: _Parameters
+    n_frames: int
+    n_points: int
+    first_frame: int
+    rate: float
+    scale: float
+    frame_values: int
+    offset: int
+
+    @property
+    def value_bytes(self) -> int:
+        """Bytes per stored value: 4 (float) or 2 (int16)."""
+        return 4 if self.scale < 0 else 2
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes from the file's start to the end of the last frame."""
+        return self.offset + self.n_frames * self.frame_values * self.value_bytes
+
+
+def _header_float(head: bytes, at: int, processor: int) -> float:
+    """The 32-bit float of the header at byte ``at`` (scale factor: 12, frame rate: 20)."""
+    raw = np.frombuffer(head, "<u4", 1, at)
+    return float((_dec_floats(raw) if processor == _DEC else raw.view("<f4"))[0])
+
+
+def _read_structure(path: Path) -> _C3D:
+    """Read and check the header and the parameter section; the point block is not read, the
+    file's size must hold the frames that both announce.
+
+    Raises:
+        Recon3dError: empty, not a C3D file, truncated, a corrupt parameter section, no frames,
+            or a processor type other than Intel and DEC.
+    """
+    size = path.stat().st_size
+    if not size:
         raise Recon3dError(f"{path}: empty file")
-    if len(data) < _BLOCK or data[1] != 0x50 or data[0] < 2:
-        raise Recon3dError(f"{path}: not a C3D file (bad header)")
-    start = (data[0] - 1) * _BLOCK
-    if len(data) < start + 4 or data[start + 3] not in _PROCESSORS:
-        raise Recon3dError(f"{path}: not a C3D file (bad parameter section)")
-    order = _PROCESSORS[data[start + 3]]
-    words = struct.unpack(f"{order}12H", data[:24])
-    n_points, n_analog, first, last, data_start = words[1], words[2], words[3], words[4], words[8]
-    sign_byte = {"<": 15, ">": 12}[order] if data[start + 3] != 85 else 13
-    value_bytes = 4 if data[sign_byte] & 0x80 else 2  # negative scale = float storage
-    n_frames = last - first + 1
-    if data_start <= data[0]:
-        raise Recon3dError(f"{path}: not a C3D file (bad data start block {data_start})")
-    frame_bytes = (4 * n_points + n_analog) * value_bytes
-    expected = (data_start - 1) * _BLOCK + max(n_frames, 0) * frame_bytes
-    if len(data) < expected:
-        raise Recon3dError(f"{path}: truncated C3D file ({len(data)} bytes, expected {expected})")
-    if _parameter_section(data, start, order, (data_start - 1) * _BLOCK) is None:
-        raise Recon3dError(f"{path}: corrupt C3D file (bad parameter section)")
-    return n_frames
-
-
-#: Parameters whose first value ezc3d reads unchecked (a crash when there is none).
-_REQUIRED_VALUES = (
-    ("POINT", ("USED", "FRAMES", "SCALE", "RATE", "DATA_START")),
-    ("ANALOG", ("USED", "RATE", "GEN_SCALE")),
-    ("ROTATION", ("USED", "DATA_START", "RATE", "RATIO")),
-)
-
-
-def _parameter_section(data: bytes, start: int, order: str, end: int) -> dict | None:
-    """Walk the parameter section's records (C3D: each record is name length (int8, negative when
-    locked, 0 ends), group id (int8, negative for a group), name, int16 offset to the next record,
-    then for a group a description; for a parameter a type (-1 char, 1 byte, 2 int16, 4 float),
-    dimensions and values, then a description). Every record must lie before ``end`` and be
-    followed directly by the next one, as ezc3d assumes; parameters must belong to a group.
-
-    Returns ``{(group, name): (value count, first int16 or Intel float value or None)}``, or
-    None if the section is corrupt (ezc3d would crash on it or read it for ever).
-    """
-    int16 = struct.Struct(f"{order}h")
-    groups: dict[int, str] = {}
-    counts: dict[tuple[int, str], tuple[int, float | None]] = {}
-    pos = start + 4
-    while True:
-        if pos + 2 > end:
-            return None
-        length, group = struct.unpack_from("bb", data, pos)
-        if length == 0:
-            break
-        name_end = pos + 2 + abs(length)
-        if group == 0 or name_end + 3 > end:
-            return None
-        name = data[pos + 2 : name_end].decode("latin-1")
-        (offset,) = int16.unpack_from(data, name_end)
-        body = name_end + 2
-        if group < 0:
-            record_end = body + 1 + data[body]
-            groups[-group] = name
-        else:
-            kind, n_dims = struct.unpack_from("bB", data, body)
-            if kind not in (-1, 1, 2, 4) or n_dims > 7 or body + 2 + n_dims > end:
-                return None
-            dims = data[body + 2 : body + 2 + n_dims]
-            count = math.prod(dims)
-            values_end = body + 2 + n_dims + abs(kind) * count
-            if values_end >= end:
-                return None
-            record_end = values_end + 1 + data[values_end]
-            # A character parameter's first dimension is the length of its strings.
-            first: float | None = None
-            if kind == 2 and count:
-                first = int16.unpack_from(data, values_end - 2 * count)[0]
-            elif kind == 4 and count and order == "<" and data[start + 3] == 84:  # Intel floats
-                first = struct.unpack_from("<f", data, values_end - 4 * count)[0]
-            counts[(group, name)] = (math.prod(dims[1:]) if kind == -1 else count, first)
-        if record_end > end:
-            return None
-        if offset == 0:
-            break
-        if name_end + offset != record_end:
-            return None
-        pos = record_end
-    if any(group not in groups for group, _ in counts) or "POINT" not in groups.values():
-        return None
-    named = {(groups[g], name): value for (g, name), value in counts.items()}
-    for group, names in _REQUIRED_VALUES:
-        if any(named.get((group, name), (1, None))[0] < 1 for name in names):
-            return None
-    ratio = named.get(("ROTATION", "RATIO"), (1, None))[1]  # ezc3d loops for ever when negative
-    if ratio is not None and ratio < 0:
-        return None
-    # ezc3d sizes the analog block from ANALOG:RATE / POINT:RATE: an absurd ratio never finishes.
-    analog = named.get(("ANALOG", "RATE"), (1, None))[1]
-    point = named.get(("POINT", "RATE"), (1, None))[1]
-    if analog is not None and not (0 <= analog <= _MAX_ANALOG_RATIO * max(point or 0.0, 1.0)):
-        return None
-    return named
-
-
-def _strings(point: dict, name: str) -> list[str]:
-    """A POINT string parameter and its continuations ``name2``, ``name3``, … concatenated."""
-    values: list[str] = []
-    for key in [name] + [f"{name}{k}" for k in range(2, 100)]:
-        if key not in point:
-            break
-        values.extend(str(v) for v in point[key]["value"])
-    return values
-
-
-def _load(path: Path) -> dict:
-    """Parse with ezc3d (after ``_header_frames``), turning its exceptions into ``Recon3dError``."""
-    try:
-        return ezc3d.c3d(str(path))
-    except (RuntimeError, OSError, ValueError, IndexError) as err:
-        raise Recon3dError(f"{path}: cannot read C3D file ({err})") from err
-
-
-def _extended_frame_count(c3d: dict) -> int:
-    """Frames announced by TRIAL:ACTUAL_START_FIELD / ACTUAL_END_FIELD (0 when absent)."""
-    trial = c3d["parameters"].get("TRIAL", {})
-    try:
-        start, end = (np.asarray(trial[k]["value"], dtype=np.int64) & _MAX_WORD
-                      for k in ("ACTUAL_START_FIELD", "ACTUAL_END_FIELD"))
-        return int((end[0] | end[1] << 16) - (start[0] | start[1] << 16) + 1)
-    except (KeyError, IndexError, TypeError, ValueError):
-        return 0
-
-
-def _read_long_points(path: Path, c3d: dict, n_frames: int) -> np.ndarray:
-    """The point block (n, m, 4) <f4 (x, y, z in file units, residual word) of a float C3D file of
-    more than 65,535 frames (ezc3d reads the first 65,535 only), read straight from the file."""
-    point = c3d["parameters"]["POINT"]
     with path.open("rb") as f:
         head = f.read(_BLOCK)
-        f.seek((head[0] - 1) * _BLOCK + 3)
-        processor = f.read(1)[0]
-    words = struct.unpack_from("<12H", head)
-    n_points, n_analog = words[1], words[2]  # analog samples per frame, all channels
-    if processor != 84 or float(np.asarray(point["SCALE"]["value"]).ravel()[0]) >= 0:
-        raise Recon3dError(
-            f"{path}: more than 65,535 frames are only read from Intel float C3D files"
-        )
-    data_start = int(np.asarray(point["DATA_START"]["value"]).ravel()[0]) or words[8]
-    width = 4 * n_points + n_analog
-    offset = (data_start - 1) * _BLOCK
-    if path.stat().st_size < offset + 4 * width * n_frames:
-        raise Recon3dError(f"{path}: truncated C3D file ({n_frames} frames announced)")
-    raw = np.fromfile(path, dtype="<f4", count=width * n_frames, offset=offset)
-    return raw.reshape(n_frames, width)[:, : 4 * n_points].reshape(n_frames, n_points, 4)
+        if len(head) < _BLOCK or head[1] != 0x50 or head[0] < 2:
+            raise Recon3dError(f"{path}: not a C3D file (bad header)")
+        words = struct.unpack_from("<12H", head)
+        if words[8] <= head[0]:
+            raise Recon3dError(f"{path}: not a C3D file (bad data start block {words[8]})")
+        f.seek((head[0] - 1) * _BLOCK)
+        section = f.read((words[8] - head[0]) * _BLOCK)
+    if len(section) < 4 or section[3] not in (_INTEL, _DEC, _MIPS):
+        raise Recon3dError(f"{path}: not a C3D file (bad parameter section)")
+    processor = section[3]
+    if processor == _MIPS:
+        raise Recon3dError(f"{path}: C3D files of the MIPS (big-endian) processor type are not "
+                           "supported (Intel and DEC are)")
+    header_frames = words[4] - words[3] + 1
+    header_scale = _header_float(head, 12, processor)
+    offset = (words[8] - 1) * _BLOCK
+    expected = offset + max(header_frames, 0) * (4 * words[1] + words[2]) * (
+        4 if header_scale < 0 else 2)
+    if size < expected:
+        raise Recon3dError(f"{path}: truncated C3D file ({size} bytes, expected {expected})")
+    try:
+        parameters = _Parameters(section, processor)
+    except _Corrupt:
+        raise Recon3dError(f"{path}: corrupt C3D file (bad parameter section)") from None
+    if header_frames <= 0:
+        raise Recon3dError(f"{path}: no frames")
+    c3d = _layout(parameters, words, header_scale, _header_float(head, 20, processor), offset)
+    if size < c3d.nbytes:
+        raise Recon3dError(f"{path}: truncated C3D file ({c3d.n_frames} frames announced, "
+                           f"{size} bytes, expected {c3d.nbytes})")
+    return c3d
+
+
+def _layout(parameters: _Parameters, words: tuple[int, ...], header_scale: float,
+            header_rate: float, offset: int) -> _C3D:
+    """The point block's layout; the parameters win over the header where both say it (as in
+    ezc3d), the TRIAL extended frame count over both when it is larger."""
+    rate = parameters.first("POINT", "RATE")
+    rate = rate if rate > 0 else header_rate
+    frames = int(parameters.first("POINT", "FRAMES")) & _MAX_WORD  # int16 on disk, unsigned
+    n_frames = max(frames or words[4] - words[3] + 1, _extended_frame_count(parameters))
+    used = parameters.numbers("POINT", "USED")
+    n_points = int(used[0]) & _MAX_WORD if len(used) else words[1]
+    channels = parameters.numbers("ANALOG", "USED")
+    analog_rate = parameters.first("ANALOG", "RATE")
+    if len(channels) and rate > 0 and math.isfinite(analog_rate):
+        analog = (int(channels[0]) & _MAX_WORD) * max(int(analog_rate / rate), 0)
+    else:
+        analog = words[2]  # analog samples per frame, all channels
+    return _C3D(parameters, n_frames, n_points, max(words[3] - 1, 0), rate,
+                parameters.first("POINT", "SCALE", header_scale), 4 * n_points + analog, offset)
+
+
+def _extended_frame_count(parameters: _Parameters) -> int:
+    """Frames announced by TRIAL:ACTUAL_START_FIELD / ACTUAL_END_FIELD (0 when absent)."""
+    start, end = (parameters.numbers("TRIAL", k).astype(np.int64) & _MAX_WORD
+                  for k in ("ACTUAL_START_FIELD", "ACTUAL_END_FIELD"))
+    if len(start) < 2 or len(end) < 2:
+        return 0
+    return int((end[0] | end[1] << 16) - (start[0] | start[1] << 16) + 1)
+
+
+def _read_points(path: Path, c3d: _C3D) -> np.ndarray:
+    """The POINT block's x, y, z (n, m, 3) in the file's unit, NaN where the point is invalid (a
+    negative residual word: the sign of the fourth value, float or int16)."""
+    n, m = c3d.n_frames, c3d.n_points
+    dtype = "<u4" if c3d.value_bytes == 4 else "<i2"
+    raw = np.fromfile(path, dtype, n * c3d.frame_values, offset=c3d.offset)
+    block = raw.reshape(n, c3d.frame_values)[:, : 4 * m].reshape(n, m, 4)
+    if c3d.value_bytes == 4:
+        values = _dec_floats(block) if c3d.parameters.processor == _DEC else block.view("<f4")
+        invalid = np.signbit(values[..., 3])
+        xyz = values[..., :3].astype(float)
+    else:
+        invalid = block[..., 3] < 0
+        xyz = block[..., :3] * c3d.scale
+    xyz[invalid] = np.nan
+    return xyz
 
 
 def read_c3d(path: str | os.PathLike) -> Trial:
@@ -203,52 +298,34 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     Model outputs stored as points (``POINT:ANGLES``, ``FORCES``, …) are skipped; unlabelled
     ``*NN`` (or empty-label) trajectories are not markers but kept apart (``Trial.unlabelled``,
     their labels in ``meta["unlabelled_labels"]``); vendor prefixes (``Subject:RASI``) are stripped.
+    Float and int16 point blocks of Intel and DEC files are read; a point is missing when its
+    residual word is negative, a coordinate is NaN, or it is exactly (0, 0, 0).
     """
     path = require_file(path)
-    if _header_frames(path) <= 0:
-        raise Recon3dError(f"{path}: no frames")
-    c3d = _load(path)
-    point = c3d["parameters"]["POINT"]
-    points = c3d["data"]["points"]
-    n_frames, n_points = points.shape[2], points.shape[1]
-    if n_frames == 0:
-        raise Recon3dError(f"{path}: no frames")
-    units = _strings(point, "UNITS")
+    c3d = _read_structure(path)
+    parameters, n_points = c3d.parameters, c3d.n_points
+    units = parameters.strings("UNITS")
     if not units:
         raise Recon3dError(f"{path}: no POINT:UNITS parameter")
     scale = unit_scale(units[0], path)
-    rate = float(point["RATE"]["value"][0]) if "RATE" in point else 0.0
-    rate = rate if rate > 0 else float(c3d["header"]["points"]["frame_rate"])
-    if not rate > 0:
+    if not c3d.rate > 0:
         raise Recon3dError(f"{path}: no point rate")
-    raw = _strings(point, "LABELS")[:n_points]
+    raw = parameters.strings("LABELS")[:n_points]
     raw += [f"*{i + 1}" for i in range(len(raw), n_points)]
-    non_markers = {base_name(n) for group in NON_MARKER_GROUPS for n in _strings(point, group)}
+    non_markers = {base_name(n) for group in NON_MARKER_GROUPS for n in parameters.strings(group)}
     names = [base_name(label) for label in raw]
     unlabelled = [not name or bool(_UNLABELLED.fullmatch(name)) for name in names]
     keep = [i for i, n in enumerate(names) if n not in non_markers and not unlabelled[i]]
     labels, prefixes, duplicates = clean_labels([raw[i] for i in keep])
     extra = _unlabelled_points(names, unlabelled, non_markers)
-    n_markers = len(keep)
-    keep += extra  # read with the markers, split off below
-
-    long_frames = _extended_frame_count(c3d)
-    if long_frames > n_frames:
-        block, n_frames = _read_long_points(path, c3d, long_frames), long_frames
-        xyz = block[:, keep, :3].astype(float) * scale
-        residuals = block[:, keep, 3]
-    else:
-        xyz = points[:3, keep, :].transpose(2, 1, 0) * scale
-        residuals = c3d["data"]["meta_points"]["residuals"][0, keep, :].T
-    missing = np.isnan(xyz).any(axis=2) | (xyz == 0).all(axis=2) | (residuals < 0)
-    xyz[missing] = np.nan
-    keep, xyz, free = keep[:n_markers], xyz[:, :n_markers], xyz[:, n_markers:]
-    first_frame = int(c3d["header"]["points"]["first_frame"])
+    xyz = _read_points(path, c3d)[:, keep + extra] * scale  # unlabelled points split off below
+    xyz[(xyz == 0).all(axis=2) | np.isnan(xyz).any(axis=2)] = np.nan
+    xyz, free = xyz[:, : len(keep)], xyz[:, len(keep) :]
     meta = {
         "format": "c3d",
         "unit": units[0].strip(),
-        "rate": rate,
-        "first_frame": first_frame,
+        "rate": c3d.rate,
+        "first_frame": c3d.first_frame,
         "raw_labels": tuple(raw[i] for i in keep),
         "prefixes": prefixes,
         "duplicates": duplicates,
@@ -256,7 +333,7 @@ def read_c3d(path: str | os.PathLike) -> Trial:
         "unlabelled": sum(unlabelled),
         "unlabelled_labels": tuple(raw[i] for i in extra),
     }
-    time = (first_frame + np.arange(n_frames)) / rate
+    time = (c3d.first_frame + np.arange(c3d.n_frames)) / c3d.rate
     return Trial(tuple(labels), time, xyz, source=str(path), meta=meta,
                  unlabelled=free if extra else None)
 
@@ -287,35 +364,6 @@ def _rate_and_first_frame(
     return rate, first
 
 
-def _parameter_records(buf: bytes, start: int) -> Iterator[tuple[int, str, int, int]]:
-    """(group id, name, offset of the "next" field, its value) of each record of an Intel C3D
-    parameter section beginning at byte ``start``; group records have negative ids."""
-    pos = start + 4
-    while pos + 2 <= len(buf):
-        nchar, gid = struct.unpack_from("<bb", buf, pos)
-        if nchar == 0:
-            return
-        name = buf[pos + 2 : pos + 2 + abs(nchar)].decode("ascii", errors="replace")
-        offset_at = pos + 2 + abs(nchar)
-        (step,) = struct.unpack_from("<h", buf, offset_at)
-        yield gid, name, offset_at, step
-        if step <= 0:
-            return
-        pos = offset_at + step
-
-
-def _frames_parameter(buf: bytes, start: int) -> int:
-    """Byte offset of the 2-byte integer value of POINT:FRAMES in an ezc3d-written file."""
-    records = list(_parameter_records(buf, start))
-    point = next(-gid for gid, name, _, _ in records if gid < 0 and name == "POINT")
-    for gid, name, offset_at, _ in records:
-        if gid == point and name == "FRAMES":
-            kind, ndims = buf[offset_at + 2], buf[offset_at + 3]
-            if kind == 2:
-                return offset_at + 4 + ndims
-    raise Recon3dError("ezc3d wrote no integer POINT:FRAMES parameter")
-
-
 def _point_block(positions: np.ndarray, scale: float, path: Path) -> np.ndarray:
     """The C3D float point block (n, m, 4) <f4: x, y, z in file units, then the residual word
     (0 = measured, −1 = missing)."""
@@ -340,7 +388,13 @@ def _write_points(tmp: Path, block: np.ndarray, first: int) -> None:
         data_start = struct.unpack_from("<H", head, 16)[0]
         f.seek((head[0] - 1) * _BLOCK)
         section = f.read((data_start - head[0]) * _BLOCK)
-        frames_at = (head[0] - 1) * _BLOCK + _frames_parameter(section, 0)
+        try:
+            frames = _Parameters(section, _INTEL).records.get(("POINT", "FRAMES"))
+        except _Corrupt:
+            frames = None
+        if frames is None or frames.kind != 2 or not frames.count:
+            raise OSError(errno.EIO, "ezc3d wrote no integer POINT:FRAMES parameter")
+        frames_at = (head[0] - 1) * _BLOCK + frames.at
         f.seek(8)  # header word 5: last frame (1-based); 65535 at most
         f.write(struct.pack("<H", min(first + n, _MAX_WORD)))
         f.seek(frames_at)
@@ -383,6 +437,8 @@ def write_c3d(
     n = len(positions)
     rate, first = _rate_and_first_frame(time_or_rate, n, path)
     block = _point_block(positions, scale, path)
+    import ezc3d  # 0.1 s of import: only when writing
+
     c3d = ezc3d.c3d()
     c3d["parameters"]["POINT"]["RATE"]["value"] = [rate]
     c3d["parameters"]["POINT"]["LABELS"]["value"] = tuple(labels)
