@@ -2,6 +2,7 @@
 
     python scripts/bench.py [--quick] [--part all|speed|methods] [--jobs 2] [--busy both|no|only]
                             [--opensim-python /work/venv-peers/bin/python]
+                            [--biorbd-python /work/venv-peers/bin/python]
                             [--runs 5] [--seconds 60] [--models leg crank_slider human]
                             [--methods gn ukf smooth] [--scaling 10 60 600] [--long-runs 1]
                             [--long-cases leg:gn leg:smooth …] [--out BENCHMARKS.md]
@@ -9,8 +10,9 @@
 The first part (``--part speed``, see ``scripts/bench_speed.py``) is Gauss–Newton end to end on
 the leg and the full body: the solve alone, its µs per frame by kinematics / step / Python, file
 IO, ``recon3d fit`` as a process with 1 and ``--jobs`` workers, and OpenSim 4.6's IK on the same
-trial and model in the same run (through ``--opensim-python``), quiet and beside a CPU-bound
-process. The second part (``--part methods``) is described below.
+trial and model in the same run (through ``--opensim-python``) and biorbd 1.12's
+``InverseKinematics`` (through ``--biorbd-python``), quiet and beside a CPU-bound process. The
+second part (``--part methods``) is described below.
 
 Synthetic trials with known truth at 100 Hz: the leg (``models/leg.urdf``) and the full body
 (``human``) walk a circle (``walking_motion``) seen with 2 mm noise, a 0.6 s occlusion of one
@@ -299,6 +301,8 @@ def parse_args() -> argparse.Namespace:
                         help="speed part quiet and/or beside a CPU-bound process")
     parser.add_argument("--opensim-python", type=Path, default=PEERS,
                         help="an interpreter with opensim 4.6 for the speed part's comparison")
+    parser.add_argument("--biorbd-python", type=Path, default=PEERS,
+                        help="an interpreter with biorbd 1.12 for the speed part's comparison")
     parser.add_argument("--speed-seconds", type=float, default=60.0, help="speed part trials [s]")
     parser.add_argument("--out", type=Path, help="also write the tables to this markdown file")
     args = parser.parse_args()
@@ -322,7 +326,8 @@ def main() -> None:
     if args.part in ("all", "speed"):
         speed_models = [name for name in args.models if name in ("leg", "human")]
         text += [bench_speed.run(speed_models, args.speed_seconds, args.speed_runs, args.jobs,
-                                 args.busy, args.opensim_python), ""]
+                                 args.busy, {"opensim": args.opensim_python,
+                                             "biorbd": args.biorbd_python}), ""]
     if args.part == "speed":
         finish("\n".join(text), args.out)
         return

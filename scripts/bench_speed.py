@@ -11,7 +11,10 @@ drop-outs) is written as C3D and TRC. Measured, paired in the same run:
   interpreter start, imports, file reading and writing; with ``--jobs 1`` and ``--jobs N``;
 - OpenSim 4.6 (when ``--opensim-python`` points to an interpreter with ``opensim``): the same trial
   (TRC) on the same model (built by ``scripts/opensim_ik.py``), the ``InverseKinematicsSolver``
-  tracking loop alone, and its accuracy against the truth beside recon3d's.
+  tracking loop alone, and its accuracy against the truth beside recon3d's;
+- biorbd 1.12 (when ``--biorbd-python`` points to an interpreter with ``biorbd``): the same markers
+  on the same model (a .bioMod written by ``scripts/biorbd_ik.py``), ``InverseKinematics.solve``
+  alone (scipy least squares per frame), and its accuracy.
 
 Everything is run a second time with a CPU-bound process beside it (``--busy``: both; the default).
 """
@@ -189,18 +192,40 @@ def _frame_with_axis(axis: np.ndarray, column: int) -> np.ndarray:
     return np.column_stack(columns)
 
 
-def run_opensim(trial: Trial, folder: Path, python: Path) -> dict | None:
-    """OpenSim IK of the trial (its own interpreter); None when it cannot run."""
-    spec = folder / f"{trial.name}_opensim.json"
+def run_peer(tool: str, trial: Trial, folder: Path, python: Path) -> dict | None:
+    """IK of the trial by ``opensim`` (the TRC) or ``biorbd`` (the markers as .npy) in its own
+    interpreter (``scripts/<tool>_ik.py``); None when it cannot run."""
+    spec = folder / f"{trial.name}_{tool}.json"
     spec.write_text(json.dumps(opensim_spec(trial)))
-    out = folder / f"{trial.name}_opensim_out.json"
-    script = Path(__file__).with_name("opensim_ik.py")
-    done = subprocess.run([str(python), str(script), str(spec), str(trial.trc), str(out)],
-                          capture_output=True, text=True, check=False)
+    data = trial.trc
+    if tool == "biorbd":
+        data = folder / f"{trial.name}_markers.npy"
+        np.save(data, trial.positions)
+    out = folder / f"{trial.name}_{tool}_out.json"
+    script = Path(__file__).with_name(f"{tool}_ik.py")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    done = subprocess.run([str(python), str(script), str(spec), str(data), str(out)],
+                          capture_output=True, text=True, check=False, env=env)
     if done.returncode != 0:
-        print(f"OpenSim failed on {trial.name}: {done.stderr.strip()[-500:]}", file=sys.stderr)
+        print(f"{tool} failed on {trial.name}: {done.stderr.strip()[-500:]}", file=sys.stderr)
         return None
     return json.loads(out.read_text())
+
+
+def peer_rms_deg(trial: Trial, names: list[str], results: list[dict]) -> float | None:
+    """``coordinate_rms_deg`` of a peer's last run (None when it did not run)."""
+    if not results:
+        return None
+    q = np.array([[np.nan if v is None else v for v in row] for row in results[-1]["q"]])
+    order = [results[-1]["names"].index(n) for n in names]
+    return coordinate_rms_deg(trial, names, q[:, order])
+
+
+def peer_fps(results: list[dict]) -> float | None:
+    """Median frames/s of a peer's runs (None when it did not run)."""
+    if not results:
+        return None
+    return statistics.median(r["frames"] / r["seconds"] for r in results)
 
 
 def coordinate_rms_deg(trial: Trial, names: list[str], q: np.ndarray) -> float:
@@ -226,25 +251,25 @@ class Row:
     recon3d_rms_deg: float
     opensim: list[dict]
     opensim_rms_deg: float | None
+    biorbd: list[dict]
+    biorbd_rms_deg: float | None
 
     @property
     def solve_fps(self) -> float:
         return statistics.median(self.solve)
 
-    @property
-    def opensim_fps(self) -> float | None:
-        if not self.opensim:
-            return None
-        return statistics.median(r["frames"] / r["seconds"] for r in self.opensim)
 
-
-def measure(trial: Trial, folder: Path, runs: int, jobs: int, python: Path | None, load: str) -> Row:
-    """Every figure of one model, recon3d and OpenSim alternating run by run (paired)."""
-    solve, opensim = [], []
+def measure(trial: Trial, folder: Path, runs: int, jobs: int, peers: dict[str, Path],
+            load: str) -> Row:
+    """Every figure of one model, recon3d, OpenSim and biorbd alternating run by run (paired);
+    ``peers``: the interpreter of each peer tool that can run."""
+    solve: list[float] = []
+    results: dict[str, list[dict]] = {"opensim": [], "biorbd": []}
     for _ in range(runs):
         solve += solve_rates(trial, 1)
-        if python is not None and (result := run_opensim(trial, folder, python)) is not None:
-            opensim.append(result)
+        for tool, python in peers.items():
+            if (result := run_peer(tool, trial, folder, python)) is not None:
+                results[tool].append(result)
     fit = fit_trajectory(trial.kin, trial.positions, trial.weights)
     model = trial.kin.model
     names = [model.names[j] for j in range(1, model.njoints) if model.joints[j].nq == 1]
@@ -252,13 +277,10 @@ def measure(trial: Trial, folder: Path, runs: int, jobs: int, python: Path | Non
     process = {1: statistics.median(process_seconds(trial, folder, 1) for _ in range(runs))}
     if jobs > 1:
         process[jobs] = statistics.median(process_seconds(trial, folder, jobs) for _ in range(runs))
-    opensim_rms = None
-    if opensim:
-        q = np.array([[np.nan if v is None else v for v in row] for row in opensim[-1]["q"]])
-        order = [opensim[-1]["names"].index(n) for n in names]
-        opensim_rms = coordinate_rms_deg(trial, names, q[:, order])
     return Row(trial.name, trial.frames, load, solve, split(trial), io_costs(trial, folder, runs),
-               process, coordinate_rms_deg(trial, names, fit.q[:, index]), opensim, opensim_rms)
+               process, coordinate_rms_deg(trial, names, fit.q[:, index]), results["opensim"],
+               peer_rms_deg(trial, names, results["opensim"]), results["biorbd"],
+               peer_rms_deg(trial, names, results["biorbd"]))
 
 
 def table(rows: list[Row], jobs: int) -> str:
@@ -266,11 +288,13 @@ def table(rows: list[Row], jobs: int) -> str:
     header = ["model", "frames", "load", "solve frames/s (1 core)", "µs/frame: kinematics / step / "
               "Python", "GN iterations", "IO µs/frame: read C3D / write CSV (% of solve)",
               "process frames/s, 1 job", f"process frames/s, {jobs} jobs", "OpenSim IK frames/s",
-              "recon3d / OpenSim (solve)", "RMS error vs truth [deg]: recon3d / OpenSim"]
+              "recon3d / OpenSim (solve)", "biorbd IK frames/s", "recon3d / biorbd (solve)",
+              "RMS error vs truth [deg]: recon3d / OpenSim / biorbd"]
     lines = []
     for r in rows:
         io_share = 100 * (r.io["read"] + r.io["write"]) * r.solve_fps / 1e6
-        osim = r.opensim_fps
+        osim, bio = peer_fps(r.opensim), peer_fps(r.biorbd)
+        peer_rms = ["—" if v is None else f"{v:.3f}" for v in (r.opensim_rms_deg, r.biorbd_rms_deg)]
         lines.append([
             r.name, f"{r.frames:,}", r.load, f"{r.solve_fps:,.0f}",
             f"{r.split['kinematics']:.0f} / {r.split['step']:.0f} / {r.split['python']:.0f}",
@@ -280,16 +304,20 @@ def table(rows: list[Row], jobs: int) -> str:
             f"{r.frames / r.process[jobs]:,.0f}" if jobs in r.process and jobs > 1 else "—",
             "—" if osim is None else f"{osim:,.0f}",
             "—" if osim is None else f"{r.solve_fps / osim:.1f}×",
-            f"{r.recon3d_rms_deg:.3f} / " + ("—" if r.opensim_rms_deg is None
-                                             else f"{r.opensim_rms_deg:.3f}"),
+            "—" if bio is None else f"{bio:,.0f}",
+            "—" if bio is None else f"{r.solve_fps / bio:.1f}×",
+            f"{r.recon3d_rms_deg:.3f} / {peer_rms[0]} / {peer_rms[1]}",
         ])
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return "\n".join(out + ["| " + " | ".join(cells) + " |" for cells in lines])
 
 
-def run(models: list[str], seconds: float, runs: int, jobs: int, busy: str, opensim: Path | None) -> str:
-    """Measure every model quiet and/or beside a CPU-bound process; the markdown report."""
-    python = opensim if opensim is not None and opensim.exists() else None
+def run(models: list[str], seconds: float, runs: int, jobs: int, busy: str,
+        interpreters: dict[str, Path | None]) -> str:
+    """Measure every model quiet and/or beside a CPU-bound process; the markdown report.
+    ``interpreters``: the Python of each peer tool (``opensim``, ``biorbd``), None to skip it."""
+    peers = {tool: python for tool, python in interpreters.items()
+             if python is not None and python.exists()}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
@@ -303,18 +331,18 @@ def run(models: list[str], seconds: float, runs: int, jobs: int, busy: str, open
             try:
                 for trial in trials:
                     start = os.getloadavg()[0]
-                    rows.append(measure(trial, folder, runs, jobs, python, load))
+                    rows.append(measure(trial, folder, runs, jobs, peers, load))
                     rows[-1].load += f" (load avg {start:.1f})"
                     print(f"{trial.name} {load}: {rows[-1].solve_fps:,.0f} frames/s", file=sys.stderr)
             finally:
                 if burner is not None:
                     burner.kill()
                     burner.wait()
-    note = ("" if python is not None else
-            f"\nOpenSim not measured: no interpreter with opensim at {opensim}.\n")
+    note = "".join(f"\n{tool} not measured: no interpreter with {tool} at {python}.\n"
+                   for tool, python in interpreters.items() if tool not in peers)
     return (f"Gauss–Newton speed, {RATE:g} Hz walking trials (leg {seconds:g} s, full body "
             f"{min(seconds, HUMAN_SECONDS):g} s), σ 2 mm, gaps; "
-            f"{os.cpu_count()} cores; medians of {runs} paired runs (recon3d and OpenSim "
-            f"alternating); 'busy': a CPU-bound process running beside.\n\n{table(rows, jobs)}\n"
-            + note)
-
+            f"{os.cpu_count()} cores; medians of {runs} paired runs (recon3d, OpenSim and biorbd "
+            f"alternating); 'busy': a CPU-bound process running beside. biorbd: "
+            f"InverseKinematics.solve('lm'), bounded only on the first frame.\n\n"
+            f"{table(rows, jobs)}\n" + note)
