@@ -296,4 +296,5 @@ def fit(
     trial = as_trial(data, rate, labels, model.marker_names)
     return Fit(run_fit(model.skeleton, model.marker_map, trial, method=method,
                        marker_noise=marker_noise, process_noise=process_noise, settings=settings,
-                       progress=progress, match=match, robust=robust, jobs=jobs))
+                       progress=progress, match=match, robust=robust, jobs=jobs,
+                       kinematics=model.kinematics))

@@ -135,9 +135,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     """``recon3d fit``: solve, then write every requested output (all or nothing)."""
     from .api import fit
     from .io import read_trial
-    from .pipeline import check_trial
-    from .plausibility import check_noise_options, implausible_warning, mask_implausible
-    from .preflight import match_markers, require_markers
+    from .pipeline import prepare_trial
+    from .plausibility import check_noise_options, implausible_warning
 
     if args.rrd and args.view:
         raise Recon3dError("use either --rrd or --view, not both")
@@ -151,11 +150,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     robust = _robust_settings(args)
     outputs = _fit_outputs(args)
     model = _load_model(args)
-    marker_map = model.marker_map
-    raw = read_trial(args.markers)
-    check_trial(model.kinematics, raw)  # errors (no marker in common, units) before any warning
-    trial = mask_implausible(raw)
-    match = require_markers(match_markers(marker_map.names, trial), marker_map.source)
+    # Checked and cleaned once, before the fit: errors (no marker in common, units) come before
+    # any warning, and the pre-flight report before the progress bar.
+    trial, match = prepare_trial(model.kinematics, read_trial(args.markers))
     _warn(implausible_warning(trial))
     report = match.format().split("\n")
     _warn("\n".join(report[1:] if args.quiet else report))

@@ -108,6 +108,29 @@ def check_trial(kin: Kinematics, trial: Trial, match: MarkerMatch | None = None)
     return match
 
 
+def prepare_trial(kin: Kinematics, trial: Trial,
+                  match: MarkerMatch | None = None) -> tuple[Trial, MarkerMatch]:
+    """The checks and the clean-up before any solve, once: ``check_trial`` (errors before any
+    warning), then non-finite coordinates and those beyond any laboratory made missing
+    (``plausibility.mask_implausible``: their count is ``meta["implausible"]``), then the map's
+    markers matched to the cleaned trial. A trial this returned (``meta["implausible"]`` set) is
+    returned as is, with ``match`` or its match.
+
+    Raises:
+        Recon3dError: no usable marker in common.
+        UnitError: the markers do not fit the model's size in the trial's unit.
+    """
+    marker_map = kin.marker_map
+    if "implausible" in trial.meta:
+        return trial, match or require_markers(match_markers(marker_map.names, trial),
+                                               marker_map.source)
+    match = check_trial(kin, trial, match)
+    cleaned = mask_implausible(trial)
+    if cleaned.meta["implausible"]:  # samples made missing may change which markers are seen
+        match = require_markers(match_markers(marker_map.names, cleaned), marker_map.source)
+    return cleaned, match
+
+
 def run_fit(
     skeleton: Skeleton,
     marker_map: MarkerMap,
@@ -121,6 +144,7 @@ def run_fit(
     match: MarkerMatch | None = None,
     robust: RobustSettings | None = None,
     jobs: int = 1,
+    kinematics: Kinematics | None = None,
 ) -> FitResult:
     """Reconstruct ``trial`` with ``method``.
 
@@ -136,10 +160,11 @@ def run_fit(
         match: the map's markers matched to the trial, when already computed (pre-flight report).
         robust: outlier and swap handling (on by default; σ from ``marker_noise`` when given).
         jobs: worker processes for the Gauss–Newton solve (a long trial is cut into chunks).
+        kinematics: the kinematics of ``skeleton`` and ``marker_map`` when already built
+            (``Model.kinematics``); built here when None.
 
-    Unless ``trial.meta`` says it was done (``implausible``), the trial is checked first
-    (``check_trial``) and coordinates that are non-finite or beyond any laboratory become missing
-    samples (``plausibility.mask_implausible``).
+    The trial is checked and cleaned first (``prepare_trial``; a trial it returned is not
+    checked again).
 
     Raises:
         Recon3dError: unknown method, no usable marker in common, or no frame could be solved.
@@ -149,12 +174,12 @@ def run_fit(
         raise Recon3dError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
     if trial.n_frames == 0:
         raise Recon3dError(f"{trial.source}: the trial has no frames")
-    kin = Kinematics(skeleton, marker_map)
-    if "implausible" not in trial.meta:  # not yet checked and cleaned (by the command line)
-        check_trial(kin, trial, match)
-        trial = mask_implausible(trial)
-        match = None
-    match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
+    if kinematics is None:
+        kinematics = Kinematics(skeleton, marker_map)
+    elif kinematics.skeleton is not skeleton or kinematics.marker_map is not marker_map:
+        raise Recon3dError("run_fit: kinematics of another skeleton or marker map")
+    kin = kinematics
+    trial, match = prepare_trial(kin, trial, match)
     measured = measured_in_map_order(trial, match)
     weights = marker_map.weights
     robust = robust or RobustSettings()

@@ -175,3 +175,26 @@ def test_to_dataframe(leg_model, walk):
     frame = result.to_dataframe()
     assert list(frame.columns) == result.columns
     np.testing.assert_array_equal(frame.to_numpy(), result.q)
+
+
+def test_checks_run_once_and_the_model_kinematics_is_reused(leg_model, walk):
+    """``prepare_trial`` masks implausible samples, matches on the cleaned trial and returns a
+    prepared trial unchanged; the fit uses the model's own kinematics, and kinematics of another
+    map are refused."""
+    from dataclasses import replace
+
+    from recon3d.pipeline import prepare_trial, run_fit
+
+    truth, trial = walk
+    positions = trial.positions.copy()
+    positions[:, 0] = 1e6  # one marker beyond any laboratory in every frame
+    prepared, match = prepare_trial(leg_model.kinematics, replace(trial, positions=positions))
+    assert prepared.meta["implausible"] == trial.n_frames
+    assert match.visible_counts[0] == 0 and match.visible_counts[1] == trial.n_frames
+    again, same = prepare_trial(leg_model.kinematics, prepared, match)
+    assert again is prepared and same is match
+    fit = recon3d.fit(leg_model, prepared, match=match)
+    assert fit.result.kin is leg_model.kinematics and fit.result.match is match
+    other = recon3d.load_model("leg")
+    with pytest.raises(recon3d.Recon3dError, match="kinematics of another"):
+        run_fit(leg_model.skeleton, other.marker_map, trial, kinematics=leg_model.kinematics)
