@@ -250,6 +250,18 @@ def test_numpy_reader_matches_ezc3d(tmp_path: Path, storage: str) -> None:
         assert np.nanmax(np.abs(trial.positions - truth)) <= 1.01 * 0.05e-3  # half a step
 
 
+def test_int16_c3d_with_a_scale_that_is_no_number(tmp_path: Path) -> None:
+    from recon3d.io.c3d import _INTEL, _Parameters
+
+    data = bytearray(valid_c3d(tmp_path / "t.c3d").read_bytes())
+    start = (data[0] - 1) * 512
+    section = bytes(data[start : (struct.unpack_from("<H", data, 16)[0] - 1) * 512])
+    struct.pack_into("<f", data, start + _Parameters(section, _INTEL).records[("POINT", "SCALE")].at,
+                     float("nan"))
+    with pytest.raises(Recon3dError, match=r"n\.c3d: corrupt C3D file \(POINT:SCALE nan\)"):
+        read_c3d(_write(tmp_path / "n.c3d", bytes(data)))
+
+
 def test_mips_c3d_is_a_clean_error(tmp_path: Path) -> None:
     data = bytearray(valid_c3d(tmp_path / "t.c3d").read_bytes())
     data[(data[0] - 1) * 512 + 3] = 86
@@ -458,16 +470,17 @@ def test_corrupt_parameter_section(tmp_path: Path, offset: int, value: int) -> N
 
 
 def test_every_single_byte_corruption_of_the_parameter_section(tmp_path: Path) -> None:
-    """Each byte of the parameter section set to 2, 128 or 255 (type, dimension, length and sign
-    bytes all hit): read_c3d returns or raises Recon3dError, and never crashes or hangs (all
-    files read in one child process, which must exit normally)."""
+    """Each byte of the parameter section and of the header's words set to 2, 128 or 255 (type,
+    dimension, length, sign, count and scale bytes all hit): read_c3d returns or raises
+    Recon3dError, and never crashes, hangs or warns (all files read in one child process that
+    turns warnings into errors, which must exit normally)."""
     path = tmp_path / "c.c3d"
     write_c3d(path, list("ABCDE"), 100.0, np.ones((40, 5, 3)))
     data = path.read_bytes()
     start = (data[0] - 1) * 512
     end = start + 512 * data[start + 2]
     files = []
-    for offset in range(start, end):
+    for offset in [*range(24), *range(start, end)]:
         for value in (2, 128, 255):
             if data[offset] != value:
                 corrupt = bytearray(data)
@@ -485,7 +498,8 @@ def test_every_single_byte_corruption_of_the_parameter_section(tmp_path: Path) -
         "        pass\n"
         "print('done')\n"
     )
-    done = subprocess.run([sys.executable, "-c", child], input="\n".join(map(str, files)),
+    done = subprocess.run([sys.executable, "-W", "error", "-c", child],
+                          input="\n".join(map(str, files)),
                           capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0 and done.stdout.strip() == "done", done.stderr[-2000:]
 

@@ -238,6 +238,8 @@ def _read_structure(path: Path) -> _C3D:
     if header_frames <= 0:
         raise Recon3dError(f"{path}: no frames")
     c3d = _layout(parameters, words, header_scale, _header_float(head, 20, processor), offset)
+    if not (c3d.scale < 0 or math.isfinite(c3d.scale)):  # int16 values times a non-number
+        raise Recon3dError(f"{path}: corrupt C3D file (POINT:SCALE {c3d.scale})")
     if size < c3d.nbytes:
         raise Recon3dError(f"{path}: truncated C3D file ({c3d.n_frames} frames announced, "
                            f"{size} bytes, expected {c3d.nbytes})")
