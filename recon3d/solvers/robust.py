@@ -25,12 +25,13 @@ Every statistic comes from the frame's last Gauss–Newton model (its Jacobian a
 within the negligible last step of the solution) and the solver's first-order residuals: judging a
 frame costs no kinematics evaluation (with loop closures: one, at the solution, for the directions
 they allow). The cheap path of a clean frame is one solve and a screen:
-its statistics with the matrices M_i kept for the same visible markers (at most ``REFRESH`` frames
-old); a frame they do not pass is tested with its own, and only a frame with a t above K² by its
-own matrices is gated. (Kept matrices drift with the
-posture: on clean walking a stale t is within 0.65–1.5× the exact one for 98 % of the samples, so a
-sample up to a few times beyond K² can pass the screen; the faults this gate is for are hundreds of
-σ² away.)
+its statistics with the matrices M_i kept for the same visible markers, or, when some markers are
+missing, for the widest kept set that holds the ones visible (at most ``REFRESH`` frames old); a
+frame they do not pass is tested with its own, and only a frame with a t above K² by its own
+matrices is gated. (Kept matrices drift with the posture, and a missing marker raises its
+neighbours' leverage, which the wider set's M_i do not show: on clean walking a stale t is within
+0.65–1.5× the exact one for 98 % of the samples, so a sample up to a few times beyond K² can pass
+the screen; the faults this gate is for are hundreds of σ² away.)
 
 σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
 accepted so far (the degrees-of-freedom correction of ``uncertainty.estimate_marker_noise``); before
@@ -214,6 +215,9 @@ class RobustGate:
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, tuple[int, np.ndarray]] = {}  # (frame, matrices) per marker set
+        # the kept set with the most markers (used, frame, matrices): the screen of a frame that
+        # lacks some of them
+        self._widest: tuple[np.ndarray, int, np.ndarray] | None = None
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
         self._nobody = np.zeros(m, dtype=bool)  # no marker tested
@@ -273,6 +277,9 @@ class RobustGate:
         ``used``: eᵀ (w_i M_i / K²) e ≤ σ² for every residual e [m] means every t ≤ K²."""
         entry = (frame, M * (self.weights / self.threshold)[:, None, None])
         self._screen[used.tobytes()] = entry
+        widest = self._widest
+        if widest is None or frame - widest[1] > REFRESH or used.sum() >= widest[0].sum():
+            self._widest = (used.copy(), frame, entry[1])
         return entry
 
     def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
@@ -286,6 +293,11 @@ class RobustGate:
         entry = self._screen.get(used.tobytes())
         if entry is not None and self._frame - entry[0] <= REFRESH:
             if np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2:
+                return True
+        elif (widest := self._widest) is not None and self._frame - widest[1] <= REFRESH and not (
+            np.logical_or.reduce(used & ~widest[0])
+        ):  # markers missing from the widest kept set: its matrices for the ones used
+            if np.einsum("ij,ijk,ik->i", e, widest[2], e)[used].max() <= sigma2:
                 return True
         if not self.solver.observable(sol.q, used, sol.linearisation):
             return False  # the caller reports the frame; nothing to screen
