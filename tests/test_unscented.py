@@ -78,6 +78,9 @@ def test_chi2_quantiles():
     np.testing.assert_allclose(chi2_quantile(0.05, [1]), [3.841458820694124], rtol=1e-12)
     np.testing.assert_allclose(chi2_quantile(0.01, [3]), [11.344866730144373], rtol=1e-12)
     np.testing.assert_allclose(chi2_quantile(0.001, [10]), [29.588298445074418], rtol=1e-12)
+    from recon3d.solvers.robust import CHI2_3_MEDIAN  # the gate's literal median of χ²(3)
+
+    np.testing.assert_allclose(chi2_quantile(0.5, [3]), [CHI2_3_MEDIAN], rtol=1e-12)
 
 
 def test_parabola_is_exact_on_quadratics():

@@ -48,14 +48,13 @@ import numpy as np
 from ..kinematics import Kinematics
 from ..manifold import loop_dimension, weighted_jacobian
 from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
-from .unscented import chi2_quantile
 
 OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
 MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
 MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
 REFRESH = 100  # frames the screen's matrices of a visibility set are kept (module docstring)
 POOL_EVERY = 100  # accepted frames between updates of the pooled σ
-CHI2_3_MEDIAN = float(chi2_quantile(0.5, [3])[0])
+CHI2_3_MEDIAN = 2.3659738843753377  # median of χ²(3) (a literal: scipy.special costs 0.3 s of start-up)
 UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i determines weigh 1/ε
 # An unlabelled point is tried in place of a left-out marker within RELABEL_RADIUS · K σ/√w_i of the
 # model marker (the fit with it then decides).
