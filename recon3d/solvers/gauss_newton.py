@@ -133,6 +133,7 @@ class _Visibility(NamedTuple):
 
     w: np.ndarray  # √weights of the visible markers, 0 for the others, (m,)
     w_column: np.ndarray  # the same as a column, (m, 1)
+    w_jacobian: np.ndarray | None  # the same as (m, 1, 1) to weigh the Jacobian; None: all 1
     dof: int  # residual degrees of freedom: 3 × visible − nv + equality rows (at least 1)
     hidden: np.ndarray  # the markers not visible, (m,) bool
 
@@ -266,7 +267,9 @@ class FrameSolver:
         if vis is None:
             w = self.sqrt_w * visible
             dof = max(3 * int(visible.sum()) - self.nv + self.n_eq, 1)
-            vis = self._visibilities[key] = _Visibility(w, w[:, None], dof, ~visible)
+            unit = bool(np.all(w == 1.0))  # (every marker visible, equal weights: the common case)
+            vis = self._visibilities[key] = _Visibility(w, w[:, None], None if unit else w[:, None, None],
+                                                        dof, ~visible)
         return vis
 
     def observable(self, q: np.ndarray, visible: np.ndarray,
@@ -304,11 +307,13 @@ class FrameSolver:
         Jacobian and weights). Extra residual rows r(q) ≈ r + R δ (priors, soft tasks) belong here
         too: H += RᵀR, g −= Rᵀr, cost += rᵀr."""
         e = zf - ev.markers  # measured minus model [m], weighted below: g = J_wᵀ e
-        e *= vis.w_column
+        if vis.w_jacobian is not None:
+            e *= vis.w_column
         e = e.ravel()
         tasks = self.kin.n_tasks
         if last is None:
-            Jw = (ev.marker_jacobian * vis.w_column[:, :, None]).reshape(-1, self.nv)
+            Jw = ev.marker_jacobian if vis.w_jacobian is None else ev.marker_jacobian * vis.w_jacobian
+            Jw = Jw.reshape(-1, self.nv)
             H = Jw.T @ Jw
             trace = float(np.vdot(Jw, Jw))  # = trace(H); finite iff every entry of H is (|H_ij|² ≤ H_ii H_jj)
             damping = self.settings.damping * trace / self.nv + 1e-12
