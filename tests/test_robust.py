@@ -313,8 +313,8 @@ def test_gate_hat_matrix_is_the_solvers_normal_matrix(leg) -> None:
     solver's last Gauss–Newton model, equal those from A at the solution (``marker_statistics``)
     to 2e-3 relative (that model's Jacobian is the one before the last, converged step; a task
     weighed differently moves them by tens of per cent)."""
-    from recon3d.solvers.gauss_newton import GNSettings
     from recon3d.manifold import weighted_jacobian
+    from recon3d.solvers.gauss_newton import GNSettings
     from recon3d.solvers.robust import RobustGate
 
     kin, weights = _leg_with_tasks(leg)
