@@ -154,7 +154,9 @@ def check_noise_options(marker_noise: float | None, process_noise: float | None)
     ``PROCESS_NOISE_RANGE``; otherwise a ``Recon3dError`` that states the unit."""
     if marker_noise is not None and not _in_range(marker_noise, MARKER_NOISE_RANGE):
         lo, hi = MARKER_NOISE_RANGE
-        mm = f" (for {marker_noise:g} mm write {marker_noise / 1000:g})" if 1e-2 <= marker_noise <= 100 else ""
+        mm = ""
+        if 1e-2 <= marker_noise <= 100:
+            mm = f" (for {marker_noise:g} mm write {marker_noise / 1000:g})"
         raise Recon3dError(
             f"--marker-noise {marker_noise:g}: σ is in metres and must lie in {lo:g} … {hi:g} m{mm}"
         )
@@ -175,7 +177,8 @@ def _memory_bytes() -> float:
 
 
 def check_simulation_options(
-    seconds: float, rate: float, noise_mm: float, placement_error_mm: float, seed: int, nq: int, n_markers: int
+    seconds: float, rate: float, noise_mm: float, placement_error_mm: float, seed: int, nq: int,
+    n_markers: int,
 ) -> int:
     """Validate ``simulate``'s options; returns the number of frames.
 

@@ -43,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from opensim_compare import coordinate_series, marker_rms_per_frame, read_table, time_range  # noqa: E402
 
 import recon3d  # noqa: E402
-from recon3d.cli import main as recon3d  # noqa: E402
+from recon3d.cli import main as run_cli  # noqa: E402
 from recon3d.exceptions import Recon3dError  # noqa: E402
 from recon3d.io import read_trial, write_trc  # noqa: E402
 from recon3d.osim import import_osim  # noqa: E402
@@ -75,7 +75,7 @@ def opensim_scales(path: Path) -> dict[str, float]:
 
 def run(cmd: list[str]) -> None:
     """One ``recon3d`` command; an error stops the script with its message."""
-    if recon3d(cmd) != 0:
+    if run_cli(cmd) != 0:
         raise SystemExit(f"recon3d {' '.join(cmd)} failed")
 
 

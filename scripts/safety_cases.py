@@ -21,13 +21,11 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from recon3d.io import read_c3d, write_c3d, write_trc  # noqa: E402
 import recon3d  # noqa: E402
+from recon3d.io import read_c3d, write_c3d, write_trc  # noqa: E402
 from recon3d.model import models_dir  # noqa: E402
 from recon3d.synthetic import simulate, walking_motion  # noqa: E402
 
@@ -66,19 +64,28 @@ def make_inputs(folder: Path) -> None:
     write_trc(folder / "no_rtoe.trc", [labels[i] for i in keep], time, xyz[:, keep])
     yaml = LEG_MAP.read_text()
     (folder / "dup.yaml").write_text(yaml + "  RASI:  {frame: femur_r, position: [0, 0, 0]}\n")
-    (folder / "w1e12.yaml").write_text(yaml.replace(
-        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
-        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e12}"))
-    (folder / "w1e3.yaml").write_text(yaml.replace(
-        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
-        "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e3}"))
+    (folder / "w1e12.yaml").write_text(
+        yaml.replace(
+            "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
+            "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e12}",
+        )
+    )
+    (folder / "w1e3.yaml").write_text(
+        yaml.replace(
+            "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0]}",
+            "RASI:  {frame: pelvis,  position: [0.05, -0.12, 0.0], weight: 1e3}",
+        )
+    )
     (folder / "w1e9.yaml").write_text(yaml.replace("position: [", "weight: 1.0e+9, position: ["))
     urdf = LEG.read_text()
     (folder / "named.urdf").write_text(urdf.replace('"femur_r"', '"hip_rotation_r"'))
     (folder / "named.yaml").write_text(yaml.replace("femur_r", "hip_rotation_r"))
     (folder / "mimic.urdf").write_text(
-        urdf.replace('<axis xyz="1 0 0"/>', '<axis xyz="1 0 0"/><mimic joint="hip_flexion_r"/>', 1))
-    (folder / "inverted.urdf").write_text(urdf.replace('lower="-0.17" upper="2.4"', 'lower="2.4" upper="-0.17"'))
+        urdf.replace('<axis xyz="1 0 0"/>', '<axis xyz="1 0 0"/><mimic joint="hip_flexion_r"/>', 1)
+    )
+    (folder / "inverted.urdf").write_text(
+        urdf.replace('lower="-0.17" upper="2.4"', 'lower="2.4" upper="-0.17"')
+    )
     for stem in ("mimic", "inverted"):
         (folder / f"{stem}.yaml").write_text(yaml)
 
@@ -88,35 +95,138 @@ FIT = ["fit", "--urdf", str(LEG), "--quiet"]
 #: name → (setup(folder) → extra files to watch, arguments, files that must stay intact).
 CASES: dict[str, tuple[list[str], list[str]]] = {
     "--out names the trial": (FIT + ["--markers", "t.c3d", "--out", "t.c3d"], ["t.c3d"]),
-    "--markers-out names the trial": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "t.c3d"], ["t.c3d"]),
-    "--markers-out via symlink to the trial": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "link.c3d"], ["t.c3d"]),
+    "--markers-out names the trial": (
+        FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "t.c3d"],
+        ["t.c3d"],
+    ),
+    "--markers-out via symlink to the trial": (
+        FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "link.c3d"],
+        ["t.c3d"],
+    ),
     "--out on a FIFO": (FIT + ["--markers", "t.c3d", "--out", "fifo.csv"], []),
     "--out on a character device": (FIT + ["--markers", "t.c3d", "--out", "null.csv"], []),
     "--report DIR": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--report", "dir"], []),
     "--markers-out x.trc": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "x.trc"], []),
-    "ukf --marker-noise 2 (meant mm)": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--method", "ukf", "--marker-noise", "2", "--report", "r.json"], []),
-    "ukf --process-noise 1e30": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--method", "ukf", "--process-noise", "1e30", "--report", "r.json"], []),
+    "ukf --marker-noise 2 (meant mm)": (
+        FIT
+        + [
+            "--markers",
+            "t.c3d",
+            "--out",
+            "r.csv",
+            "--method",
+            "ukf",
+            "--marker-noise",
+            "2",
+            "--report",
+            "r.json",
+        ],
+        [],
+    ),
+    "ukf --process-noise 1e30": (
+        FIT
+        + [
+            "--markers",
+            "t.c3d",
+            "--out",
+            "r.csv",
+            "--method",
+            "ukf",
+            "--process-noise",
+            "1e30",
+            "--report",
+            "r.json",
+        ],
+        [],
+    ),
     "TRC in mm labelled m": (FIT + ["--markers", "mm_as_m.trc", "--out", "r.csv", "--report", "r.json"], []),
     "TRC in m labelled mm": (FIT + ["--markers", "m_as_mm.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "duplicate marker key in the map": (FIT + ["--markers", "t.c3d", "--map", "dup.yaml", "--out", "r.csv", "--report", "r.json"], []),
-    "weight: 1e12 in the map": (FIT + ["--markers", "t.c3d", "--map", "w1e12.yaml", "--out", "r.csv", "--report", "r.json"], []),
-    "weight: 1e3 in the map": (FIT + ["--markers", "t.c3d", "--map", "w1e3.yaml", "--out", "r.csv", "--report", "r.json"], []),
-    "all weights x 1e9": (FIT + ["--markers", "t.c3d", "--map", "w1e9.yaml", "--out", "r.csv", "--report", "r.json"], []),
-    "one coordinate 1e308 (TRC)": (FIT + ["--markers", "x1e308.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "one coordinate 3e38 mm (C3D)": (FIT + ["--markers", "x3e38.c3d", "--out", "r.csv", "--report", "r.json"], []),
-    "one coordinate 1e20 (TRC)": (FIT + ["--markers", "x1e20.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "joint named like a link": (["fit", "--urdf", "named.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet", "--report", "r.json"], []),
+    "duplicate marker key in the map": (
+        FIT + ["--markers", "t.c3d", "--map", "dup.yaml", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "weight: 1e12 in the map": (
+        FIT + ["--markers", "t.c3d", "--map", "w1e12.yaml", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "weight: 1e3 in the map": (
+        FIT + ["--markers", "t.c3d", "--map", "w1e3.yaml", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "all weights x 1e9": (
+        FIT + ["--markers", "t.c3d", "--map", "w1e9.yaml", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "one coordinate 1e308 (TRC)": (
+        FIT + ["--markers", "x1e308.trc", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "one coordinate 3e38 mm (C3D)": (
+        FIT + ["--markers", "x3e38.c3d", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "one coordinate 1e20 (TRC)": (
+        FIT + ["--markers", "x1e20.trc", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
+    "joint named like a link": (
+        [
+            "fit",
+            "--urdf",
+            "named.urdf",
+            "--markers",
+            "t.c3d",
+            "--out",
+            "r.csv",
+            "--quiet",
+            "--report",
+            "r.json",
+        ],
+        [],
+    ),
     "mimic joint": (["fit", "--urdf", "mimic.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"], []),
-    "lower > upper limit": (["fit", "--urdf", "inverted.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"], []),
+    "lower > upper limit": (
+        ["fit", "--urdf", "inverted.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"],
+        [],
+    ),
     "TRC with UTF-8 BOM": (FIT + ["--markers", "bom.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "non-monotonic TRC time": (FIT + ["--markers", "swapped.trc", "--out", "r.csv", "--report", "r.json"], []),
+    "non-monotonic TRC time": (
+        FIT + ["--markers", "swapped.trc", "--out", "r.csv", "--report", "r.json"],
+        [],
+    ),
     "--quiet with a missing marker": (FIT + ["--markers", "no_rtoe.trc", "--out", "r.csv"], []),
-    "simulate --seconds 1000": (["simulate", "--urdf", str(LEG), "--out", "long.c3d", "--seconds", "1000", "--quiet"], []),
-    "simulate with ulimit -f 64 kB": (["simulate", "--urdf", str(LEG), "--out", "full.c3d", "--seconds", "10", "--quiet"], []),
-    "simulate --seconds inf": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "inf", "--quiet"], []),
-    "simulate --seconds 1e9": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "1e9", "--quiet"], []),
+    "simulate --seconds 1000": (
+        ["simulate", "--urdf", str(LEG), "--out", "long.c3d", "--seconds", "1000", "--quiet"],
+        [],
+    ),
+    "simulate with ulimit -f 64 kB": (
+        ["simulate", "--urdf", str(LEG), "--out", "full.c3d", "--seconds", "10", "--quiet"],
+        [],
+    ),
+    "simulate --seconds inf": (
+        ["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "inf", "--quiet"],
+        [],
+    ),
+    "simulate --seconds 1e9": (
+        ["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "1e9", "--quiet"],
+        [],
+    ),
     "simulate --seed -1": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seed", "-1", "--quiet"], []),
-    "simulate --truth names the map": (["simulate", "--urdf", str(LEG), "--map", "dup.yaml", "--out", "s.c3d", "--truth", "dup.yaml", "--quiet"], ["dup.yaml"]),
+    "simulate --truth names the map": (
+        [
+            "simulate",
+            "--urdf",
+            str(LEG),
+            "--map",
+            "dup.yaml",
+            "--out",
+            "s.c3d",
+            "--truth",
+            "dup.yaml",
+            "--quiet",
+        ],
+        ["dup.yaml"],
+    ),
 }
 
 
@@ -149,7 +259,8 @@ def _outcome(case: str, folder: Path, done: subprocess.CompletedProcess | None, 
     for name in ("fifo.csv", "null.csv"):
         p = folder / name
         if p.exists() or p.is_symlink():
-            parts.append(f"{name} still {'FIFO' if p.is_fifo() else 'device' if p.is_char_device() else 'REGULAR FILE'}")
+            kind = "FIFO" if p.is_fifo() else "device" if p.is_char_device() else "REGULAR FILE"
+            parts.append(f"{name} still {kind}")
     for name, digest in intact.items():
         if _digest(folder / name) != digest:
             parts.append(f"{name} OVERWRITTEN")
@@ -178,12 +289,21 @@ def run(checkout: Path, inputs: Path, cases: list[str]) -> dict[str, str]:
             env = {**os.environ, "PYTHONPATH": str(checkout), "OPENBLAS_NUM_THREADS": "1"}
             limit: Callable[[], None] | None = None
             if "ulimit" in case:
+
                 def limit() -> None:
                     resource.setrlimit(resource.RLIMIT_FSIZE, (64_000, 64_000))
+
             try:
-                done = subprocess.run([sys.executable, "-m", "recon3d", *args], cwd=folder, env=env,
-                                      capture_output=True, text=True, timeout=TIMEOUT,
-                                      preexec_fn=limit, check=False)
+                done = subprocess.run(
+                    [sys.executable, "-m", "recon3d", *args],
+                    cwd=folder,
+                    env=env,
+                    capture_output=True,
+                    text=True,
+                    timeout=TIMEOUT,
+                    preexec_fn=limit,
+                    check=False,
+                )
             except subprocess.TimeoutExpired:
                 done = None
             results[case] = _outcome(case, folder, done, intact)

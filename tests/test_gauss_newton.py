@@ -165,7 +165,8 @@ def test_first_frame_in_a_wrong_basin_is_recovered(seed: int) -> None:
     q = pin.neutral(model)
     q[:3] = rng.uniform(-2, 2, 3)
     q[3:7] = pin.Quaternion(pin.exp3(rng.normal(size=3) * 2.0)).coeffs()
-    q[limits.q_index] = limits.lower + rng.uniform(0.1, 0.9, len(limits.lower)) * (limits.upper - limits.lower)
+    u = rng.uniform(0.1, 0.9, len(limits.lower))
+    q[limits.q_index] = limits.lower + u * (limits.upper - limits.lower)
     stand = q.copy()
     stand[limits.q_index] = limits.clip(pin.neutral(model))[limits.q_index]
     truth = np.array([pin.interpolate(model, q, stand, min(t / 60, 1.0)) for t in range(100)])

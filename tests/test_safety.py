@@ -334,7 +334,8 @@ def test_weights_spanning_more_than_1e8_are_refused(leg, walk, tmp_path: Path) -
         path = tmp_path / f"w{weight}.yaml"
         path.write_text(_map_text(weight=weight))
         if fails:
-            with pytest.raises(Recon3dError, match="marker weights span 1.0e[+]12 [(]RASI 1e[+]12, LASI 1[)]"):
+            span = "marker weights span 1.0e[+]12 [(]RASI 1e[+]12, LASI 1[)]"
+            with pytest.raises(Recon3dError, match=span):
                 run_fit(skeleton, load_marker_map(path), trial)
         else:
             assert not len(run_fit(skeleton, load_marker_map(path), trial).failed)
