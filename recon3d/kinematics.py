@@ -13,6 +13,7 @@ increment δ of ``pin.integrate(q, δ)`` (``S_j`` masks the columns that do not 
 from __future__ import annotations
 
 import ctypes
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -209,6 +210,34 @@ class Kinematics:
             c_phi, c_jac = self._coupling_rows(q)
             phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
+
+    @functools.cached_property
+    def _markers_of_all_joints(self) -> np.ndarray:
+        """(m, 4 njoints): [s, 1] of each marker in the four rows of its joint in ``data.oMi``'s
+        placement table."""
+        rows = 4 * np.asarray(self._joints)[self._slot[: self.n_markers]]
+        H = np.zeros((self.n_markers, 4 * self.model.njoints))
+        for k, r in enumerate(rows):
+            H[k, r : r + 4] = (*self.marker_local[k], 1.0)
+        return H
+
+    def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
+        ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration, the
+        joint placements copied from ``data.oMi``'s memory and all points transformed in one
+        product."""
+        model, data, table = self.model, self.data, self._placement_rows
+        if table is None:
+            configurations = [q] + [pin.integrate(model, q, delta) for delta in deltas]
+            return self.marker_positions_many(configurations)
+        integrate, fk = pin.integrate, pin.forwardKinematics
+        T = np.empty((len(deltas) + 1, *table.shape))
+        fk(model, data, q)
+        T[0] = table
+        for k, delta in enumerate(deltas, 1):
+            fk(model, data, integrate(model, q, delta))
+            T[k] = table
+        return self._markers_of_all_joints @ T.reshape(len(T), -1, 3)
 
 
 def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:

@@ -108,13 +108,12 @@ class LoopManifold:
         return pin.difference(self.model, q, other)
 
     def markers_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-        """Model marker positions [m] at q and at q ⊕ δ for every column δ of ``deltas``: one
+        """Model marker positions [m] at q and at q ⊕ δ for every row δ of ``deltas``: one
         kinematics evaluation per configuration (the projection's last one with loops),
         shape (1 + p, m, 3)."""
         if not self.loops:
-            integrate, model = pin.integrate, self.model
-            return self.kin.marker_positions_many([q] + [integrate(model, q, delta) for delta in deltas.T])
-        evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas.T]
+            return self.kin.marker_positions_around(q, deltas)
+        evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas]
         return np.array([ev.markers for ev in evaluations])
 
     def basis(self, ev: Evaluation | None, reference: np.ndarray | None = None) -> np.ndarray:

@@ -32,8 +32,9 @@ def test_unscented_update_of_a_linear_measurement_is_the_kalman_update():
     L = cholesky(P)
     points = np.vstack([x, x + SPREAD * L.T, x - SPREAD * L.T])
     Z = points @ H.T
-    z_mean, S, cross = measurement_moments(Z, L, np.diag(R))
-    correction, cov, nis, log_det = kalman(P, cross, z - z_mean, S)
+    z_mean, S, sensitivity = measurement_moments(Z, L, np.diag(R))
+    np.testing.assert_allclose(sensitivity, H.T, atol=1e-12)  # the statistical linearisation
+    correction, cov, nis, log_det = kalman(P, sensitivity, z - z_mean, S)
     # closed form
     S_ref = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S_ref)

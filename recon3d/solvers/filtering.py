@@ -10,7 +10,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import cho_solve
 
 from ..exceptions import Recon3dError
 from ..kinematics import Kinematics
@@ -22,6 +21,7 @@ from .robust import OUTLIER_SIGMA, Outlier
 from .smoother import ForwardTrack, extend_backwards, smooth_track, tangent_std
 from .tuning import linearised_log_likelihood, maximise_log_likelihood, tuning_windows
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
+from .unscented import solve_positive
 
 
 @dataclass(frozen=True)
@@ -142,7 +142,7 @@ class TrialFilter:
                 track.basis[k] = est.basis
             link = step.link
             if link is not None:
-                gain = cho_solve((link.chol, True), link.cross.T, check_finite=False).T
+                gain = solve_positive(link.prediction.cov, link.cross.T).T
                 track.gain[k - 1] = gain
                 track.conditional[k - 1] = link.previous.cov - gain @ link.cross.T
                 track.linked[k - 1] = True

@@ -12,6 +12,7 @@ rates scaled to its length (ν r, α r²) and the noise × r⁵.
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
@@ -49,3 +50,31 @@ def rate_scale(steps: float, dimension: int) -> tuple[np.ndarray, np.ndarray]:
     for the local coordinates."""
     return (np.array([[steps], [steps * steps]]),
             np.repeat([1.0, steps, steps * steps], dimension))
+
+
+def transition_rows(M: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
+    """F M with F = [[I, I, ½I], [0, R, R], [0, 0, R]]: one frame of the motion in local coordinates
+    (the q rows hold for the coordinates it moves linearly), applied to the three row blocks of M.
+    ``rotation`` R (d, d) carries the rates into the next frame's local basis (None: the identity)."""
+    d = len(M) // 3
+    nu, alpha = M[d : 2 * d], M[2 * d :]
+    moved, rates = M[:d] + nu + 0.5 * alpha, nu + alpha
+    if rotation is not None:
+        rates, alpha = rotation @ rates, rotation @ alpha
+    return np.vstack([moved, rates, alpha])
+
+
+# Joints whose configuration is their tangent coordinate (pin.integrate(q, v) = q + v): the motion
+# moves them linearly.
+VECTOR_JOINTS = frozenset({
+    "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
+    "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned",
+    "JointModelTranslation",
+})
+
+
+def curved_coordinates(model: pin.Model) -> np.ndarray:
+    """Tangent indices of the joints that ``pin.integrate`` moves nonlinearly (free flyers, spherical
+    and unbounded joints, …): the only coordinates whose prediction needs sigma points."""
+    return np.array([i for joint in list(model.joints)[1:] if joint.shortname() not in VECTOR_JOINTS
+                     for i in range(joint.idx_v, joint.idx_v + joint.nv)], dtype=int)

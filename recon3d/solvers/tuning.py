@@ -11,6 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .motion import JERK_COVARIANCE
+from .unscented import kalman
 
 # Search over log10 s: uphill in steps of a decade from LOG_JERK_START within LOG_JERK_RANGE, then
 # one parabolic step through the best decade and its neighbours.
@@ -84,6 +85,7 @@ def linearised_log_likelihood(ukf, frames: list, steps: np.ndarray, jerk_density
     rates = est.rates @ basis  # (2, d) local
     total = 0.0
     log_2pi = np.log(2.0 * np.pi)
+    identity = np.eye(d)
     for k in range(start + 1, n):
         r = float(steps[k])
         F, noise = _motion(r, d, jerk_density * (r * ukf.dt) ** 5)
@@ -100,14 +102,10 @@ def linearised_log_likelihood(ukf, frames: list, steps: np.ndarray, jerk_density
         S = P[:d, :d] + ukf.frame_covariance(gn, basis)
         innovation = space.local(q, gn.q) @ basis
         try:
-            chol = np.linalg.cholesky(0.5 * (S + S.T))
+            correction, P, nis, log_det = kalman(P, identity, innovation, S)
         except np.linalg.LinAlgError:
             continue
-        white = np.linalg.solve(chol, innovation)
-        gain_half = np.linalg.solve(chol, P[:d]).T  # P Hᵀ L⁻ᵀ
-        correction = gain_half @ white
         q = space.move(q, basis @ correction[:d])
         rates = rates + correction[d:].reshape(2, d)
-        P = P - gain_half @ gain_half.T
-        total += -0.5 * (white @ white + 2.0 * np.log(np.diag(chol)).sum() + d * log_2pi)
+        total += -0.5 * (nis + log_det + d * log_2pi)
     return float(total)

@@ -43,7 +43,7 @@ from ..status import FrameStatus
 from ..uncertainty import frame_covariance
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
-from .motion import parabola, process_covariance, rate_rows, rate_scale, step_rows
+from .motion import curved_coordinates, parabola, process_covariance, rate_scale, transition_rows
 from .robust import OUTLIER_SIGMA, Outlier, RobustSettings
 from .unscented import (
     POINT_WEIGHT,
@@ -53,6 +53,7 @@ from .unscented import (
     kalman,
     manifold_mean,
     measurement_moments,
+    solve_lower,
 )
 
 # An innovation less likely than this under the filter restarts it from the Gauss–Newton fit.
@@ -113,8 +114,22 @@ class ManifoldUKF:
         self.sigma = marker_noise
         self.gate = chi2_quantile(RESTART_PROBABILITY, np.maximum(3 * np.arange(kin.n_markers + 1), 1))
         self._variance = marker_noise**2 / np.where(self.weights > 0, self.weights, 1.0)
+        self._identity = np.eye(dimension)
+        self._variance3 = np.repeat(self._variance[:, None], 3, axis=1)
         self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
         self.max_gated = max(2, kin.n_markers // 4)
+        # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
+        # the prediction's 4c + 1 sigma points.
+        self.curved = np.arange(dimension) if self.space.loops else curved_coordinates(self.model)
+        c, curved = len(self.curved), self.curved
+        # T (2c, 3d): local coordinates → y = (η_c, η_ν,c + ½η_α,c), what the curved rows depend on
+        self._curved_rows = np.zeros((2 * c, 3 * dimension))
+        self._curved_rows[np.arange(c), curved] = 1.0
+        self._curved_rows[c + np.arange(c), dimension + curved] = 1.0
+        self._curved_rows[c + np.arange(c), 2 * dimension + curved] = 0.5
+        # SPREAD × the curved columns of the local basis when it is constant (no loops)
+        self._along = None if self.space.loops else SPREAD * np.eye(kin.nv)[:, curved]
+        self._mean_weights = np.r_[1.0 - 2.0 * c / 3.0, np.full(4 * c, POINT_WEIGHT)]
 
     def frame_covariance(self, gn: GNFrame, basis: np.ndarray) -> np.ndarray:
         """Gauss–Newton covariance of a frame in local coordinates (d, d)."""
@@ -152,56 +167,60 @@ class ManifoldUKF:
     def _predict_frame(self, est: Estimate, process: np.ndarray) -> tuple[Estimate, np.ndarray]:
         """One frame of prediction.
 
-        The frame moves q by ν + ½α, so the next configuration depends on the local coordinates x
-        only through y = (η, η_ν + ½η_α): the sigma points are drawn for y (4d + 1 of them, not
-        6d + 1), each carried to the whole state by its conditional mean x = P Tᵀ (T P Tᵀ)⁻¹ y,
-        mapped with ``pin.integrate`` and averaged on the manifold. The new rates (ν + α, α) are
-        linear in x and get exact moments; their covariance with q comes through the points."""
-        d, space, P = self.d, self.space, est.cov
-        TP = step_rows(P)
-        chol = cholesky(step_rows(TP.T))
-        from scipy.linalg.lapack import dtrtrs
-
-        G = dtrtrs(chol, TP, lower=1)[0].T  # P Tᵀ L⁻ᵀ: the state per unit of whitened y
-        X = SPREAD * np.hstack([G, -G])  # (3d, 4d) local deviations of the outer points
-        dq = est.basis @ X[:d]
-        dstep = est.basis @ step_rows(X)[d:]
+        The motion is linear in the local coordinates x = (η, η_ν, η_α) except where ``pin.integrate``
+        curves (the free flyer's SE(3), spherical joints, every coordinate with loops): those
+        coordinates of η⁺ depend on x only through y = (η_c, η_ν,c + ½η_α,c) of the ``curved`` ones.
+        Sigma points are drawn for y (4c + 1 of them), each carried to the whole state by its
+        conditional mean x = P Tᵀ (T P Tᵀ)⁻¹ y, mapped with ``pin.integrate`` and averaged on the
+        manifold; every linear row of x⁺ = F x gets its exact moments, its covariance with the curved
+        rows through the points."""
+        space, P, curved = self.space, est.cov, self.curved
         nu, alpha = est.rates
         drift = nu + 0.5 * alpha
-        # X[:d] = SPREAD [L, −L][:d] with L the lower-triangular factor: only the first d columns of
-        # each half move q. One projection per point (after both steps) keeps it on the loops.
-        moves_q = np.zeros(4 * d, dtype=bool)
-        moves_q[:d] = moves_q[2 * d : 3 * d] = True
-        move, integrate, model = space.move, pin.integrate, self.model
-        points = [move(est.q, drift)]
-        points += [
-            move(integrate(model, est.q, dq[:, i]) if moves_q[i] else est.q, drift + dstep[:, i])
-            for i in range(4 * d)
-        ]
-        weights = np.full(4 * d + 1, POINT_WEIGHT)
-        weights[0] = 1.0 - 2.0 * d / 3.0
-        mean, dev = manifold_mean(self.model, points, weights)
+        c = len(curved)
+        if c:
+            TP = self._curved_rows @ P  # T P (2c, 3d)
+            chol = cholesky(TP @ self._curved_rows.T)
+            G = solve_lower(chol, TP)  # L⁻¹ T P: the state per unit of whitened y, transposed
+            # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points)
+            along = self._along if self._along is not None else SPREAD * est.basis[:, curved]
+            moved = chol[:c, :c].T @ along.T  # (c, nv): only the first c columns of L move q
+            moves = np.vstack([moved, -moved])
+            rated = chol[c:].T @ along.T  # (2c, nv)
+            drifts = np.vstack([rated, -rated])
+            drifts += drift
+            # One projection per point (after both steps) keeps it on the loops.
+            move, integrate, model, q = space.move, pin.integrate, self.model, est.q
+            points = [move(q, drift)]
+            for sign in (0, 2 * c):
+                points += [move(integrate(model, q, moves[sign // 2 + i]), drifts[sign + i])
+                           for i in range(c)]
+                points += [move(q, drifts[sign + i]) for i in range(c, 2 * c)]
+            mean, dev = manifold_mean(model, points, self._mean_weights)
+        else:
+            mean = space.move(est.q, drift)
         mean, ev = space.project(mean)
         basis = space.basis(ev, est.basis)
         rates = np.array([nu + alpha, alpha])
+        rotation = None
         if space.loops:
-            dev = np.array([pin.difference(self.model, mean, p) for p in points])
-            local = basis.T @ dev.T
-            to_new = basis.T @ est.basis  # the old local rate coordinates in the new basis
-
-            def next_rates(M: np.ndarray) -> np.ndarray:
-                return (to_new @ rate_rows(M).reshape(2, d, -1)).reshape(2 * d, -1)
-
+            rotation = basis.T @ est.basis  # the old local rate coordinates in the new basis
             rates = rates @ basis @ basis.T
-        else:
-            local = dev.T
-            next_rates = rate_rows
-        # Deviations about the central point keep the covariance positive (its weight is < 0).
-        Dq = local[:, 1:] - local[:, :1]
-        AP = next_rates(P)
-        q_rates = POINT_WEIGHT * Dq @ next_rates(X).T
-        cov = np.block([[POINT_WEIGHT * Dq @ Dq.T, q_rates], [q_rates.T, next_rates(AP.T)]])
-        cross = np.hstack([POINT_WEIGHT * X @ Dq.T, AP.T])
+        FP = transition_rows(P, rotation)
+        cov = transition_rows(FP.T, rotation)
+        cross = FP.T  # Cov(x_k, x_k+1) = P Fᵀ
+        if c:
+            local = dev @ basis[:, curved] if space.loops else dev[:, curved]
+            # Deviations about the central point keep the covariance positive (its weight is < 0).
+            Dq = local[1:] - local[0]  # (4c, c)
+            # Cov(η⁺_c, x_k) = Σ w Dq_i X_iᵀ with X = SPREAD [Gᵀ, −Gᵀ]: a difference of halves
+            Dw = (POINT_WEIGHT * SPREAD) * (Dq[: 2 * c] - Dq[2 * c :])
+            with_previous = Dw.T @ G  # (c, 3d)
+            block = transition_rows(with_previous.T, rotation).T
+            block[:, curved] = POINT_WEIGHT * Dq.T @ Dq
+            cov[curved] = block
+            cov[:, curved] = block.T
+            cross[:, curved] = with_previous.T
         return Estimate(mean, rates, basis, cov + process), cross
 
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
@@ -214,24 +233,25 @@ class ManifoldUKF:
             rates = rates @ basis @ basis.T
         return Estimate(q, rates, basis, 0.5 * (cov + cov.T))
 
-    def update(self, pred: Estimate, chol: np.ndarray, z: np.ndarray, visible: np.ndarray,
-               gn: GNFrame | None) -> tuple[Estimate, float, int, float, list[tuple[int, float, float]]]:
-        """Unscented update with the ``visible`` markers of ``z`` (m, 3) [m]; ``chol`` is the
-        Cholesky factor of the prediction's covariance. Returns the estimate, NIS, its degrees of
-        freedom (measurement rows), the innovation log-likelihood and the markers the innovation
-        gate kept out (marker, innovation [m], its normalised size √(νᵀS⁻¹ν)).
+    def update(self, pred: Estimate, z: np.ndarray, visible: np.ndarray, gn: GNFrame | None
+               ) -> tuple[Estimate, float, int, float, list[tuple[int, float, float]]]:
+        """Unscented update with the ``visible`` markers of ``z`` (m, 3) [m]. Returns the estimate,
+        NIS, its degrees of freedom (measurement rows), the innovation log-likelihood and the
+        markers the innovation gate kept out (marker, innovation [m], its normalised size
+        √(νᵀS⁻¹ν)).
 
         Where the markers' second-order term across the sigma points exceeds their noise (a
         prediction too wide for one linearisation), the frame's Gauss–Newton solution ``gn`` is the
         measurement instead (``gn_update``)."""
-        d, space = self.d, self.space
-        dq = SPREAD * pred.basis @ chol[:d, :d]
-        Z = space.markers_around(pred.q, np.hstack([dq, -dq]))[:, visible].reshape(2 * d + 1, -1)
-        variance = np.repeat(self._variance[visible], 3)
+        d, space, P = self.d, self.space, pred.cov
+        chol = cholesky(P[:d, :d])
+        dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
+        Z = space.markers_around(pred.q, np.vstack([dq, -dq]))[:, visible].reshape(2 * d + 1, -1)
+        variance = self._variance3[visible].ravel()
         measured = z[visible].ravel()
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
             q_index, values, weights = self.kin.task_targets
-            steps = np.vstack([np.zeros(len(values)), dq[self.kin.task_v].T, -dq[self.kin.task_v].T])
+            steps = np.vstack([np.zeros(len(values)), dq[:, self.kin.task_v], -dq[:, self.kin.task_v]])
             Z = np.hstack([Z, pred.q[q_index] + steps])
             variance = np.r_[variance, self.sigma**2 / weights]
             measured = np.r_[measured, values]
@@ -239,14 +259,14 @@ class ManifoldUKF:
         curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # per sigma axis
         if gn is not None and curvature.max() > CURVATURE_LIMIT:
             return (*self.gn_update(pred, gn), [])
-        z_mean, S, cross = measurement_moments(Z, chol[:, :d], variance)
+        z_mean, S, sensitivity = measurement_moments(Z, chol, variance)
         innovation = measured - z_mean
         gated: list[tuple[int, float, float]] = []
         if self.gate_threshold is not None:
             keep, gated = self._gate(S, innovation, np.flatnonzero(visible))
             if keep is not None:
-                S, cross, innovation = S[np.ix_(keep, keep)], cross[:, keep], innovation[keep]
-        correction, cov, nis, log_det = kalman(pred.cov, cross, innovation, S)
+                S, sensitivity, innovation = S[np.ix_(keep, keep)], sensitivity[:, keep], innovation[keep]
+        correction, cov, nis, log_det = kalman(P, sensitivity, innovation, S)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis, rows, log_likelihood, gated
@@ -259,6 +279,9 @@ class ManifoldUKF:
         implausible and the restart test decides) and the markers kept out."""
         m = len(markers)  # the marker rows come first; coordinate-task rows are never gated
         nu = innovation[: 3 * m].reshape(m, 3)
+        # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
+        if np.max(np.einsum("ij,ij->i", nu, nu) / self._variance[markers]) <= self.gate_threshold:
+            return None, []
         blocks = S[: 3 * m, : 3 * m].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :]
         t = np.einsum("ij,ij->i", nu, np.linalg.solve(blocks, nu[:, :, None])[:, :, 0])
         out = t > self.gate_threshold
@@ -276,9 +299,8 @@ class ManifoldUKF:
         d = self.d
         gn_cov = self.frame_covariance(gn, pred.basis)
         innovation = pin.difference(self.model, pred.q, gn.q) @ pred.basis
-        correction, cov, nis, log_det = kalman(
-            pred.cov, pred.cov[:, :d], innovation, pred.cov[:d, :d] + gn_cov
-        )
+        correction, cov, nis, log_det = kalman(pred.cov, self._identity, innovation,
+                                               pred.cov[:d, :d] + gn_cov)
         variance = self._variance[gn.visible]
         residual_chi2 = float(np.sum(gn.residuals[gn.visible] ** 2 / variance))
         rows = 3 * int(gn.visible.sum())
@@ -295,13 +317,12 @@ class ManifoldUKF:
 
 
 class Link(NamedTuple):
-    """What a prediction step leaves for the smoother: the previous estimate, the prediction, the
-    cross-covariance of their local coordinates and the prediction covariance's Cholesky factor."""
+    """What a prediction step leaves for the smoother: the previous estimate, the prediction and the
+    cross-covariance of their local coordinates."""
 
     previous: Estimate
     prediction: Estimate
     cross: np.ndarray
-    chol: np.ndarray
 
 
 class Step(NamedTuple):
@@ -354,10 +375,9 @@ class ForwardFilter:
             return Step(self.estimate, status, nan, 0, None, False)
         previous = self.estimate
         pred, cross = ukf.predict(previous, self.process, steps)
-        chol = cholesky(pred.cov)
         new, nis, rows, outliers = pred, nan, 0, ()
         if visible.any():
-            new, nis, rows, log_likelihood, gated = ukf.update(pred, chol, z, visible, gn)
+            new, nis, rows, log_likelihood, gated = ukf.update(pred, z, visible, gn)
             self.log_likelihood += log_likelihood
             if nis > ukf.gate[rows // 3] and (restart := self._start()) is not None:
                 self.estimate, self.gap = restart, 0.0  # the restart replaces this update
@@ -367,7 +387,7 @@ class ForwardFilter:
         else:
             self.gap += steps
         self.estimate = new
-        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross, chol), False,
+        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross), False,
                     outliers)
 
 

@@ -10,6 +10,7 @@ central point, which keeps them positive when its weight is negative.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -23,62 +24,87 @@ MEAN_TOLERANCE = 1e-3
 MEAN_ITERATIONS = 10
 
 
-def cholesky(P: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factor of the symmetric part of P, with a growing diagonal jitter if needed.
-    (LAPACK is called directly: the matrices are small and the call overhead is the cost; imported
-    here, as scipy.linalg costs a quarter of a second of the command line's start.)"""
-    from scipy.linalg.lapack import dpotrf
+@functools.cache
+def _lapack():
+    """scipy's LAPACK wrappers, imported on first use (scipy.linalg costs a quarter of a second of
+    the command line's start). LAPACK is called directly: the matrices are small and the call
+    overhead is the cost."""
+    from scipy.linalg import lapack
 
-    P = 0.5 * (P + P.T)
+    return lapack
+
+
+def cholesky(P: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of P (its lower triangle is read), with a growing diagonal jitter if
+    needed."""
+    dpotrf = _lapack().dpotrf
     chol, info = dpotrf(P, lower=1)
+    if info == 0:
+        return chol
+    P = 0.5 * (P + P.T)
     jitter = 1e-12 * max(float(np.trace(P)) / len(P), 1e-300)
     for _ in range(20):
+        chol, info = dpotrf(P + jitter * np.eye(len(P)), lower=1)
         if info == 0:
             return chol
-        chol, info = dpotrf(P + jitter * np.eye(len(P)), lower=1)
         jitter *= 10.0
     raise np.linalg.LinAlgError("covariance is not positive definite")
 
 
-def kalman(
-    cov: np.ndarray, cross: np.ndarray, innovation: np.ndarray, S: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """Kalman correction of a state with covariance ``cov``: state–measurement cross covariance
-    ``cross``, innovation and its covariance ``S``. Returns the correction K·innovation, the corrected
-    covariance cov − K S Kᵀ, the normalised innovation squared and log det S (K = cross S⁻¹)."""
-    from scipy.linalg.lapack import dtrtrs
+def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """L⁻¹ B for a lower-triangular L (LAPACK ``dtrtrs``)."""
+    return _lapack().dtrtrs(L, B, lower=1)[0]
 
+
+def solve_positive(P: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """P⁻¹ B for a symmetric positive definite P (its ``cholesky``, then ``dpotrs``)."""
+    return _lapack().dpotrs(cholesky(P), B, lower=1)[0]
+
+
+def kalman(
+    cov: np.ndarray, sensitivity: np.ndarray, innovation: np.ndarray, S: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Kalman correction of a state with covariance ``cov`` by a measurement of its first k
+    coordinates: state–measurement cross covariance cov[:, :k] · ``sensitivity`` (k, rows) (Hᵀ of
+    a linear measurement z = H x[:k] + noise), innovation (rows,) and its covariance ``S``. Returns
+    the correction K·innovation, the corrected covariance cov − K S Kᵀ, the normalised innovation
+    squared and log det S (K = cov[:, :k] · sensitivity · S⁻¹)."""
     chol = cholesky(S)
-    W = dtrtrs(chol, np.column_stack([cross.T, innovation]), lower=1)[0]
-    half_gain, white = W[:, :-1].T, W[:, -1]
+    W = solve_lower(chol, np.column_stack([sensitivity.T, innovation]))
+    whitened, white = W[:, :-1], W[:, -1]
+    left = cov[:, : len(sensitivity)]
     return (
-        half_gain @ white,
-        cov - half_gain @ half_gain.T,
+        left @ (whitened.T @ white),
+        cov - left @ (whitened.T @ whitened) @ left.T,
         float(white @ white),
         2.0 * float(np.log(np.diag(chol)).sum()),
     )
 
 
-def measurement_moments(Z: np.ndarray, chol_columns: np.ndarray, variance: np.ndarray
+def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moments of a measurement h(x) from its values at the sigma points x̂, x̂ ± SPREAD·L_i.
 
     Args:
-        Z: h at the central point then at the + points then at the − points, (2p + 1, rows).
-        chol_columns: the columns L_i of the state's Cholesky factor the points moved along (n, p).
+        Z: h at the central point then at the + points then at the − points, (2k + 1, rows).
+        chol: the lower Cholesky factor L (k, k) of the covariance of the coordinates the points
+            moved along.
         variance: measurement noise variance per row (rows,).
 
     Returns:
-        The predicted mean (rows,), the innovation covariance S (rows, rows) and the state–measurement
-        cross covariance (n, rows).
+        The predicted mean (rows,), the innovation covariance S (rows, rows) and the sensitivity
+        (k, rows) of ``kalman``: the statistical linearisation Hᵀ, with the state–measurement cross
+        covariance P[:, :k] Hᵀ.
     """
-    p = chol_columns.shape[1]
+    k = len(chol)
     dZ = Z[1:] - Z[0]
     z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
     S = POINT_WEIGHT * dZ.T @ dZ
     S[np.diag_indices_from(S)] += variance
-    cross = (POINT_WEIGHT * SPREAD) * chol_columns @ (dZ[:p] - dZ[p:])
-    return z_mean, S, cross
+    # Cov(x, z) = Σ w (±SPREAD P L⁻ᵀ e_i)(z_±i − z_0)ᵀ = P L⁻ᵀ · w SPREAD (dZ₊ − dZ₋)
+    sensitivity = _lapack().dtrtrs(chol, (POINT_WEIGHT * SPREAD) * (dZ[:k] - dZ[k:]), lower=1,
+                                   trans=1)[0]
+    return z_mean, S, sensitivity
 
 
 def manifold_mean(
