@@ -212,32 +212,35 @@ class Kinematics:
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
 
     @functools.cached_property
-    def _markers_of_all_joints(self) -> np.ndarray:
-        """(m, 4 njoints): [s, 1] of each marker in the four rows of its joint in ``data.oMi``'s
-        placement table."""
-        rows = 4 * np.asarray(self._joints)[self._slot[: self.n_markers]]
-        H = np.zeros((self.n_markers, 4 * self.model.njoints))
-        for k, r in enumerate(rows):
-            H[k, r : r + 4] = (*self.marker_local[k], 1.0)
-        return H
+    def _marker_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each marker's 12 rows in the flattened placement table of ``data.oMi`` (m·12,), and its
+        local position s [m] as (3, m, 1, 1) (one row per coordinate)."""
+        joints = np.asarray(self._joints)[self._slot[: self.n_markers]]
+        rows = (12 * joints[:, None] + np.arange(12)).ravel()
+        return rows, self.marker_local.T[:, :, None, None].copy()
 
     def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
         ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration, the
-        joint placements copied from ``data.oMi``'s memory and all points transformed in one
-        product."""
+        joint placements copied from ``data.oMi``'s memory, every point transformed at once."""
         model, data, table = self.model, self.data, self._placement_rows
         if table is None:
             configurations = [q] + [pin.integrate(model, q, delta) for delta in deltas]
             return self.marker_positions_many(configurations)
-        integrate, fk = pin.integrate, pin.forwardKinematics
-        T = np.empty((len(deltas) + 1, *table.shape))
+        integrate, fk, flat = pin.integrate, pin.forwardKinematics, table.ravel()
+        T = np.empty((table.size, len(deltas) + 1))  # one column of placements per configuration
         fk(model, data, q)
-        T[0] = table
+        T[:, 0] = flat
         for k, delta in enumerate(deltas, 1):
             fk(model, data, integrate(model, q, delta))
-            T[k] = table
-        return self._markers_of_all_joints @ T.reshape(len(T), -1, 3)
+            T[:, k] = flat
+        rows, (s0, s1, s2) = self._marker_rows
+        # per marker: the rotation's three columns, then the translation, each (3, 1 + p)
+        placements = T[rows].reshape(self.n_markers, 4, 3, -1)
+        positions = placements[:, 3] + placements[:, 0] * s0
+        positions += placements[:, 1] * s1
+        positions += placements[:, 2] * s2
+        return positions.transpose(2, 0, 1)
 
 
 def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:

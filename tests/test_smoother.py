@@ -36,6 +36,7 @@ class Smoothed:
     bound: np.ndarray
     result: FilterResult
     forward: FilterResult
+    positions: np.ndarray
 
 
 @pytest.fixture(scope="module", params=[0.01, 0.002], ids=["10mm", "2mm"])
@@ -50,7 +51,8 @@ def walk(request, leg) -> Smoothed:
     result = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True)
     forward = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=False,
                          marker_noise=result.marker_noise_m, process_noise=result.process_noise)
-    return Smoothed(kin, truth, gn, crlb_std(kin, truth, positions, sigma), result, forward)
+    return Smoothed(kin, truth, gn, crlb_std(kin, truth, positions, sigma), result, forward,
+                    positions)
 
 
 def test_accuracy_against_the_bound(walk) -> None:
@@ -78,6 +80,28 @@ def test_no_jumps_and_unit_quaternions(walk) -> None:
     step = np.abs(np.diff(walk.result.q, axis=0))
     assert np.all(step.max(axis=0) <= 5 * np.median(step, axis=0))
     assert np.abs(np.linalg.norm(walk.result.q[:, 3:7], axis=1) - 1).max() <= 1e-9
+
+
+def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None:
+    """With room for only 70 frames at a time, the smoother filters each earlier segment again
+    from its checkpoint: the same smoothed values as with the whole trial kept, and the frames it
+    keeps are bounded by the buffer, not the trial."""
+    from recon3d.solvers import filtering
+    from recon3d.solvers.smoother import ForwardTrack
+
+    kin = walk.kin
+    per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, False)
+    monkeypatch.setattr(filtering, "SMOOTHER_BUFFER_BYTES", 70 * per_frame)
+    made = []
+    empty = ForwardTrack.empty
+    monkeypatch.setattr(ForwardTrack, "empty", lambda n, *a: made.append(n) or empty(n, *a))
+    result = run_filter(kin, walk.positions, kin.marker_map.weights, RATE, walk.gn, smooth=True,
+                        marker_noise=walk.result.marker_noise_m,
+                        process_noise=walk.result.process_noise)
+    assert made == [70] and len(walk.truth) > 8 * 70
+    np.testing.assert_allclose(result.q, walk.result.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(result.std, walk.result.std, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(result.filtered, walk.result.filtered)
 
 
 def test_linear_gaussian_model_gives_the_batch_posterior(tmp_path) -> None:

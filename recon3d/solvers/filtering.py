@@ -23,6 +23,10 @@ from .tuning import linearised_log_likelihood, maximise_log_likelihood, tuning_w
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
 from .unscented import solve_positive
 
+# The smoother keeps what its backward pass needs for at most this many bytes of frames at a time
+# (a segment); longer trials filter each earlier segment again from a checkpoint.
+SMOOTHER_BUFFER_BYTES = 128 * 2**20
+
 
 @dataclass(frozen=True)
 class FilterResult:
@@ -82,7 +86,6 @@ class ForwardPass:
     nis_dof: np.ndarray
     log_likelihood: float = 0.0
     restarts: list[int] = field(default_factory=list)
-    track: ForwardTrack | None = None
     outliers: list[Outlier] = field(default_factory=list)
 
 
@@ -109,48 +112,93 @@ class TrialFilter:
         self.can_start = bool((padded[:-2] & padded[1:-1] & padded[2:]).any())
 
     @one_blas_thread
-    def run(self, frames: range, jerk_density: float, keep_track: bool = False) -> ForwardPass:
-        """Filter ``frames`` with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]; with
-        ``keep_track``, store what the smoother needs."""
-        ukf, kin = self.ukf, self.kin
-        n, nq, nv, d = len(self.positions), kin.nq, kin.nv, ukf.d
-        out = ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
-                          np.zeros(n, dtype=int))
-        loops = ukf.space.loops
-        track = ForwardTrack.empty(n, nq, nv, d, loops) if keep_track else None
-        out.track = track
+    def run(self, jerk_density: float) -> ForwardPass:
+        """Filter every frame with jerk spectral density ``jerk_density`` [(rad or m)²/s⁵]."""
+        out = self._new_pass()
+        self._steps(ForwardFilter(self.ukf, jerk_density), range(len(self.positions)), out)
+        return out
+
+    @one_blas_thread
+    def smooth(self, jerk_density: float) -> tuple[ForwardPass, np.ndarray, np.ndarray]:
+        """Filter, then the backward pass: the forward pass, the smoothed configurations (n, nq) and
+        their tangent standard deviations (n, nv).
+
+        What the backward pass needs is kept for at most ``SMOOTHER_BUFFER_BYTES`` of frames at a
+        time: the forward filter's state is saved at the start of each such segment, and every
+        segment but the last is filtered again from its checkpoint when the backward pass reaches
+        it (the same arithmetic, so the same values)."""
+        kin, ukf = self.kin, self.ukf
+        n, loops = len(self.positions), ukf.space.loops
+        per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, ukf.d, loops)
+        length = int(min(n, max(SMOOTHER_BUFFER_BYTES // per_frame, 1)))
+        starts = list(range(0, n, length))
+        track = ForwardTrack.empty(length, kin.nq, kin.nv, ukf.d, loops)
+        out = self._new_pass()
         forward = ForwardFilter(ukf, jerk_density)
+        checkpoints = []
+        for b, e in zip(starts, starts[1:] + [n], strict=True):
+            checkpoints.append(forward.checkpoint())
+            last = e == n
+            if last:
+                track.reset(b)
+            self._steps(forward, range(b, e), out, track if last else None)
+        q, std = np.full((n, kin.nq), np.nan), np.full((n, kin.nv), np.nan)
+        later = None
+        for i in range(len(starts) - 1, -1, -1):
+            b = starts[i]
+            e = starts[i + 1] if i + 1 < len(starts) else n
+            if e < n:  # filter the segment again, one frame past it for its last link
+                track.reset(b)
+                self._steps(checkpoints[i], range(b, e + 1), None, track)
+            later = smooth_track(track, ukf.space, q[b:e], std[b:e], e - b, later)
+        return out, q, std
+
+    def _new_pass(self) -> ForwardPass:
+        n, nq, nv = len(self.positions), self.kin.nq, self.kin.nv
+        return ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
+                           np.zeros(n, dtype=int))
+
+    def _steps(self, forward: ForwardFilter, frames: range, out: ForwardPass | None,
+               track: ForwardTrack | None = None) -> None:
+        """Filter ``frames`` from the state of ``forward``; the estimates and diagnostics into
+        ``out`` (if given), what the smoother needs into the rows of ``track`` (if given) that
+        cover its frames."""
+        ukf = self.ukf
+        loops = ukf.space.loops
         for k in frames:
             step = forward.step(self.positions[k], self.visible[k], self.frames[k], self.steps[k], k)
             est = step.estimate
-            if est is None:
-                gn = self.frames[k]
-                if gn is not None:
-                    ukf.frame_covariance(gn, ukf.space.identity)
-                    out.q[k], out.std[k] = gn.q, np.sqrt(np.maximum(np.diag(gn.cov), 0.0))
+            if out is not None:
+                if est is None:
+                    gn = self.frames[k]
+                    if gn is not None:
+                        ukf.frame_covariance(gn, ukf.space.identity)
+                        out.q[k], out.std[k] = gn.q, np.sqrt(np.maximum(np.diag(gn.cov), 0.0))
+                else:
+                    if step.restarted:
+                        out.restarts.append(k)
+                    out.outliers.extend(step.outliers)
+                    out.q[k] = est.q
+                    out.std[k] = tangent_std(est.basis if loops else None, est.cov)
+                    out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
+            if track is None or est is None:
                 continue
-            if step.restarted:
-                out.restarts.append(k)
-            out.outliers.extend(step.outliers)
-            out.q[k] = est.q
-            out.std[k] = tangent_std(est.basis if loops else None, est.cov)
-            out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
-            if track is None:
-                continue
-            track.q[k], track.rates[k], track.conditional[k] = est.q, est.rates, est.cov
-            if track.basis is not None:
-                track.basis[k] = est.basis
+            r = k - track.start
+            if r < len(track.q):
+                track.q[r], track.rates[r], track.conditional[r] = est.q, est.rates, est.cov
+                if track.basis is not None:
+                    track.basis[r] = est.basis
             link = step.link
-            if link is not None:
+            if link is not None and 0 < r <= len(track.q):
                 gain = solve_positive(link.prediction.cov, link.cross.T).T
-                track.gain[k - 1] = gain
-                track.conditional[k - 1] = link.previous.cov - gain @ link.cross.T
-                track.linked[k - 1] = True
-                track.q_pred[k], track.rates_pred[k] = link.prediction.q, link.prediction.rates
-                if track.basis_pred is not None:
-                    track.basis_pred[k] = link.prediction.basis
-        out.log_likelihood = forward.log_likelihood
-        return out
+                track.gain[r - 1] = gain
+                track.conditional[r - 1] = link.previous.cov - gain @ link.cross.T
+                track.linked[r - 1] = True
+                track.q_next[r - 1], track.rates_next[r - 1] = link.prediction.q, link.prediction.rates
+                if track.basis_next is not None:
+                    track.basis_next[r - 1] = link.prediction.basis
+        if out is not None:
+            out.log_likelihood = forward.log_likelihood
 
     @one_blas_thread
     def tuning_log_likelihood(self, jerk_density: float) -> float:
@@ -233,11 +281,11 @@ def run_filter(
     t_tune = time.perf_counter()
     jerk = process_noise if process_noise is not None else filt.choose_process_noise()
     tuning_seconds = time.perf_counter() - t_tune
-    forward = filt.run(range(n), jerk, keep_track=smooth)
     if smooth:
-        q, std = smooth_track(forward.track, filt.ukf.space)
+        forward, q, std = filt.smooth(jerk)
         extend_backwards(q, std, forward.q, forward.std, filt.ukf.space)
     else:
+        forward = filt.run(jerk)
         q, std = forward.q, forward.std
     estimated = (marker_noise is None, process_noise is None)
     return FilterResult(

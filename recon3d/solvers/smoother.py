@@ -33,42 +33,45 @@ class Retraction(Protocol):
 
 @dataclass
 class ForwardTrack:
-    """What the forward filter stores for the backward pass; row k is frame k.
+    """What the forward filter stores for the backward pass over a run of frames; row r is frame
+    ``start`` + r.
 
     Local coordinates have dimension d per block (q, ν, α); ν = vΔt and α = aΔt² are the rates.
 
     Attributes:
+        start: the first frame of the rows.
         q: filtered configurations (n, nq); NaN rows where the filter had not started.
         rates: filtered rates (n, 2, nv) [rad or m per frame, per frame²].
-        q_pred: configuration of frame k predicted from frame k − 1 (n, nq).
-        rates_pred: rates predicted for frame k (n, 2, nv).
+        q_next: configuration of frame k + 1 predicted from frame k (n, nq).
+        rates_next: rates predicted for frame k + 1 (n, 2, nv).
         gain: G_k (n, 3d, 3d), single precision (half the memory; its rounding is far below the
             statistical errors).
         conditional: Σ_k (n, 3d, 3d), or P_k where frame k + 1 is not linked; single precision.
         linked: (n,) frame k + 1 was predicted from frame k.
         basis: local bases of the estimates (n, nv, d); None means the identity (no loops).
-        basis_pred: local bases of the predictions (n, nv, d), or None.
+        basis_next: local bases of the predictions of frame k + 1 (n, nv, d), or None.
     """
 
+    start: int
     q: np.ndarray
     rates: np.ndarray
-    q_pred: np.ndarray
-    rates_pred: np.ndarray
+    q_next: np.ndarray
+    rates_next: np.ndarray
     gain: np.ndarray
     conditional: np.ndarray
     linked: np.ndarray
     basis: np.ndarray | None
-    basis_pred: np.ndarray | None
+    basis_next: np.ndarray | None
 
     @classmethod
     def empty(cls, n: int, nq: int, nv: int, dimension: int, loops: bool) -> ForwardTrack:
         """Storage for ``n`` frames; bases are kept only with ``loops``."""
         s = 3 * dimension
-        nan = np.full((n, nq), np.nan)
         return cls(
-            nan,
+            0,
+            np.full((n, nq), np.nan),
             np.zeros((n, 2, nv)),
-            nan.copy(),
+            np.full((n, nq), np.nan),
             np.zeros((n, 2, nv)),
             np.zeros((n, s, s), np.float32),
             np.zeros((n, s, s), np.float32),
@@ -77,10 +80,21 @@ class ForwardTrack:
             np.zeros((n, nv, dimension)) if loops else None,
         )
 
-    def basis_at(self, k: int, predicted: bool = False) -> np.ndarray:
-        """Local basis (nv, d) of frame k's estimate (or prediction)."""
-        bases = self.basis_pred if predicted else self.basis
-        return np.eye(self.rates.shape[2]) if bases is None else bases[k]
+    @staticmethod
+    def frame_bytes(nq: int, nv: int, dimension: int, loops: bool) -> int:
+        """Bytes stored per frame."""
+        return 8 * (2 * nq + 4 * nv + (2 * nv * dimension if loops else 0)) + 8 * 9 * dimension**2
+
+    def reset(self, start: int) -> None:
+        """Reuse the storage for the frames from ``start`` on."""
+        self.start = start
+        self.q[:] = np.nan
+        self.linked[:] = False
+
+    def basis_at(self, r: int, predicted: bool = False) -> np.ndarray:
+        """Local basis (nv, d) of row r's estimate (or of its prediction of the next frame)."""
+        bases = self.basis_next if predicted else self.basis
+        return np.eye(self.rates.shape[2]) if bases is None else bases[r]
 
 
 def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
@@ -92,38 +106,41 @@ def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov[:d, :d], basis), 0.0))
 
 
-def smooth_track(track: ForwardTrack, space: Retraction) -> tuple[np.ndarray, np.ndarray]:
-    """Backward pass: smoothed configurations (n, nq) and tangent standard deviations (n, nv)."""
-    n, nv = track.rates.shape[0], track.rates.shape[2]
+Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, cov) of the next frame
+
+
+def smooth_track(track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.ndarray,
+                 rows: int, later: Later = None) -> Later:
+    """Backward pass over the first ``rows`` rows of ``track``: writes the smoothed configurations
+    into ``q`` (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is
+    the smoothed frame after the last row (None: none). Returns the smoothed first row, the
+    ``later`` of the rows before."""
     d = track.gain.shape[1] // 3
-    q = np.full_like(track.q, np.nan)
-    std = np.full((n, nv), np.nan)
-    later: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    for k in range(n - 1, -1, -1):
-        if not np.isfinite(track.q[k, 0]):
+    for r in range(rows - 1, -1, -1):
+        if not np.isfinite(track.q[r, 0]):
             later = None
             continue
-        basis = track.basis_at(k)
-        cov = track.conditional[k].astype(float)
-        if track.linked[k] and later is not None:
+        basis = track.basis_at(r)
+        cov = track.conditional[r].astype(float)
+        if track.linked[r] and later is not None:
             q_next, rates_next, cov_next = later
-            basis_pred = track.basis_at(k + 1, predicted=True)
+            basis_next = track.basis_at(r, predicted=True)
             innovation = np.concatenate(
                 [
-                    pin.difference(space.model, track.q_pred[k + 1], q_next) @ basis_pred,
-                    ((rates_next - track.rates_pred[k + 1]) @ basis_pred).ravel(),
+                    pin.difference(space.model, track.q_next[r], q_next) @ basis_next,
+                    ((rates_next - track.rates_next[r]) @ basis_next).ravel(),
                 ]
             )
-            gain = track.gain[k].astype(float)
+            gain = track.gain[r].astype(float)
             correction = gain @ innovation
-            q[k] = space.retract(track.q[k], basis @ correction[:d])[0]
-            rates = track.rates[k] + correction[d:].reshape(2, d) @ basis.T
+            q[r] = space.retract(track.q[r], basis @ correction[:d])[0]
+            rates = track.rates[r] + correction[d:].reshape(2, d) @ basis.T
             cov += gain @ cov_next @ gain.T
         else:
-            q[k], rates = track.q[k], track.rates[k]
-        std[k] = tangent_std(None if track.basis is None else basis, cov)
-        later = (q[k], rates, cov)
-    return q, std
+            q[r], rates = track.q[r], track.rates[r]
+        std[r] = tangent_std(None if track.basis is None else basis, cov)
+        later = (q[r], rates, cov)
+    return later
 
 
 def extend_backwards(q: np.ndarray, std: np.ndarray, fallback: np.ndarray,

@@ -28,6 +28,7 @@ or a gap without any measurement longer than ``RESTART_GAP_SECONDS``, restarts i
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -350,6 +351,13 @@ class ForwardFilter:
         self.recent: deque[tuple[GNFrame | None, float]] = deque(maxlen=3)
         self.gap = 0.0  # frames since the last measurement
         self.log_likelihood = 0.0
+
+    def checkpoint(self) -> ForwardFilter:
+        """A copy of the state from which ``step`` continues exactly as this filter would (the
+        estimates are never changed in place, so they are shared)."""
+        other = copy.copy(self)
+        other.recent = self.recent.copy()
+        return other
 
     def _start(self) -> Estimate | None:
         """An estimate from the last three frames if Gauss–Newton solved them all, else None."""
