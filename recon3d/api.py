@@ -178,7 +178,8 @@ class Fit:
             return self.result.std
         from .uncertainty import gn_std
 
-        return gn_std(self.result.kin, self.result.gn, self.result.kin.marker_map.weights)
+        gn = self.result.gn
+        return gn_std(self.result.kin, gn.q, gn.residuals, self.result.kin.marker_map.weights)
 
     @functools.cached_property
     def report(self) -> dict:

@@ -15,7 +15,6 @@ import numpy as np
 from .exceptions import Recon3dError
 from .kinematics import Kinematics
 from .manifold import constraint_rank, loop_dimension, null_space
-from .solvers.gauss_newton import CONVERGED, TrajectoryFit
 
 
 def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weights: np.ndarray,
@@ -47,17 +46,22 @@ def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weight
     return sigma**2 * N @ np.linalg.inv(JN.T @ JN) @ N.T
 
 
-def estimate_marker_noise(gn: TrajectoryFit, weights: np.ndarray, nv: int,
+def estimate_marker_noise(residuals: np.ndarray, weights: np.ndarray, nv: int,
                           constraint_rank: int = 0) -> float:
-    """Marker noise σ [m] of a unit-weight marker from the Gauss–Newton residuals, corrected for the
-    degrees of freedom the fit used: σ² = Σ w_j |e_j|² / Σ_k (3 m_k − nv + r) over the solved frames,
-    m_k the visible markers of frame k and r the rank of the loop closures.
+    """Marker noise σ [m] of a unit-weight marker from per-frame fit residuals, corrected for the
+    degrees of freedom the fit used: σ² = Σ w_j |e_j|² / Σ_k (3 m_k − nv + r), m_k the markers
+    frame k used and r the rank of the loop closures.
+
+    Args:
+        residuals: marker residual norms [m] (n, m); NaN where a marker was not used or the frame
+            was not solved.
+        weights: marker weights w_j (m,).
+        nv: degrees of freedom of a configuration.
+        constraint_rank: r.
 
     Raises:
         Recon3dError: no frame has more marker coordinates than degrees of freedom.
     """
-    solved = np.array([s == CONVERGED for s in gn.status])
-    residuals = gn.residuals[solved]
     seen = np.isfinite(residuals) & (np.asarray(weights) > 0)[None, :]
     dof = 3 * seen.sum(axis=1) - (nv - constraint_rank)
     usable = dof > 0
@@ -84,19 +88,19 @@ def configuration_std(kin: Kinematics, Q: np.ndarray, visible: np.ndarray, weigh
     return std
 
 
-def gn_std(kin: Kinematics, gn: TrajectoryFit, weights: np.ndarray,
+def gn_std(kin: Kinematics, Q: np.ndarray, residuals: np.ndarray, weights: np.ndarray,
            sigma: float | None = None) -> np.ndarray:
-    """Standard deviations (n, nv) [rad or m] of a Gauss–Newton fit per tangent coordinate, from
-    σ²(JᵀWJ)⁻¹ on the loops' null space at each solved frame with its visible markers; NaN rows for
-    the frames that were not solved. ``sigma`` [m] is estimated from the residuals when None."""
+    """Standard deviations (n, nv) [rad or m] of per-frame fits ``Q`` (n, nq) (NaN rows: not
+    solved) with their marker ``residuals`` (n, m) [m] (NaN: marker not used), per tangent
+    coordinate, from σ²(JᵀWJ)⁻¹ on the loops' null space with the markers each frame used; NaN
+    rows for the frames that were not solved. ``sigma`` [m] is estimated from the residuals when
+    None."""
     weights = np.asarray(weights, dtype=float)
-    solved = [k for k, s in enumerate(gn.status) if s == CONVERGED]
-    if not solved:
-        return np.full((len(gn.status), kin.nv), np.nan)
-    Q = np.full_like(gn.q, np.nan)
-    Q[solved] = gn.q[solved]
-    dimension = loop_dimension(kin, gn.q[solved[0]])
+    solved = np.flatnonzero(np.isfinite(Q).all(axis=1))
+    if not len(solved):
+        return np.full((len(Q), kin.nv), np.nan)
+    dimension = loop_dimension(kin, Q[solved[0]])
     if sigma is None:
-        sigma = estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
-    visible = np.isfinite(gn.residuals) & (weights > 0)[None, :]
+        sigma = estimate_marker_noise(residuals, weights, kin.nv, kin.nv - dimension)
+    visible = np.isfinite(residuals) & (weights > 0)[None, :]
     return configuration_std(kin, Q, visible, weights, sigma, dimension)

@@ -98,9 +98,9 @@ def test_fit_array_equals_fit_trial(leg_model, walk):
     np.testing.assert_allclose(from_array.time, np.arange(len(truth)) / 100.0)
     assert all(s is recon3d.FrameStatus.CONVERGED for s in from_array.status)
     # gn's std is the per-frame covariance of uncertainty.gn_std; a few mrad / mm here
+    gn = from_array.result.gn
     np.testing.assert_array_equal(
-        from_array.std, gn_std(leg_model.kinematics, from_array.result.gn,
-                               leg_model.marker_map.weights))
+        from_array.std, gn_std(leg_model.kinematics, gn.q, gn.residuals, leg_model.marker_map.weights))
     assert 1e-4 < np.median(from_array.std) < 2e-2
     # the error to the truth is of the order of the reported std
     err = np.array([pin.difference(leg_model.skeleton.model, a, b)

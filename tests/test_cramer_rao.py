@@ -55,7 +55,7 @@ def test_gn_std_at_the_fit_matches_the_bound_at_the_truth(leg) -> None:
     assert set(fit.status) == {CONVERGED}
     visible = np.isfinite(sim.trial.positions).all(axis=2)
     bound = configuration_std(kin, truth, visible, marker_map.weights, SIGMA)
-    at_fit = gn_std(kin, fit, marker_map.weights, sigma=SIGMA) / bound
+    at_fit = gn_std(kin, fit.q, fit.residuals, marker_map.weights, sigma=SIGMA) / bound
     assert np.abs(at_fit - 1.0).max() < 0.08
-    estimated = gn_std(kin, fit, marker_map.weights) / bound
+    estimated = gn_std(kin, fit.q, fit.residuals, marker_map.weights) / bound
     assert abs(np.median(estimated) - 1.0) < 0.03

@@ -54,7 +54,7 @@ def test_gn_std_matches_monte_carlo(leg) -> None:
     gn = fit_trajectory(kin, positions, marker_map.weights)
     assert all(s == CONVERGED for s in gn.status)
     empirical = tangent_errors(kin, q, gn.q).std(axis=0)
-    predicted = gn_std(kin, gn, marker_map.weights, sigma)
+    predicted = gn_std(kin, gn.q, gn.residuals, marker_map.weights, sigma)
     # Evaluated at each fit rather than at the truth, it varies only with the fits' scatter.
     assert np.all(predicted.std(axis=0) < 0.03 * predicted.mean(axis=0))
     np.testing.assert_allclose(empirical, predicted.mean(axis=0), rtol=0.12)
@@ -88,7 +88,7 @@ def test_marker_noise_with_weights_and_dof_correction(leg) -> None:
     sigma = 0.004
     positions = static_trial(kin, q, sigma / np.sqrt(weights), seed=5)
     gn = fit_trajectory(kin, positions, weights)
-    estimate = estimate_marker_noise(gn, weights, kin.nv)
+    estimate = estimate_marker_noise(gn.residuals, weights, kin.nv)
     assert estimate == pytest.approx(sigma, rel=0.02)
     naive = np.sqrt(np.nansum(weights * gn.residuals**2) / (3 * kin.n_markers * FRAMES))
     assert naive < 0.9 * sigma
@@ -111,7 +111,7 @@ def test_closed_loop_covariance(crank_slider) -> None:
     assert all(s == CONVERGED for s in gn.status)
     empirical = tangent_errors(kin, q, gn.q).std(axis=0)
     np.testing.assert_allclose(empirical, np.sqrt(np.diag(cov)), rtol=0.12)
-    std = gn_std(kin, gn, kin.marker_map.weights)  # σ estimated from the residuals (dof 27 − 1)
+    std = gn_std(kin, gn.q, gn.residuals, kin.marker_map.weights)  # σ from the residuals (dof 26)
     np.testing.assert_allclose(std[0], np.sqrt(np.diag(cov)), rtol=0.03)
 
 
@@ -122,7 +122,7 @@ def test_unsolved_frames_are_nan_rows(leg) -> None:
     positions = static_trial(kin, q, np.full(kin.n_markers, 0.005), seed=7)[:20]
     positions[7] = np.nan
     gn = fit_trajectory(kin, positions, marker_map.weights)
-    std = gn_std(kin, gn, marker_map.weights)
+    std = gn_std(kin, gn.q, gn.residuals, marker_map.weights)
     assert np.isnan(std[7]).all()
     assert np.isfinite(np.delete(std, 7, axis=0)).all()
 
@@ -134,4 +134,4 @@ def test_noise_needs_redundant_markers(leg) -> None:
     positions = static_trial(kin, q, np.full(kin.n_markers, 0.005), seed=8)[:5]
     gn = fit_trajectory(kin, positions, marker_map.weights)
     with pytest.raises(Recon3dError, match="marker-noise"):
-        estimate_marker_noise(gn, marker_map.weights, 3 * kin.n_markers)
+        estimate_marker_noise(gn.residuals, marker_map.weights, 3 * kin.n_markers)

@@ -270,7 +270,7 @@ def run_filter(
     sigma = (
         marker_noise
         if marker_noise is not None
-        else estimate_marker_noise(gn, weights, kin.nv, kin.nv - dimension)
+        else estimate_marker_noise(gn.residuals, weights, kin.nv, kin.nv - dimension)
     )
     filt = TrialFilter(kin, positions, weights, rate, gn, sigma, dimension, sample_times,
                        outlier_sigma)

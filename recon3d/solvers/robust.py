@@ -516,6 +516,11 @@ class RobustGate:
         self.labels = labels if len(changed) else self.identity
         self._carried = bool(len(changed)) or bool(self.left_out.any())
 
+    def swaps_at(self, k: int) -> list[Swap]:
+        """The exchanges in force at frame k, the last accepted one (a closed swap never reopens,
+        so only the open ones are looked at)."""
+        return [swap for swap in self._open.values() if swap.first <= k <= swap.last]
+
 
 def undo_swaps(positions: np.ndarray, swaps: list[Swap]) -> np.ndarray:
     """A copy of ``positions`` (n, m, 3) with each swap's two markers exchanged back over its frames."""

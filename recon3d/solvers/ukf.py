@@ -510,9 +510,8 @@ class OnlineFilter:
         sol = self.tracker.step(z)
         if gate:  # measure what Gauss–Newton kept: its swaps undone, its left-out samples removed
             z = z.copy()
-            for swap in gate.swaps:
-                if swap.first <= k <= swap.last:
-                    z[list(swap.markers)] = z[list(swap.markers[::-1])]
+            for swap in gate.swaps_at(k):
+                z[list(swap.markers)] = z[list(swap.markers[::-1])]
             z[[o.marker for o in gate.outliers[before:]]] = np.nan
         visible = np.all(np.isfinite(z), axis=1) & self._positive_weight
         gn = (GNFrame(sol.q, visible & np.isfinite(sol.residuals), sol.residuals)
