@@ -25,7 +25,7 @@ from .unscented import solve_positive
 
 # The smoother keeps what its backward pass needs for at most this many bytes of frames at a time
 # (a segment); longer trials filter each earlier segment again from a checkpoint.
-SMOOTHER_BUFFER_BYTES = 128 * 2**20
+SMOOTHER_BUFFER_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,14 @@ def rate_rows(M: np.ndarray) -> np.ndarray:
     return np.vstack([M[d : 2 * d] + M[2 * d :], M[2 * d :]])
 
 
+def plus_minus(M: np.ndarray) -> np.ndarray:
+    """[M; −M] (2k, n) of M (k, n)."""
+    out = np.empty((2 * len(M), *M.shape[1:]))
+    out[: len(M)] = M
+    np.negative(M, out=out[len(M) :])
+    return out
+
+
 def rate_scale(steps: float, dimension: int) -> tuple[np.ndarray, np.ndarray]:
     """Factors that express (ν, α) per step of ``steps`` frames: (2, 1) for the rates and (3d,)
     for the local coordinates."""
@@ -58,10 +66,16 @@ def transition_rows(M: np.ndarray, rotation: np.ndarray | None = None) -> np.nda
     ``rotation`` R (d, d) carries the rates into the next frame's local basis (None: the identity)."""
     d = len(M) // 3
     nu, alpha = M[d : 2 * d], M[2 * d :]
-    moved, rates = M[:d] + nu + 0.5 * alpha, nu + alpha
-    if rotation is not None:
-        rates, alpha = rotation @ rates, rotation @ alpha
-    return np.vstack([moved, rates, alpha])
+    out = np.empty_like(M)
+    np.add(M[:d], nu, out=out[:d])
+    out[:d] += 0.5 * alpha
+    if rotation is None:
+        np.add(nu, alpha, out=out[d : 2 * d])
+        out[2 * d :] = alpha
+    else:
+        np.matmul(rotation, nu + alpha, out=out[d : 2 * d])
+        np.matmul(rotation, alpha, out=out[2 * d :])
+    return out
 
 
 # Joints whose configuration is their tangent coordinate (pin.integrate(q, v) = q + v): the motion

@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .motion import JERK_COVARIANCE
+from .motion import JERK_COVARIANCE, transition_rows
 from .unscented import kalman
 
 # Search over log10 s: uphill in steps of a decade from LOG_JERK_START within LOG_JERK_RANGE, then
@@ -91,7 +91,8 @@ def linearised_log_likelihood(ukf, frames: list, steps: np.ndarray, jerk_density
         F, noise = _motion(r, d, jerk_density * (r * ukf.dt) ** 5)
         q = space.move(q, basis @ (r * rates[0] + 0.5 * r * r * rates[1]))
         rates = np.array([rates[0] + r * rates[1], rates[1]])
-        P = F @ P @ F.T + noise
+        # F P Fᵀ; for a uniform step (the common case) by block additions
+        P = (transition_rows(transition_rows(P).T) if r == 1.0 else F @ P @ F.T) + noise
         gn = frames[k]
         if gn is None:
             continue

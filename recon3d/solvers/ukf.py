@@ -44,7 +44,14 @@ from ..status import FrameStatus
 from ..uncertainty import frame_covariance
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
-from .motion import curved_coordinates, parabola, process_covariance, rate_scale, transition_rows
+from .motion import (
+    curved_coordinates,
+    parabola,
+    plus_minus,
+    process_covariance,
+    rate_scale,
+    transition_rows,
+)
 from .robust import OUTLIER_SIGMA, Outlier, RobustSettings
 from .unscented import (
     POINT_WEIGHT,
@@ -136,7 +143,7 @@ class ManifoldUKF:
         """Gauss–Newton covariance of a frame in local coordinates (d, d)."""
         if gn.cov is None:
             gn.cov = frame_covariance(self.kin, gn.q, gn.visible, self.weights, self.sigma, self.d)
-        return basis.T @ gn.cov @ basis
+        return gn.cov if basis is self.space.identity else basis.T @ gn.cov @ basis
 
     def start(self, frames: list[GNFrame], steps: tuple[float, float] = (1.0, 1.0)) -> Estimate:
         """Belief at the newest of three Gauss–Newton frames (oldest first, ``steps`` frames apart):
@@ -186,9 +193,9 @@ class ManifoldUKF:
             # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points)
             along = self._along if self._along is not None else SPREAD * est.basis[:, curved]
             moved = chol[:c, :c].T @ along.T  # (c, nv): only the first c columns of L move q
-            moves = np.vstack([moved, -moved])
+            moves = plus_minus(moved)
             rated = chol[c:].T @ along.T  # (2c, nv)
-            drifts = np.vstack([rated, -rated])
+            drifts = plus_minus(rated)
             drifts += drift
             # One projection per point (after both steps) keeps it on the loops.
             move, integrate, model, q = space.move, pin.integrate, self.model, est.q
@@ -247,7 +254,7 @@ class ManifoldUKF:
         d, space, P = self.d, self.space, pred.cov
         chol = cholesky(P[:d, :d])
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
-        Z = space.markers_around(pred.q, np.vstack([dq, -dq]))[:, visible].reshape(2 * d + 1, -1)
+        Z = space.markers_around(pred.q, plus_minus(dq))[:, visible].reshape(2 * d + 1, -1)
         variance = self._variance3[visible].ravel()
         measured = z[visible].ravel()
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w

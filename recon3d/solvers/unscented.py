@@ -99,8 +99,9 @@ def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
     k = len(chol)
     dZ = Z[1:] - Z[0]
     z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
-    S = POINT_WEIGHT * dZ.T @ dZ
-    S[np.diag_indices_from(S)] += variance
+    S = dZ.T @ dZ
+    S *= POINT_WEIGHT
+    S.ravel()[:: len(S) + 1] += variance  # the diagonal (a matrix product is C-contiguous)
     # Cov(x, z) = Σ w (±SPREAD P L⁻ᵀ e_i)(z_±i − z_0)ᵀ = P L⁻ᵀ · w SPREAD (dZ₊ − dZ₋)
     sensitivity = _lapack().dtrtrs(chol, (POINT_WEIGHT * SPREAD) * (dZ[:k] - dZ[k:]), lower=1,
                                    trans=1)[0]
