@@ -1,10 +1,14 @@
-"""A one-hour leg trial (360,000 frames at 100 Hz) through the command line: simulate it, fit it with
-``--method gn --markers-out``, read the model-marker C3D back whole.
+"""A long trial (one hour of the leg, 360,000 frames at 100 Hz, by default) through the command line:
+simulate it, fit it with ``--method gn --markers-out`` (or ``--method ukf|smooth``), read the
+model-marker C3D back whole.
 
 Reports the peak resident memory of each fit process and the memory per frame (the slope between a
-short and the long trial), the solve speed, and whether every frame of the C3D came back.
+short and the long trial), the solve speed, and whether every frame of the C3D came back. With
+``--extrapolate S`` it also states the peak memory a trial of S seconds would take at that slope.
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=$PWD python scripts/bench_long_trial.py [--seconds 3600]
+    python scripts/bench_long_trial.py --model human --method smooth --short 30 --seconds 120 \
+        --extrapolate 3600
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from recon3d.io import read_c3d  # noqa: E402
 from recon3d.model import models_dir  # noqa: E402
 
-LEG = str(models_dir() / "leg.urdf")
+MODELS = {"leg": str(models_dir() / "leg.urdf"), "human": "human"}
 
 
 def _run(args: list[str]) -> tuple[float, float]:
@@ -50,13 +54,14 @@ def _run(args: list[str]) -> tuple[float, float]:
     return seconds, peak / 1024
 
 
-def fit_trial(folder: Path, seconds: float) -> dict:
+def fit_trial(folder: Path, seconds: float, model: str = "leg", method: str = "gn") -> dict:
+    urdf = MODELS[model]
     trial = folder / f"walk_{seconds:g}s.c3d"
-    t_sim, rss_sim = _run(["simulate", "--urdf", LEG, "--out", str(trial), "--seconds", f"{seconds:g}",
+    t_sim, rss_sim = _run(["simulate", "--urdf", urdf, "--out", str(trial), "--seconds", f"{seconds:g}",
                            "--noise-mm", "2", "--quiet"])
     markers_out = folder / f"model_{seconds:g}s.c3d"
     report = folder / f"report_{seconds:g}s.json"
-    t_fit, rss_fit = _run(["fit", "--urdf", LEG, "--markers", str(trial), "--method", "gn",
+    t_fit, rss_fit = _run(["fit", "--urdf", urdf, "--markers", str(trial), "--method", method,
                            "--out", str(folder / f"r_{seconds:g}s.csv"), "--report", str(report),
                            "--markers-out", str(markers_out), "--quiet"])
     data = json.loads(report.read_text())
@@ -64,6 +69,8 @@ def fit_trial(folder: Path, seconds: float) -> dict:
     back = read_c3d(markers_out)
     read_seconds = time.perf_counter() - t0
     return {
+        "model": model,
+        "method": method,
         "seconds": seconds,
         "frames": data["frames"],
         "failed_frames": data["failed_frames"],
@@ -84,16 +91,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3600.0)
     parser.add_argument("--short", type=float, default=60.0, help="the short trial for the slope")
+    parser.add_argument("--model", choices=sorted(MODELS), default="leg")
+    parser.add_argument("--method", choices=("gn", "ukf", "smooth"), default="gn")
+    parser.add_argument("--extrapolate", type=float, help="state the peak memory of this many seconds")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        short = fit_trial(Path(tmp), args.short)
-        long = fit_trial(Path(tmp), args.seconds)
+        short = fit_trial(Path(tmp), args.short, args.model, args.method)
+        long = fit_trial(Path(tmp), args.seconds, args.model, args.method)
     per_frame_kB = (long["fit_peak_MB"] - short["fit_peak_MB"]) * 1024 / (long["frames"] - short["frames"])
     for row in (short, long):
         print(json.dumps(row))
     print(f"fit memory per frame: {per_frame_kB:.2f} kB (peak RSS {short['fit_peak_MB']:.0f} MB at "
           f"{short['frames']} frames, {long['fit_peak_MB']:.0f} MB at {long['frames']} frames)")
     print(f"markers-out C3D read back: {long['markers_out_frames_read']} of {long['frames']} frames")
+    if args.extrapolate:
+        frames = args.extrapolate * long["frames"] / args.seconds
+        peak = long["fit_peak_MB"] + per_frame_kB * (frames - long["frames"]) / 1024
+        print(f"{args.model} {args.method}, {args.extrapolate:g} s ({frames:,.0f} frames) at that "
+              f"slope: peak RSS {peak / 1024:.2f} GB")
 
 
 if __name__ == "__main__":

@@ -408,7 +408,9 @@ class ForwardFilter:
 
 def tangent_covariance(est: Estimate) -> np.ndarray:
     """Covariance (nv, nv) [rad² or m²] of the configuration's tangent increment B η."""
-    d = est.basis.shape[1]
+    nv, d = est.basis.shape
+    if d == nv:  # no loops: the basis is the identity
+        return est.cov[:d, :d].copy()
     return est.basis @ est.cov[:d, :d] @ est.basis.T
 
 
