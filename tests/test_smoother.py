@@ -180,3 +180,16 @@ def test_closed_loop(crank_slider_trial) -> None:  # noqa: F811
     assert np.all(np.sqrt(np.mean(err**2, axis=0)) <= 0.35 * bound)
     assert rms_over_bound(err, bound, np.arange(kin.nv)) <= 0.35
     assert 0.85 <= np.mean(np.abs(err) <= 2 * r.std) <= 0.99
+
+
+def test_smoother_gain_is_the_closed_form() -> None:
+    """G = C (P⁻)⁻¹ and Σ = P − G Cᵀ for a joint Gaussian of a frame and its prediction."""
+    from recon3d.solvers.smoother import smoother_gain
+
+    rng = np.random.default_rng(5)
+    A = rng.standard_normal((8, 8))
+    joint = A @ A.T + 0.1 * np.eye(8)  # Cov of (x_k, x_k+1)
+    P, C, P_pred = joint[:4, :4], joint[:4, 4:], joint[4:, 4:]
+    gain, conditional = smoother_gain(P, C, P_pred)
+    np.testing.assert_allclose(gain, C @ np.linalg.inv(P_pred), atol=1e-12)
+    np.testing.assert_allclose(conditional, P - C @ np.linalg.solve(P_pred, C.T), atol=1e-12)

@@ -18,10 +18,9 @@ from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
 from .robust import OUTLIER_SIGMA, Outlier
-from .smoother import ForwardTrack, extend_backwards, smooth_track, tangent_std
+from .smoother import ForwardTrack, extend_backwards, smooth_track, smoother_gain, tangent_std
 from .tuning import linearised_log_likelihood, maximise_log_likelihood, tuning_windows
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
-from .unscented import solve_positive
 
 # The smoother keeps what its backward pass needs for at most this many bytes of frames at a time
 # (a segment); longer trials filter each earlier segment again from a checkpoint.
@@ -190,9 +189,8 @@ class TrialFilter:
                     track.basis[r] = est.basis
             link = step.link
             if link is not None and 0 < r <= len(track.q):
-                gain = solve_positive(link.prediction.cov, link.cross.T).T
-                track.gain[r - 1] = gain
-                track.conditional[r - 1] = link.previous.cov - gain @ link.cross.T
+                track.gain[r - 1], track.conditional[r - 1] = smoother_gain(
+                    link.previous.cov, link.cross, link.prediction.cov)
                 track.linked[r - 1] = True
                 track.q_next[r - 1], track.rates_next[r - 1] = link.prediction.q, link.prediction.rates
                 if track.basis_next is not None:

@@ -21,6 +21,8 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from .unscented import cholesky, solve_lower
+
 
 class Retraction(Protocol):
     """The filter's configuration space: ``retract(q, δ)`` returns the moved configuration first."""
@@ -95,6 +97,16 @@ class ForwardTrack:
         """Local basis (nv, d) of row r's estimate (or of its prediction of the next frame)."""
         bases = self.basis_next if predicted else self.basis
         return np.eye(self.rates.shape[2]) if bases is None else bases[r]
+
+
+def smoother_gain(cov: np.ndarray, cross: np.ndarray, predicted: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The gain G = C (P⁻)⁻¹ and the conditional covariance Σ = P − G Cᵀ of a frame with covariance
+    ``cov`` P, cross-covariance ``cross`` C with the next frame and that frame's prediction
+    covariance ``predicted`` P⁻: with P⁻ = L Lᵀ and W = L⁻¹ Cᵀ, Σ = P − WᵀW and Gᵀ = L⁻ᵀ W."""
+    chol = cholesky(predicted)
+    W = solve_lower(chol, cross.T)
+    return solve_lower(chol, W, transpose=True).T, cov - W.T @ W
 
 
 def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:

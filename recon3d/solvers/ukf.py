@@ -234,12 +234,14 @@ class ManifoldUKF:
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
         """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
         d, space = self.d, self.space
+        if not space.loops:  # the basis is the identity
+            q = space.move(pred.q, correction[:d])
+            rates = pred.rates + correction[d:].reshape(2, d)
+            return Estimate(q, rates, pred.basis, 0.5 * (cov + cov.T))
         q, ev = space.retract(pred.q, pred.basis @ correction[:d])
         basis = space.basis(ev, pred.basis)
         rates = pred.rates + correction[d:].reshape(2, d) @ pred.basis.T
-        if space.loops:
-            rates = rates @ basis @ basis.T
-        return Estimate(q, rates, basis, 0.5 * (cov + cov.T))
+        return Estimate(q, rates @ basis @ basis.T, basis, 0.5 * (cov + cov.T))
 
     def update(self, pred: Estimate, z: np.ndarray, visible: np.ndarray, gn: GNFrame | None
                ) -> tuple[Estimate, float, int, float, list[tuple[int, float, float]]]:

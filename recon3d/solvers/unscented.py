@@ -51,14 +51,9 @@ def cholesky(P: np.ndarray) -> np.ndarray:
     raise np.linalg.LinAlgError("covariance is not positive definite")
 
 
-def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """L⁻¹ B for a lower-triangular L (LAPACK ``dtrtrs``)."""
-    return _lapack().dtrtrs(L, B, lower=1)[0]
-
-
-def solve_positive(P: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """P⁻¹ B for a symmetric positive definite P (its ``cholesky``, then ``dpotrs``)."""
-    return _lapack().dpotrs(cholesky(P), B, lower=1)[0]
+def solve_lower(L: np.ndarray, B: np.ndarray, transpose: bool = False) -> np.ndarray:
+    """L⁻¹ B (L⁻ᵀ B with ``transpose``) for a lower-triangular L (LAPACK ``dtrtrs``)."""
+    return _lapack().dtrtrs(L, B, lower=1, trans=int(transpose))[0]
 
 
 def kalman(
@@ -103,8 +98,7 @@ def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
     S *= POINT_WEIGHT
     S.ravel()[:: len(S) + 1] += variance  # the diagonal (a matrix product is C-contiguous)
     # Cov(x, z) = Σ w (±SPREAD P L⁻ᵀ e_i)(z_±i − z_0)ᵀ = P L⁻ᵀ · w SPREAD (dZ₊ − dZ₋)
-    sensitivity = _lapack().dtrtrs(chol, (POINT_WEIGHT * SPREAD) * (dZ[:k] - dZ[k:]), lower=1,
-                                   trans=1)[0]
+    sensitivity = solve_lower(chol, (POINT_WEIGHT * SPREAD) * (dZ[:k] - dZ[k:]), transpose=True)
     return z_mean, S, sensitivity
 
 
