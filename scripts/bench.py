@@ -79,8 +79,10 @@ from recon3d.uncertainty import configuration_std  # noqa: E402
 RATE = 100.0  # [Hz]
 DROPOUT = 0.005  # probability that a marker is missing in a frame (trials with gaps)
 # Speed targets [frames/s] on one core, and the accuracy target (max RMS/CRB) that goes with them.
-SPEED_TARGETS = {("leg", "gn"): 5000, ("leg", "ukf"): 1500, ("leg", "smooth"): 800,
-                 ("human", "gn"): 2000, ("human", "smooth"): 200}
+# ukf/smooth: frames / solve time of the whole fit (Gauss–Newton, then the filter with the noise
+# estimated); ``scripts/bench_filter.py`` times the filter alone, quiet and busy, beside biorbd's EKF.
+SPEED_TARGETS = {("leg", "gn"): 5000, ("leg", "ukf"): 4000, ("leg", "smooth"): 3000,
+                 ("human", "gn"): 2000, ("human", "smooth"): 500}
 BOUND_TARGETS = {("human", "gn"): 1.05}
 # Run at the trial lengths above --seconds by default: Gauss–Newton everywhere and the leg's filters
 # (the other filters take tens of minutes per 600 s trial).

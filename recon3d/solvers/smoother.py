@@ -93,11 +93,6 @@ class ForwardTrack:
         self.q[:] = np.nan
         self.linked[:] = False
 
-    def basis_at(self, r: int, predicted: bool = False) -> np.ndarray:
-        """Local basis (nv, d) of row r's estimate (or of its prediction of the next frame)."""
-        bases = self.basis_next if predicted else self.basis
-        return np.eye(self.rates.shape[2]) if bases is None else bases[r]
-
 
 def smoother_gain(cov: np.ndarray, cross: np.ndarray, predicted: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
@@ -128,29 +123,32 @@ def smooth_track(track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.
     the smoothed frame after the last row (None: none). Returns the smoothed first row, the
     ``later`` of the rows before."""
     d = track.gain.shape[1] // 3
+    loops, model = track.basis is not None, space.model
     for r in range(rows - 1, -1, -1):
         if not np.isfinite(track.q[r, 0]):
             later = None
             continue
-        basis = track.basis_at(r)
         cov = track.conditional[r].astype(float)
         if track.linked[r] and later is not None:
             q_next, rates_next, cov_next = later
-            basis_next = track.basis_at(r, predicted=True)
-            innovation = np.concatenate(
-                [
-                    pin.difference(space.model, track.q_next[r], q_next) @ basis_next,
-                    ((rates_next - track.rates_next[r]) @ basis_next).ravel(),
-                ]
-            )
+            step = pin.difference(model, track.q_next[r], q_next)
+            rate_step = rates_next - track.rates_next[r]
+            if loops:  # in the prediction's local basis
+                basis_next = track.basis_next[r]
+                step, rate_step = step @ basis_next, rate_step @ basis_next
             gain = track.gain[r].astype(float)
-            correction = gain @ innovation
-            q[r] = space.retract(track.q[r], basis @ correction[:d])[0]
-            rates = track.rates[r] + correction[d:].reshape(2, d) @ basis.T
+            correction = gain @ np.concatenate([step, rate_step.ravel()])
+            if loops:
+                basis = track.basis[r]
+                q[r] = space.retract(track.q[r], basis @ correction[:d])[0]
+                rates = track.rates[r] + correction[d:].reshape(2, d) @ basis.T
+            else:
+                q[r] = space.retract(track.q[r], correction[:d])[0]
+                rates = track.rates[r] + correction[d:].reshape(2, d)
             cov += gain @ cov_next @ gain.T
         else:
             q[r], rates = track.q[r], track.rates[r]
-        std[r] = tangent_std(None if track.basis is None else basis, cov)
+        std[r] = tangent_std(track.basis[r] if loops else None, cov)
         later = (q[r], rates, cov)
     return later
 

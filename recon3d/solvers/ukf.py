@@ -130,6 +130,9 @@ class ManifoldUKF:
         # the prediction's 4c + 1 sigma points.
         self.curved = np.arange(dimension) if self.space.loops else curved_coordinates(self.model)
         c, curved = len(self.curved), self.curved
+        # as a slice when contiguous (the free flyer's first six): views instead of copies
+        contiguous = c > 0 and np.array_equal(curved, np.arange(curved[0], curved[0] + c))
+        self._curved_index = slice(int(curved[0]), int(curved[0]) + c) if contiguous else curved
         # T (2c, 3d): local coordinates → y = (η_c, η_ν,c + ½η_α,c), what the curved rows depend on
         self._curved_rows = np.zeros((2 * c, 3 * dimension))
         self._curved_rows[np.arange(c), curved] = 1.0
@@ -182,10 +185,10 @@ class ManifoldUKF:
         conditional mean x = P Tᵀ (T P Tᵀ)⁻¹ y, mapped with ``pin.integrate`` and averaged on the
         manifold; every linear row of x⁺ = F x gets its exact moments, its covariance with the curved
         rows through the points."""
-        space, P, curved = self.space, est.cov, self.curved
+        space, P, curved = self.space, est.cov, self._curved_index
         nu, alpha = est.rates
         drift = nu + 0.5 * alpha
-        c = len(curved)
+        c = len(self.curved)
         if c:
             TP = self._curved_rows @ P  # T P (2c, 3d)
             chol = cholesky(TP @ self._curved_rows.T)
@@ -229,7 +232,8 @@ class ManifoldUKF:
             cov[curved] = block
             cov[:, curved] = block.T
             cross[:, curved] = with_previous.T
-        return Estimate(mean, rates, basis, cov + process), cross
+        cov += process
+        return Estimate(mean, rates, basis, cov), cross
 
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
         """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
