@@ -11,6 +11,9 @@ with Σ_k = P_k − G_k P⁻_{k+1} G_kᵀ the covariance of x_k given x_{k+1}; �
 the prediction's local basis and ⊕ the filter's retraction in frame k's basis. Where the forward
 chain breaks (before the filter starts, at a restart, at the end) the smoothed value is the
 filtered one.
+
+The forward pass stores these for a bounded segment of frames at a time (``ForwardTrack``); the
+driver (``filtering.TrialFilter.smooth``) filters earlier segments again from checkpoints.
 """
 
 from __future__ import annotations

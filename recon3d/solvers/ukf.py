@@ -14,11 +14,13 @@ Measurement: the visible markers' positions [m], marker j with standard deviatio
 coordinate (w_j its map weight), and the coordinate tasks' values; missing markers drop their rows,
 so a gap only widens the covariance.
 
-The prediction draws sigma points for the part of the state the next configuration depends on
-(4d + 1 points), maps them with ``pin.integrate`` and averages them with the iterated mean. The
-markers depend on q only, so the update draws 2d + 1 configurations from the q block alone, one
-kinematics evaluation each; they are the full state's sigma points along the first d Cholesky
-columns, which gives the state–measurement cross-covariance.
+The prediction is linear in the local coordinates except where ``pin.integrate`` curves (the free
+flyer, spherical joints, every coordinate with loops): the linear rows get exact moments, and sigma
+points are drawn only for the 2c curved coordinates the next configuration depends on (4c + 1
+points), mapped with ``pin.integrate`` and averaged with the iterated mean. The markers depend on q
+only, so the update draws 2d + 1 configurations from the q block alone, one forward kinematics
+each (``Kinematics.marker_positions_around``); their statistical linearisation gives the
+state–measurement cross-covariance.
 
 No settling period: the filter starts from the parabola through the last three Gauss–Newton frames,
 with its covariance from their σ²(JᵀWJ)⁻¹, and while a prediction is too wide for one linearisation
