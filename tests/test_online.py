@@ -98,3 +98,25 @@ def test_bad_input(leg_model):
         online.step(np.zeros((3, 3)))
     belief = online.step(np.full((len(leg_model.marker_names), 3), np.nan))
     assert belief.status is recon3d.FrameStatus.FAILED and np.isnan(belief.q).all()
+
+
+def test_swaps_in_force_are_the_open_ones(leg_model):
+    """Two labels exchanged for frames 60–119: the online filter undoes exactly that swap on exactly
+    those frames, the same set a scan of every swap recorded so far gives at each frame."""
+    from recon3d.synthetic import swap_labels
+
+    truth = walking_motion(leg_model.skeleton, 1.6, RATE, seed=9)
+    positions = simulate(leg_model.kinematics, truth, RATE, noise_m=0.002, seed=9).trial.positions
+    names = leg_model.marker_map.names
+    i, j = names.index("RTHI"), names.index("RTIB")
+    swap_labels(positions, i, j, slice(60, 120))
+    online = recon3d.OnlineFilter(leg_model, RATE, marker_noise=0.002, process_noise=300.0)
+    in_force = []
+    for k, z in enumerate(positions):
+        online.step(z)
+        gate = online.tracker.gate
+        found = gate.swaps_at(k)
+        assert found == [s for s in gate.swaps if s.first <= k <= s.last]
+        in_force.append([s.markers for s in found])
+    assert [k for k, s in enumerate(in_force) if s] == list(range(60, 120))
+    assert all(s == [(min(i, j), max(i, j))] for s in in_force[60:120])
