@@ -8,7 +8,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from recon3d.solvers.motion import JERK_COVARIANCE, parabola, process_covariance, rate_rows, step_rows
+from recon3d.solvers import motion
+from recon3d.solvers.motion import JERK_COVARIANCE, parabola, process_covariance, transition_rows
 from recon3d.solvers.unscented import (
     POINT_WEIGHT,
     SPREAD,
@@ -93,13 +94,17 @@ def test_parabola_is_exact_on_quadratics():
         np.testing.assert_allclose(parabola(steps) @ values, [a, b, c], atol=1e-12)
 
 
-def test_motion_blocks():
+def test_motion_blocks(monkeypatch):
     d = 2
     M = np.arange(6 * 6, dtype=float).reshape(6, 6)
-    T = np.kron([[1, 0, 0], [0, 1, 0.5]], np.eye(d))
-    A = np.kron([[0, 1, 1], [0, 0, 1]], np.eye(d))
-    np.testing.assert_allclose(step_rows(M), T @ M)
-    np.testing.assert_allclose(rate_rows(M), A @ M)
+    F = np.kron([[1, 1, 0.5], [0, 1, 1], [0, 0, 1]], np.eye(d))
+    np.testing.assert_allclose(transition_rows(M), F @ M)  # one product (small d)
+    R = np.array([[0.0, -1.0], [1.0, 0.0]])  # the rates turned into another basis
+    turned = np.block([[np.eye(d), np.eye(d), 0.5 * np.eye(d)], [np.zeros((d, d)), R, R],
+                       [np.zeros((d, d)), np.zeros((d, d)), R]])
+    np.testing.assert_allclose(transition_rows(M, R), turned @ M)
+    monkeypatch.setattr(motion, "DENSE_TRANSITION", 0)  # block additions (large d)
+    np.testing.assert_allclose(transition_rows(M), F @ M)
     Q = process_covariance(50.0, 0.01, d)
     np.testing.assert_allclose(Q, 50.0 * 1e-10 * np.kron(JERK_COVARIANCE, np.eye(d)))
     # white jerk over Δt: the discretised (q, vΔt, aΔt²) covariance of the continuous model

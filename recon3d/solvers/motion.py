@@ -11,6 +11,8 @@ rates scaled to its length (ν r, α r²) and the noise × r⁵.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pinocchio as pin
 
@@ -32,19 +34,6 @@ def parabola(steps: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
     return np.linalg.inv(np.column_stack([np.ones(3), times, 0.5 * times**2]))
 
 
-def step_rows(M: np.ndarray) -> np.ndarray:
-    """T M with T = [[I, 0, 0], [0, I, ½I]]: local coordinates (η, η_ν, η_α) → the frame's step
-    (η, η_ν + ½η_α), applied to the three row blocks of M."""
-    d = len(M) // 3
-    return np.vstack([M[:d], M[d : 2 * d] + 0.5 * M[2 * d :]])
-
-
-def rate_rows(M: np.ndarray) -> np.ndarray:
-    """A M with A = [[0, I, I], [0, 0, I]]: local coordinates → the next frame's rates (ν + α, α)."""
-    d = len(M) // 3
-    return np.vstack([M[d : 2 * d] + M[2 * d :], M[2 * d :]])
-
-
 def plus_minus(M: np.ndarray) -> np.ndarray:
     """[M; −M] (2k, n) of M (k, n)."""
     out = np.empty((2 * len(M), *M.shape[1:]))
@@ -60,11 +49,24 @@ def rate_scale(steps: float, dimension: int) -> tuple[np.ndarray, np.ndarray]:
             np.repeat([1.0, steps, steps * steps], dimension))
 
 
+# Up to this many coordinates F M is one product with F itself (fewer array operations); above,
+# block additions (no O(d³) product).
+DENSE_TRANSITION = 16
+
+
+@functools.cache
+def _transition(d: int) -> np.ndarray:
+    """F (3d, 3d) of ``transition_rows`` without rotation."""
+    return np.kron(np.array([[1.0, 1.0, 0.5], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]]), np.eye(d))
+
+
 def transition_rows(M: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
     """F M with F = [[I, I, ½I], [0, R, R], [0, 0, R]]: one frame of the motion in local coordinates
     (the q rows hold for the coordinates it moves linearly), applied to the three row blocks of M.
     ``rotation`` R (d, d) carries the rates into the next frame's local basis (None: the identity)."""
     d = len(M) // 3
+    if rotation is None and d <= DENSE_TRANSITION:
+        return _transition(d) @ M
     nu, alpha = M[d : 2 * d], M[2 * d :]
     out = np.empty_like(M)
     np.add(M[:d], nu, out=out[:d])
