@@ -694,10 +694,12 @@ def _sweep(solver: FrameSolver, positions: np.ndarray, visible: np.ndarray, enou
            residuals: np.ndarray, candidates: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Re-solve, in ``order`` (backward: step −1), each of the ``candidates`` frames that failed
     or fits worse than its neighbour just before it in that order and above ``restart_rms``
-    (marker RMS), from the neighbour's solution; a better fit replaces it (in place). A run of
+    (marker RMS) while more than ``jump_floor`` away from it in some coordinate, from the
+    neighbour's solution; a better fit replaces it (in place). A run of
     frames that started in a wrong basin is recovered from the frames after it where the fit
     found the right one. Returns the frames replaced (n,)."""
     step = order.step
+    model, jump_floor = solver.model, solver.settings.jump_floor
     changed = np.zeros(len(Q), dtype=bool)
     finite = np.isfinite(residuals)
     count = finite.sum(axis=1)
@@ -709,7 +711,12 @@ def _sweep(solver: FrameSolver, positions: np.ndarray, visible: np.ndarray, enou
         j = k - step
         if not needs[k] or status[j] != CONVERGED or status[k] == TOO_FEW:
             continue
-        if status[k] == CONVERGED and rms[k] <= max(solver.settings.restart_rms, rms[j]):
+        if status[k] == CONVERGED and (
+            rms[k] <= max(solver.settings.restart_rms, rms[j])
+            # within jump_floor of the neighbour: already in its basin, a re-solve from it ends
+            # where this fit is (on noisy trials most frames fit worse than a neighbour by chance)
+            or np.maximum.reduce(np.abs(pin.difference(model, Q[j], Q[k]))) < jump_floor
+        ):
             continue
         solver.reset()
         sol = solver.solve(Q[j], positions[k], visible[k])
