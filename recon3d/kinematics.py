@@ -13,7 +13,6 @@ increment δ of ``pin.integrate(q, δ)`` (``S_j`` masks the columns that do not 
 from __future__ import annotations
 
 import ctypes
-import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -144,12 +143,12 @@ class Kinematics:
     def marker_positions_many(self, Q: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at each configuration of ``Q`` (k, nq), shape (k, m, 3): one
         forward-kinematics call per configuration, the point transforms batched."""
-        m = self.n_markers
+        m, model, data, fk = self.n_markers, self.model, self.data, pin.forwardKinematics
         if self._placement_rows is not None:
             rows = self._placement_rows[self._joint_index]
             T = np.empty((len(Q), *rows.shape))
             for k, q in enumerate(Q):
-                pin.forwardKinematics(self.model, self.data, q)
+                fk(model, data, q)
                 T[k] = rows
             return self._homogeneous_local[:m] @ T.reshape(len(Q), -1, 3)
         T = np.empty((len(Q), len(self._joints), 4, 4))
@@ -211,36 +210,12 @@ class Kinematics:
             phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
 
-    @functools.cached_property
-    def _marker_rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each marker's 12 rows in the flattened placement table of ``data.oMi`` (m·12,), and its
-        local position s [m] as (3, m, 1, 1) (one row per coordinate)."""
-        joints = np.asarray(self._joints)[self._slot[: self.n_markers]]
-        rows = (12 * joints[:, None] + np.arange(12)).ravel()
-        return rows, self.marker_local.T[:, :, None, None].copy()
-
     def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
-        ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration, the
-        joint placements copied from ``data.oMi``'s memory, every point transformed at once."""
-        model, data, table = self.model, self.data, self._placement_rows
-        if table is None:
-            configurations = [q] + [pin.integrate(model, q, delta) for delta in deltas]
-            return self.marker_positions_many(configurations)
-        integrate, fk, flat = pin.integrate, pin.forwardKinematics, table.ravel()
-        T = np.empty((table.size, len(deltas) + 1))  # one column of placements per configuration
-        fk(model, data, q)
-        T[:, 0] = flat
-        for k, delta in enumerate(deltas, 1):
-            fk(model, data, integrate(model, q, delta))
-            T[:, k] = flat
-        rows, (s0, s1, s2) = self._marker_rows
-        # per marker: the rotation's three columns, then the translation, each (3, 1 + p)
-        placements = T[rows].reshape(self.n_markers, 4, 3, -1)
-        positions = placements[:, 3] + placements[:, 0] * s0
-        positions += placements[:, 1] * s1
-        positions += placements[:, 2] * s2
-        return positions.transpose(2, 0, 1)
+        ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration
+        (``marker_positions_many``)."""
+        integrate, model = pin.integrate, self.model
+        return self.marker_positions_many([q] + [integrate(model, q, delta) for delta in deltas])
 
 
 def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:
