@@ -70,7 +70,7 @@ def sigma_mm(result: FitResult) -> float:
     """σ [mm] of a unit-weight marker from the residuals the fit kept (dof-corrected)."""
     from recon3d.uncertainty import estimate_marker_noise
 
-    return 1000 * estimate_marker_noise(result.gn, result.kin.marker_map.weights, result.kin.nv)
+    return 1000 * estimate_marker_noise(result.gn.residuals, result.kin.marker_map.weights, result.kin.nv)
 
 
 def row(name: str, model: str, K: float, on: FitResult, off: FitResult) -> str:

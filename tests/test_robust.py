@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from conftest import crlb_std, tangent_errors
 from test_viz import Recording
@@ -470,3 +471,34 @@ def test_c3d_reader_keeps_unlabelled_points_apart(tmp_path: Path) -> None:
     expected[3, 1] = np.nan
     np.testing.assert_allclose(trial.unlabelled, expected, atol=1e-6)
     np.testing.assert_allclose(trial.positions[:, 0], xyz[:, 0].T / 1000, atol=1e-6)
+
+
+def test_leave_out_that_makes_the_frame_jump_keeps_every_marker(leg) -> None:
+    """The jump rule: a fit with markers left out that moves a coordinate from the previous frame's
+    solution by more than jump_floor, and more than twice as far as the fit with every marker,
+    is the leave-out's doing (the markers left determine that direction poorly); when the fit with
+    every marker moves as far (a fast motion, or a fault that drags it), it is not; nothing jumps
+    when no marker is left out."""
+    from recon3d.solvers.gauss_newton import FrameSolution
+    from recon3d.solvers.robust import RobustGate
+
+    skeleton, marker_map, kin = leg
+    q_prev = walking_motion(skeleton, 0.2, RATE, seed=17)[10]
+    gate = RobustGate(FrameSolver(kin, marker_map.weights), RobustSettings())
+    gate._previous = q_prev
+    floor = gate.solver.settings.jump_floor
+    knee = kin.model.joints[kin.model.getJointId("knee_angle_r")].idx_v
+
+    def solution(change: float) -> FrameSolution:
+        dq = np.zeros(kin.nv)
+        dq[knee] = change
+        return FrameSolution(pin.integrate(kin.model, q_prev, dq), 2, CONVERGED,
+                             np.zeros(kin.n_markers), 0.0)
+
+    dropped = np.zeros(kin.n_markers, bool)
+    dropped[3] = True
+    gated, plain = solution(1.5 * floor), solution(0.2 * floor)
+    assert gate._jumped(gated, dropped) and not gate._jumped(gated, np.zeros_like(dropped))
+    assert not gate._jumped(solution(0.9 * floor), dropped)
+    assert gate._follows_the_rest(gated, plain)
+    assert not gate._follows_the_rest(gated, solution(0.8 * floor))  # the full fit moves too

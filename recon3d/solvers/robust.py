@@ -16,7 +16,11 @@ K², their labels are exchanged first and the exchange kept if both then fit. A 
 converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
 carry over to the next frame, where they are tested again: a left-out marker that fits is taken
 back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
-frame cannot be solved with them). When the trial has unlabelled points (C3D ``*NN``), a marker
+frame cannot be solved with them). A frame whose fit, with markers left out, jumps from the previous
+frame (a coordinate by more than ``jump_floor``, and more than twice as far as the fit with every
+visible marker) keeps the fit with every marker: the markers left then determine a direction poorly
+(a straight elbow leaves the upper arm's rotation to two markers) and the fit without the others
+follows the model error of the rest. When the trial has unlabelled points (C3D ``*NN``), a marker
 still left out once the frame fits is tried with the nearest of them within ``RELABEL_RADIUS`` · K σ
 of its model position: the point takes the sample's place when the frame solved with it has every
 statistic below K² (the labelled sample stays an outlier, recorded with the point).
@@ -44,6 +48,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 from ..kinematics import Kinematics
 from ..manifold import loop_dimension, weighted_jacobian
@@ -220,6 +225,7 @@ class RobustGate:
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
         self._nobody = np.zeros(m, dtype=bool)  # no marker tested
+        self._previous: np.ndarray | None = None  # the solution of the frame before
         self._identity = np.eye(self.kin.nv)
         self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
         self._carried = False  # a swap or a left-out marker carries over to the next frame
@@ -347,6 +353,7 @@ class RobustGate:
         points = np.full(len(zl), -1)
         res = sol.residuals
         best: tuple[FrameSolution, np.ndarray, np.ndarray, np.ndarray] | None = None
+        initial = None  # the first converged solution with its markers, statistics and labels
         for _ in range(2 * self.max_left_out + 2):
             if sol.status != CONVERGED and best is not None:
                 # Once more from the last converged solution; a converged solution is never traded
@@ -370,6 +377,8 @@ class RobustGate:
             left = self._visible & ~used
             stat, res = self._statistics(sol, zl, used, left)
             best = (sol, used.copy(), stat, res)
+            if initial is None:
+                initial = (sol, used.copy(), stat, res, zl, labels.copy())
             inside = np.where(used, stat, -np.inf)
             order = np.argsort(inside)[::-1]
             worst, second = int(order[0]), int(order[1])
@@ -394,9 +403,37 @@ class RobustGate:
                 break
             used |= back
             sol = solver.solve(q0, zl, used)
+        if sol.status == CONVERGED and self._jumped(sol, self._visible & ~used):
+            # the fit with every visible marker (the first one when the labels did not change)
+            same = initial is not None and np.array_equal(labels, initial[5]) and (
+                np.array_equal(initial[1], self._visible))
+            plain = initial[0] if same else solver.solve(q0, zl, self._visible.copy())
+            if plain.status == CONVERGED and self._follows_the_rest(sol, plain):
+                used = self._visible.copy()
+                sol, (stat, res) = plain, self._statistics(plain, zl, used, self._nobody)
+                decided[:], points[:] = np.nan, -1
         sol.residuals = np.where(used, sol.residuals, np.nan)
         stat = np.where(np.isnan(decided), stat, decided)
         return self._decided(sol, FrameDecision(labels, used, stat, res, points))
+
+    def _jumped(self, sol: FrameSolution, dropped: np.ndarray) -> bool:
+        """Whether ``sol``, fitted with the ``dropped`` markers left out, moves some coordinate by
+        more than ``jump_floor`` from the previous frame's solution."""
+        if self._previous is None or not dropped.any():
+            return False
+        step = np.abs(pin.difference(self.solver.model, self._previous, sol.q))
+        return bool(np.max(step) > self.solver.settings.jump_floor)
+
+    def _follows_the_rest(self, gated: FrameSolution, plain: FrameSolution) -> bool:
+        """Whether the jump of ``gated`` (a fit with markers left out) is the leave-out's doing: in
+        some coordinate it moves from the previous frame by more than ``jump_floor`` and more than
+        twice as far as ``plain``, the fit with every visible marker. The markers left then
+        determine that direction poorly and the fit follows their model error; a fault, instead,
+        moves the fit that keeps it."""
+        model, floor = self.solver.model, self.solver.settings.jump_floor
+        gated_step = np.abs(pin.difference(model, self._previous, gated.q))
+        step = np.abs(pin.difference(model, self._previous, plain.q))
+        return bool(np.any((gated_step > floor) & (gated_step > 2.0 * step)))
 
     def _decided(self, sol: FrameSolution, decision: FrameDecision | None) -> FrameSolution:
         self._decisions[id(sol)] = (sol, decision)
@@ -460,6 +497,7 @@ class RobustGate:
         kept = self._decisions.get(id(sol))
         self._decisions.clear()
         self._frame = k + 1
+        self._previous = sol.q if sol.status == CONVERGED else None
         if kept is None or sol.status != CONVERGED:
             # A frame without a solution ends every swap and left-out marker carried so far.
             if self._carried:
