@@ -10,8 +10,9 @@ coordinates of ``world``; timelines ``time`` [s] from the trial and ``frame``):
 - ``world/markers/measured`` (labelled; only the markers visible in that frame),
   ``world/markers/model`` and ``world/markers/residuals`` (measured → model segment coloured by its
   length, green at 0 mm to red at ``RESIDUAL_RED_M`` and beyond);
-- ``world/markers/rejected`` (``fit --rrd``): the measured samples left out of the fit, in red
-  (only when there are any);
+- ``world/markers/rejected`` (``fit --rrd``): the measured samples left out of the fit, in red, and
+  ``world/markers/relabelled``: the unlabelled points (C3D ``*NN``) the fit used in place of some
+  of them, in orange (each only when there are any);
 - ``plots/coordinates/<chain>/<unit>/<joint>[/<component>]``, ``<chain>`` a limb
   (``viz_layout.limb_chains``) and ``<unit>`` ``deg`` (revolute joints), ``m`` (prismatic joints,
   free-flyer positions), ``quaternion`` or ``other``; value, −2σ, +2σ when standard deviations are
@@ -67,6 +68,7 @@ RESIDUAL_RED_M = 0.02
 _MEASURED_STYLE = {"colors": [255, 200, 0], "radii": 0.009}
 _MODEL_STYLE = {"colors": [40, 140, 255], "radii": 0.007}
 _REJECTED_STYLE = {"colors": [230, 30, 30], "radii": 0.012}  # samples left out of the fit
+_RELABELLED_STYLE = {"colors": [255, 160, 0], "radii": 0.012}  # unlabelled points used instead
 _RESIDUAL_RADIUS = 0.002
 _BONE_STYLE = {"colors": [225, 225, 225], "radii": 0.012}
 _MESH_RGBA = (190, 190, 200, 255)
@@ -516,9 +518,11 @@ def require_display() -> None:
 def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarray, *,
            std: np.ndarray | None = None, status: Sequence[str] | None = None,
            rrd: Path | None = None, spawn: bool = False, name: str = APPLICATION_ID,
-           rejected: np.ndarray | None = None) -> None:
+           rejected: np.ndarray | None = None, relabelled: np.ndarray | None = None) -> None:
     """Write a rerun recording of a reconstruction to ``rrd`` (atomically) or stream it to a
-    spawned viewer (``spawn``). Arguments as in ``log_reconstruction``; ``name`` names it.
+    spawned viewer (``spawn``). Arguments as in ``log_reconstruction``; ``name`` names it;
+    ``rejected`` (n, m) bool: the samples left out; ``relabelled`` (n, m, 3) [m]: the unlabelled
+    points used in place of left-out samples (NaN elsewhere).
 
     Mesh files of the URDF that cannot be found are named in one ``warning:`` line on stderr, and
     their links are drawn as bones.
@@ -541,36 +545,46 @@ def record(kin: Kinematics, time: np.ndarray, measured: np.ndarray, q: np.ndarra
     try:
         if rrd is None:
             rec.spawn(default_blueprint=layout)
-            _write(rec, name, kin, geometry, time, measured, q, std, status, rejected=rejected)
+            _write(rec, name, kin, geometry, time, measured, q, std, status, rejected=rejected,
+                   relabelled=relabelled)
             return
         with atomic_path(rrd) as tmp:
             rec.save(tmp, default_blueprint=layout)
-            _write(rec, name, kin, geometry, time, measured, q, std, status, rejected=rejected)
+            _write(rec, name, kin, geometry, time, measured, q, std, status, rejected=rejected,
+                   relabelled=relabelled)
     except (RuntimeError, OSError) as exc:  # gRPC or file sink failures of the rerun SDK
         raise Recon3dError(f"rerun could not record ({exc})") from None
 
 
 def _write(rec: rr.RecordingStream, name: str, *args: object,
-           rejected: np.ndarray | None = None) -> None:
-    """Log into ``rec`` (``log_reconstruction(rec, *args)``, and the ``rejected`` samples), then
-    flush and close it: a file is only complete, with its footer, after ``disconnect``."""
+           rejected: np.ndarray | None = None, relabelled: np.ndarray | None = None) -> None:
+    """Log into ``rec`` (``log_reconstruction(rec, *args)``, the ``rejected`` samples and the
+    ``relabelled`` points), then flush and close it: a file is only complete, with its footer,
+    after ``disconnect``."""
     try:
         rec.send_recording_name(name)
         log_reconstruction(rec, *args)
+        time, measured = args[2], args[3]
         if rejected is not None and rejected.any():  # never an empty column (the viewer)
-            _log_rejected(rec, args[2], args[3], rejected)
+            _log_samples(rec, "world/markers/rejected", _REJECTED_STYLE, time, measured, rejected)
+        if relabelled is not None:
+            used = np.all(np.isfinite(relabelled), axis=2)
+            if used.any():
+                _log_samples(rec, "world/markers/relabelled", _RELABELLED_STYLE, time, relabelled,
+                             used)
         rec.flush()
     finally:
         rec.disconnect()
 
 
-def _log_rejected(rec: rr.RecordingStream, time: np.ndarray, measured: np.ndarray,
-                  rejected: np.ndarray) -> None:
-    """``world/markers/rejected``: the measured samples left out of the fit (n, m) bool, in red."""
-    rec.log("world/markers/rejected", rr.Points3D.from_fields(**_REJECTED_STYLE), static=True)
-    rec.send_columns("world/markers/rejected", indexes=_times(time, np.arange(len(time))),
-                     columns=rr.Points3D.columns(positions=measured[rejected]).partition(
-                         lengths=rejected.sum(axis=1)))
+def _log_samples(rec: rr.RecordingStream, path: str, style: dict, time: np.ndarray,
+                 positions: np.ndarray, shown: np.ndarray) -> None:
+    """``path``: the ``shown`` (n, m) bool samples of ``positions`` (n, m, 3) [m] per frame, drawn
+    with ``style``."""
+    rec.log(path, rr.Points3D.from_fields(**style), static=True)
+    rec.send_columns(path, indexes=_times(time, np.arange(len(time))),
+                     columns=rr.Points3D.columns(positions=positions[shown]).partition(
+                         lengths=shown.sum(axis=1)))
 
 
 def record_fit(result: FitResult, rrd: Path | None = None, spawn: bool = False) -> None:
@@ -579,11 +593,15 @@ def record_fit(result: FitResult, rrd: Path | None = None, spawn: bool = False) 
     from .solvers.robust import undo_swaps
 
     rejected = np.zeros(result.measured.shape[:2], dtype=bool)
+    relabelled = np.full(result.measured.shape, np.nan)
     for o in result.outliers:
         rejected[o.frame, o.marker] = True
+        if o.point is not None and result.trial.unlabelled is not None:
+            relabelled[o.frame, o.marker] = result.trial.unlabelled[o.frame, o.point]
     record(result.kin, result.trial.time, undo_swaps(result.measured, result.swaps), result.q,
            std=result.std, status=result.status, rrd=rrd, spawn=spawn,
-           name=Path(result.trial.source).stem or APPLICATION_ID, rejected=rejected)
+           name=Path(result.trial.source).stem or APPLICATION_ID, rejected=rejected,
+           relabelled=relabelled)
 
 
 def record_result(skeleton: Skeleton, marker_map: MarkerMap, trial: Trial, time: np.ndarray,

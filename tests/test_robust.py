@@ -400,8 +400,8 @@ def test_ghost_is_replaced_by_the_unlabelled_true_point(leg, tmp_path: Path) -> 
     point ``*12`` (and ``*13`` is a stray reflection far from every marker): the reader keeps both
     apart from the markers; the fit measures RTIB by ``*12`` in every ghost frame (reported with the
     outlier), so its configurations there equal those of the clean trial, and ``--corrected-out``
-    holds the true RTIB. Without the unlabelled points the ghost is only left out: further from
-    the clean fit."""
+    holds the true RTIB, as does the recording's ``world/markers/relabelled``. Without the unlabelled
+    points the ghost is only left out: further from the clean fit."""
     skeleton, marker_map, kin = leg
     truth = walking_motion(skeleton, 2.0, RATE, seed=17)
     clean = simulate(kin, truth, RATE, noise_m=SIGMA, seed=18).trial
@@ -420,9 +420,15 @@ def test_ghost_is_replaced_by_the_unlabelled_true_point(leg, tmp_path: Path) -> 
 
     report, corrected, out = tmp_path / "r.json", tmp_path / "c.c3d", tmp_path / "r.csv"
     urdf = str(models_dir() / "leg.urdf")
+    rrd = tmp_path / "r.rrd"
     assert main(["fit", "--urdf", urdf, "--markers", str(path), "--out", str(out), "--report",
-                 str(report), "--corrected-out", str(corrected), "--quiet"]) == 0
+                 str(report), "--corrected-out", str(corrected), "--rrd", str(rrd), "--quiet"]) == 0
     outliers = json.loads(report.read_text())["outliers"]
+    # the recording draws the point used in place of the ghost, at the true RTIB, in each frame
+    frames, _, values = Recording(rrd).temporal("world/markers/relabelled", "Points3D:positions")
+    shown = {int(f): np.asarray(v).reshape(-1, 3) for f, v in zip(frames, values, strict=True) if v}
+    assert set(shown) == set(range(ghost.start, ghost.stop))
+    assert max(np.abs(shown[f][0] - clean.positions[f, i]).max() for f in shown) < 1e-5
     relabelled = {o["frame"] for o in outliers if o.get("unlabelled") == "*12" and o["marker"] == "RTIB"}
     assert relabelled == set(range(ghost.start, ghost.stop)), sorted(relabelled)
     assert all(o["residual_mm"] > 150 for o in outliers if o.get("unlabelled"))
