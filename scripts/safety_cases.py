@@ -92,141 +92,59 @@ def make_inputs(folder: Path) -> None:
 
 FIT = ["fit", "--urdf", str(LEG), "--quiet"]
 
-#: name → (setup(folder) → extra files to watch, arguments, files that must stay intact).
+REPORT = ["--report", "r.json"]
+
+
+def fit(markers: str, *args: str) -> list[str]:
+    """``recon3d fit`` of the leg on ``markers`` with ``args`` (``--out`` … among them)."""
+    return [*FIT, "--markers", markers, *args]
+
+
+def fit_model(urdf: str, *args: str) -> list[str]:
+    """``recon3d fit`` of another ``urdf`` on the trial."""
+    return ["fit", "--urdf", urdf, "--markers", "t.c3d", "--out", "r.csv", "--quiet", *args]
+
+
+def simulate_leg(*args: str) -> list[str]:
+    """``recon3d simulate`` of the leg."""
+    return ["simulate", "--urdf", str(LEG), *args, "--quiet"]
+
+
+OUT, UKF = ("--out", "r.csv"), ("--method", "ukf")
+#: name → (arguments, files that must stay intact).
 CASES: dict[str, tuple[list[str], list[str]]] = {
-    "--out names the trial": (FIT + ["--markers", "t.c3d", "--out", "t.c3d"], ["t.c3d"]),
-    "--markers-out names the trial": (
-        FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "t.c3d"],
-        ["t.c3d"],
-    ),
+    "--out names the trial": (fit("t.c3d", "--out", "t.c3d"), ["t.c3d"]),
+    "--markers-out names the trial": (fit("t.c3d", *OUT, "--markers-out", "t.c3d"), ["t.c3d"]),
     "--markers-out via symlink to the trial": (
-        FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "link.c3d"],
-        ["t.c3d"],
-    ),
-    "--out on a FIFO": (FIT + ["--markers", "t.c3d", "--out", "fifo.csv"], []),
-    "--out on a character device": (FIT + ["--markers", "t.c3d", "--out", "null.csv"], []),
-    "--report DIR": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--report", "dir"], []),
-    "--markers-out x.trc": (FIT + ["--markers", "t.c3d", "--out", "r.csv", "--markers-out", "x.trc"], []),
-    "ukf --marker-noise 2 (meant mm)": (
-        FIT
-        + [
-            "--markers",
-            "t.c3d",
-            "--out",
-            "r.csv",
-            "--method",
-            "ukf",
-            "--marker-noise",
-            "2",
-            "--report",
-            "r.json",
-        ],
-        [],
-    ),
-    "ukf --process-noise 1e30": (
-        FIT
-        + [
-            "--markers",
-            "t.c3d",
-            "--out",
-            "r.csv",
-            "--method",
-            "ukf",
-            "--process-noise",
-            "1e30",
-            "--report",
-            "r.json",
-        ],
-        [],
-    ),
-    "TRC in mm labelled m": (FIT + ["--markers", "mm_as_m.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "TRC in m labelled mm": (FIT + ["--markers", "m_as_mm.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "duplicate marker key in the map": (
-        FIT + ["--markers", "t.c3d", "--map", "dup.yaml", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "weight: 1e12 in the map": (
-        FIT + ["--markers", "t.c3d", "--map", "w1e12.yaml", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "weight: 1e3 in the map": (
-        FIT + ["--markers", "t.c3d", "--map", "w1e3.yaml", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "all weights x 1e9": (
-        FIT + ["--markers", "t.c3d", "--map", "w1e9.yaml", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "one coordinate 1e308 (TRC)": (
-        FIT + ["--markers", "x1e308.trc", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "one coordinate 3e38 mm (C3D)": (
-        FIT + ["--markers", "x3e38.c3d", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "one coordinate 1e20 (TRC)": (
-        FIT + ["--markers", "x1e20.trc", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "joint named like a link": (
-        [
-            "fit",
-            "--urdf",
-            "named.urdf",
-            "--markers",
-            "t.c3d",
-            "--out",
-            "r.csv",
-            "--quiet",
-            "--report",
-            "r.json",
-        ],
-        [],
-    ),
-    "mimic joint": (["fit", "--urdf", "mimic.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"], []),
-    "lower > upper limit": (
-        ["fit", "--urdf", "inverted.urdf", "--markers", "t.c3d", "--out", "r.csv", "--quiet"],
-        [],
-    ),
-    "TRC with UTF-8 BOM": (FIT + ["--markers", "bom.trc", "--out", "r.csv", "--report", "r.json"], []),
-    "non-monotonic TRC time": (
-        FIT + ["--markers", "swapped.trc", "--out", "r.csv", "--report", "r.json"],
-        [],
-    ),
-    "--quiet with a missing marker": (FIT + ["--markers", "no_rtoe.trc", "--out", "r.csv"], []),
-    "simulate --seconds 1000": (
-        ["simulate", "--urdf", str(LEG), "--out", "long.c3d", "--seconds", "1000", "--quiet"],
-        [],
-    ),
-    "simulate with ulimit -f 64 kB": (
-        ["simulate", "--urdf", str(LEG), "--out", "full.c3d", "--seconds", "10", "--quiet"],
-        [],
-    ),
-    "simulate --seconds inf": (
-        ["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "inf", "--quiet"],
-        [],
-    ),
-    "simulate --seconds 1e9": (
-        ["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seconds", "1e9", "--quiet"],
-        [],
-    ),
-    "simulate --seed -1": (["simulate", "--urdf", str(LEG), "--out", "s.c3d", "--seed", "-1", "--quiet"], []),
+        fit("t.c3d", *OUT, "--markers-out", "link.c3d"), ["t.c3d"]),
+    "--out on a FIFO": (fit("t.c3d", "--out", "fifo.csv"), []),
+    "--out on a character device": (fit("t.c3d", "--out", "null.csv"), []),
+    "--report DIR": (fit("t.c3d", *OUT, "--report", "dir"), []),
+    "--markers-out x.trc": (fit("t.c3d", *OUT, "--markers-out", "x.trc"), []),
+    "ukf --marker-noise 2 (meant mm)": (fit("t.c3d", *OUT, *UKF, "--marker-noise", "2", *REPORT), []),
+    "ukf --process-noise 1e30": (fit("t.c3d", *OUT, *UKF, "--process-noise", "1e30", *REPORT), []),
+    "TRC in mm labelled m": (fit("mm_as_m.trc", *OUT, *REPORT), []),
+    "TRC in m labelled mm": (fit("m_as_mm.trc", *OUT, *REPORT), []),
+    "duplicate marker key in the map": (fit("t.c3d", "--map", "dup.yaml", *OUT, *REPORT), []),
+    "weight: 1e12 in the map": (fit("t.c3d", "--map", "w1e12.yaml", *OUT, *REPORT), []),
+    "weight: 1e3 in the map": (fit("t.c3d", "--map", "w1e3.yaml", *OUT, *REPORT), []),
+    "all weights x 1e9": (fit("t.c3d", "--map", "w1e9.yaml", *OUT, *REPORT), []),
+    "one coordinate 1e308 (TRC)": (fit("x1e308.trc", *OUT, *REPORT), []),
+    "one coordinate 3e38 mm (C3D)": (fit("x3e38.c3d", *OUT, *REPORT), []),
+    "one coordinate 1e20 (TRC)": (fit("x1e20.trc", *OUT, *REPORT), []),
+    "joint named like a link": (fit_model("named.urdf", *REPORT), []),
+    "mimic joint": (fit_model("mimic.urdf"), []),
+    "lower > upper limit": (fit_model("inverted.urdf"), []),
+    "TRC with UTF-8 BOM": (fit("bom.trc", *OUT, *REPORT), []),
+    "non-monotonic TRC time": (fit("swapped.trc", *OUT, *REPORT), []),
+    "--quiet with a missing marker": (fit("no_rtoe.trc", *OUT), []),
+    "simulate --seconds 1000": (simulate_leg("--out", "long.c3d", "--seconds", "1000"), []),
+    "simulate with ulimit -f 64 kB": (simulate_leg("--out", "full.c3d", "--seconds", "10"), []),
+    "simulate --seconds inf": (simulate_leg("--out", "s.c3d", "--seconds", "inf"), []),
+    "simulate --seconds 1e9": (simulate_leg("--out", "s.c3d", "--seconds", "1e9"), []),
+    "simulate --seed -1": (simulate_leg("--out", "s.c3d", "--seed", "-1"), []),
     "simulate --truth names the map": (
-        [
-            "simulate",
-            "--urdf",
-            str(LEG),
-            "--map",
-            "dup.yaml",
-            "--out",
-            "s.c3d",
-            "--truth",
-            "dup.yaml",
-            "--quiet",
-        ],
-        ["dup.yaml"],
-    ),
+        simulate_leg("--map", "dup.yaml", "--out", "s.c3d", "--truth", "dup.yaml"), ["dup.yaml"]),
 }
 
 
