@@ -20,7 +20,7 @@ from recon3d.kinematics import Kinematics
 from recon3d.markers import load_marker_map
 from recon3d.model import default_map_path, load_skeleton, resolve_urdf
 from recon3d.pipeline import FitResult, run_fit
-from recon3d.solvers.robust import RobustSettings
+from recon3d.solvers.robust import RobustSettings, flagged_samples
 from recon3d.synthetic import add_ghost, add_spikes, closest_markers, simulate, swap_labels, walking_motion
 from recon3d.trial import Trial
 
@@ -44,12 +44,7 @@ def inject(kin: Kinematics, truth: np.ndarray, positions: np.ndarray, fault: str
 def per_method(r: FitResult) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Configurations and flagged samples (n, m) of gn, ukf and smooth from one smoothing fit."""
     def flagged(outliers) -> np.ndarray:
-        f = np.zeros(r.measured.shape[:2], dtype=bool)
-        for o in outliers:
-            f[o.frame, o.marker] = True
-        for s in r.swaps:
-            f[s.first : s.last + 1, list(s.markers)] = True
-        return f
+        return flagged_samples(r.measured.shape[:2], outliers, r.swaps)
 
     return {"gn": (r.gn.q, flagged(r.gn.outliers)), "ukf": (r.filter.filtered, flagged(r.outliers)),
             "smooth": (r.q, flagged(r.outliers))}

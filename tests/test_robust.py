@@ -23,7 +23,7 @@ from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
 from recon3d.pipeline import FitResult, run_fit
 from recon3d.solvers.gauss_newton import CONVERGED, FrameSolver, fit_trajectory
-from recon3d.solvers.robust import RobustSettings, marker_statistics
+from recon3d.solvers.robust import RobustSettings, flagged_samples, marker_statistics
 from recon3d.synthetic import (
     add_ghost,
     add_spikes,
@@ -92,12 +92,7 @@ def _joint_rms(scene: Scene, q: np.ndarray) -> float:
 
 def _flagged(result: FitResult, outliers: list) -> np.ndarray:
     """Samples (n, m) of ``outliers`` or relabelled by a fit's swaps."""
-    flagged = np.zeros(result.measured.shape[:2], dtype=bool)
-    for o in outliers:
-        flagged[o.frame, o.marker] = True
-    for s in result.swaps:
-        flagged[s.first : s.last + 1, list(s.markers)] = True
-    return flagged
+    return flagged_samples(result.measured.shape[:2], outliers, result.swaps)
 
 
 @pytest.fixture(scope="module", params=["leg", "human"])

@@ -560,6 +560,17 @@ class RobustGate:
         return [swap for swap in self._open.values() if swap.first <= k <= swap.last]
 
 
+def flagged_samples(shape: tuple[int, int], outliers: list[Outlier], swaps: list[Swap]) -> np.ndarray:
+    """The samples (n, m) bool a fit flagged: its ``outliers`` and the two markers of each swap
+    over its frames."""
+    flagged = np.zeros(shape, dtype=bool)
+    for o in outliers:
+        flagged[o.frame, o.marker] = True
+    for s in swaps:
+        flagged[s.first : s.last + 1, list(s.markers)] = True
+    return flagged
+
+
 def undo_swaps(positions: np.ndarray, swaps: list[Swap]) -> np.ndarray:
     """A copy of ``positions`` (n, m, 3) with each swap's two markers exchanged back over its frames."""
     out = positions.copy()
