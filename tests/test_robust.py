@@ -16,11 +16,11 @@ import pytest
 from conftest import crlb_std, tangent_errors
 from test_viz import Recording
 
+import recon3d
 from recon3d.cli import main
 from recon3d.io import read_trial, write_c3d
 from recon3d.kinematics import Kinematics
-from recon3d.markers import load_marker_map
-from recon3d.model import load_skeleton, models_dir
+from recon3d.model import models_dir
 from recon3d.pipeline import FitResult, run_fit
 from recon3d.solvers.gauss_newton import CONVERGED, FrameSolver, fit_trajectory
 from recon3d.solvers.robust import RobustSettings, flagged_samples, marker_statistics
@@ -97,13 +97,8 @@ def _flagged(result: FitResult, outliers: list) -> np.ndarray:
 
 @pytest.fixture(scope="module", params=["leg", "human"])
 def scene(request) -> Scene:
-    if request.param == "leg":
-        skeleton = load_skeleton(models_dir() / "leg.urdf")
-        marker_map = load_marker_map(models_dir() / "leg.yaml")
-    else:
-        skeleton = load_skeleton("human")
-        marker_map = load_marker_map(models_dir() / "human.yaml")
-    kin = Kinematics(skeleton, marker_map)
+    bundled = recon3d.load_model(request.param)  # the bundled model with its default map
+    skeleton, marker_map, kin = bundled.skeleton, bundled.marker_map, bundled.kinematics
     truth = walking_motion(skeleton, SECONDS, RATE, seed=1)
     trial = simulate(kin, truth, RATE, noise_m=SIGMA, seed=2).trial
     scene = Scene(request.param, skeleton, marker_map, kin, truth, trial)

@@ -13,6 +13,7 @@ import pytest
 import trimesh
 from rerun.chunk import RrdReader
 
+import recon3d
 from recon3d.cli import main
 from recon3d.exceptions import Recon3dError
 from recon3d.io import read_result_csv
@@ -415,13 +416,8 @@ def _rotated(kin: Kinematics, q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray,
 def test_the_up_axis_comes_from_the_data(model, tmp_path) -> None:
     """A walk in a Z-up lab is logged Z up, the same walk turned into a Y-up world Y up (ViewDir
     1 = Up in ``ViewCoordinates:xyz``): for the leg (URDF z up) and the full body (pelvis y up)."""
-    if model == "leg":
-        skeleton = load_skeleton(models_dir() / "leg.urdf")
-        marker_map = load_marker_map(models_dir() / "leg.yaml")
-    else:
-        skeleton = load_skeleton("human")
-        marker_map = load_marker_map(models_dir() / "human.yaml")
-    kin = Kinematics(skeleton, marker_map)
+    bundled = recon3d.load_model(model)  # the bundled model with its default map
+    skeleton, kin = bundled.skeleton, bundled.kinematics
     q = walking_motion(skeleton, 0.05, RATE, seed=1)
     y_up = pin.rpy.rpyToMatrix(-np.pi / 2, 0.0, 0.0)  # world z goes to +y
     for name, (qq, positions) in {"z": (q, kin.marker_trajectory(q)),
