@@ -94,9 +94,8 @@ def test_noise_levels_from_the_trial(walk) -> None:
     assert r.marker_noise_m == pytest.approx(walk.sigma, rel=0.03)
     filt = TrialFilter(walk.kin, walk.positions, walk.kin.marker_map.weights, RATE, walk.gn,
                        r.marker_noise_m, walk.kin.nv)
-    best = filt.tuning_log_likelihood(r.process_noise)
-    assert best > filt.tuning_log_likelihood(r.process_noise / 3)
-    assert best > filt.tuning_log_likelihood(3 * r.process_noise)
+    best, third, thrice = filt.tuning_log_likelihood(r.process_noise * np.array([1.0, 1 / 3, 3.0]))
+    assert best > third and best > thrice
 
 
 def test_innovations_are_consistent(walk) -> None:

@@ -5,6 +5,7 @@ forward filter (``ukf.ForwardFilter``, the loop ``OnlineFilter`` runs frame by f
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,14 @@ from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
 from .robust import OUTLIER_SIGMA, Outlier
 from .smoother import ForwardTrack, extend_backwards, smooth_track, smoother_gain, tangent_std
-from .tuning import linearised_log_likelihood, maximise_log_likelihood, tuning_windows
+from .tuning import (
+    first_estimate,
+    linearised_log_likelihood,
+    maximise_log_likelihood,
+    tangent_path,
+    tuning_windows,
+    uniform_stretches,
+)
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
 
 # The smoother keeps what its backward pass needs for at most this many bytes of frames at a time
@@ -198,18 +206,38 @@ class TrialFilter:
         if out is not None:
             out.log_likelihood = forward.log_likelihood
 
+    @functools.cached_property
+    def _path(self) -> tuple[np.ndarray, list]:
+        """The Gauss–Newton solutions' ``tuning.tangent_path``."""
+        return tangent_path(self.ukf, self.frames)
+
     @one_blas_thread
-    def tuning_log_likelihood(self, jerk_density: float) -> float:
-        """Innovation log-likelihood of s = ``jerk_density`` on up to ``TUNING_FRAMES`` frames
-        (windows spread over the trial), the Gauss–Newton solutions as measurements
+    def tuning_log_likelihood(self, jerk_densities: np.ndarray) -> np.ndarray:
+        """Innovation log-likelihood of each s of ``jerk_densities`` (k,) on the windows of
+        ``tuning.tuning_windows``, the Gauss–Newton solutions as measurements
         (``tuning.linearised_log_likelihood``)."""
+        path, bases = self._path
         return sum(linearised_log_likelihood(self.ukf, self.frames[w.start : w.stop],
-                                             self.steps[w.start : w.stop], jerk_density)
+                                             path[w.start : w.stop], bases[w.start : w.stop],
+                                             self.steps[w.start : w.stop], jerk_densities)
                    for w in tuning_windows(len(self.positions)))
 
+    def first_process_noise(self) -> float | None:
+        """Closed-form s [(rad or m)²/s⁵] from the third differences of the Gauss–Newton path
+        (``tuning.first_estimate``), with their mean variance over the tuning windows."""
+        ukf, frames = self.ukf, self.frames
+        path, bases = self._path
+        noise = np.mean([np.diag(ukf.frame_covariance(frames[k], bases[k]))
+                         for w in tuning_windows(len(frames)) for k in w if frames[k] is not None],
+                        axis=0)
+        solved = np.array([f is not None for f in frames])
+        return first_estimate([path[s.start : s.stop] for s in uniform_stretches(solved, self.steps)],
+                              noise, ukf.dt)
+
     def choose_process_noise(self) -> float:
-        """Jerk spectral density s [(rad or m)²/s⁵] maximising ``tuning_log_likelihood``."""
-        return maximise_log_likelihood(self.tuning_log_likelihood)
+        """Jerk spectral density s [(rad or m)²/s⁵] maximising ``tuning_log_likelihood``, the search
+        started at ``first_process_noise``."""
+        return maximise_log_likelihood(self.tuning_log_likelihood, self.first_process_noise())
 
 
 @one_blas_thread

@@ -62,21 +62,22 @@ def _transition(d: int) -> np.ndarray:
 
 def transition_rows(M: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
     """F M with F = [[I, I, ½I], [0, R, R], [0, 0, R]]: one frame of the motion in local coordinates
-    (the q rows hold for the coordinates it moves linearly), applied to the three row blocks of M.
-    ``rotation`` R (d, d) carries the rates into the next frame's local basis (None: the identity)."""
-    d = len(M) // 3
+    (the q rows hold for the coordinates it moves linearly), applied to the three row blocks of M
+    (3d, n), or of each matrix of a stack (…, 3d, n). ``rotation`` R (d, d) carries the rates into
+    the next frame's local basis (None: the identity)."""
+    d = M.shape[-2] // 3
     if rotation is None and d <= DENSE_TRANSITION:
         return _transition(d) @ M
-    nu, alpha = M[d : 2 * d], M[2 * d :]
+    nu, alpha = M[..., d : 2 * d, :], M[..., 2 * d :, :]
     out = np.empty_like(M)
-    np.add(M[:d], nu, out=out[:d])
-    out[:d] += 0.5 * alpha
+    np.add(M[..., :d, :], nu, out=out[..., :d, :])
+    out[..., :d, :] += 0.5 * alpha
     if rotation is None:
-        np.add(nu, alpha, out=out[d : 2 * d])
-        out[2 * d :] = alpha
+        np.add(nu, alpha, out=out[..., d : 2 * d, :])
+        out[..., 2 * d :, :] = alpha
     else:
-        np.matmul(rotation, nu + alpha, out=out[d : 2 * d])
-        np.matmul(rotation, alpha, out=out[2 * d :])
+        np.matmul(rotation, nu + alpha, out=out[..., d : 2 * d, :])
+        np.matmul(rotation, alpha, out=out[..., 2 * d :, :])
     return out
 
 

@@ -1,24 +1,41 @@
 """The filters' process noise from the trial: the white-jerk density s that maximises the innovation
-likelihood, on a few windows of the trial, with the Gauss–Newton solutions as the measurements and a
-linearised Kalman filter of the same motion model (the same likelihood as the unscented filter's to
-first order, at a small fraction of its cost: no sigma points)."""
+likelihood of a linear Kalman filter of the same motion model (the unscented filter's likelihood to
+first order, without sigma points or retractions) on a few windows of the trial, with the
+Gauss–Newton solutions as the measurements, in the local coordinates along their path.
+
+The search starts from a closed-form estimate out of the Gauss–Newton solutions' third differences
+(``first_estimate``), usually within half a decade of the maximum: then three evaluations of the
+likelihood (the decades either side and the start) and the vertex of their parabola.
+"""
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 
 import numpy as np
+import pinocchio as pin
 
-from .motion import JERK_COVARIANCE, transition_rows
+from .motion import JERK_COVARIANCE, parabola, transition_rows
 from .unscented import kalman
 
-# Search over log10 s: uphill in steps of a decade from LOG_JERK_START within LOG_JERK_RANGE, then
-# one parabolic step through the best decade and its neighbours.
-LOG_JERK_START = 3.0
-LOG_JERK_RANGE = (-3.0, 9.0)
+# Third differences over a lag of L frames, Δ³_L q = q_{3L} − 3 q_{2L} + 3 q_L − q_0, of the motion
+# model's q plus white noise of variance r: Var = s (LΔt)⁵ · 11/20 + 20 r. 11/20 = ∫ M₃² (M₃ the
+# quadratic B-spline, the kernel that takes a white jerk to Δ³ of its triple integral); 20 = 1 + 9 + 9 + 1.
+JERK_THIRD_DIFFERENCE = 11.0 / 20.0
+NOISE_THIRD_DIFFERENCE = 20.0
+# Lags [frames] tried, shortest first: a coordinate's estimate comes from the first at which its
+# motion's part of the variance reaches its noise's (at 100 Hz and 10 mm, about 0.15 s), where the
+# filter's bandwidth lies.
+START_LAGS = (1, 2, 4, 8, 12, 16, 24, 32, 48, 64)
+# Search on the decades of s within LOG_JERK_RANGE: the start's decade and its neighbours, one more
+# while the best is at an end, then the vertex of the parabola through the best and its neighbours.
+LOG_JERK_RANGE = (-3, 9)
+LOG_JERK_DEFAULT = 3  # the start when the third differences show no motion above the noise
 TUNING_FRAMES = 300  # frames used to choose s, in TUNING_WINDOWS windows spread over the trial
 TUNING_WINDOWS = 3
+UNIFORM_STEP = 1e-6  # steps within this of one frame count as uniform
 
 
 def tuning_windows(n: int) -> list[range]:
@@ -30,83 +47,157 @@ def tuning_windows(n: int) -> list[range]:
     return [range(s, s + length) for s in starts]
 
 
-def maximise_log_likelihood(log_likelihood: Callable[[float], float]) -> float:
-    """Jerk spectral density s [(rad or m)²/s⁵] maximising ``log_likelihood(s)``: uphill over decades
-    of s, then a parabolic step in log10 s through the best decade and its neighbours."""
-    values: dict[float, float] = {}
+def uniform_stretches(solved: np.ndarray, steps: np.ndarray) -> list[range]:
+    """Runs of consecutive solved frames one frame apart (the third differences need uniform steps)."""
+    # a stretch begins at a solved frame after an unsolved one or a gap, and ends before the next
+    begins = solved & ~np.r_[False, solved[:-1] & (np.abs(steps[1:] - 1.0) <= UNIFORM_STEP)]
+    ends = solved & ~np.r_[solved[1:] & (np.abs(steps[1:] - 1.0) <= UNIFORM_STEP), False]
+    return [range(b, e + 1) for b, e in zip(np.flatnonzero(begins), np.flatnonzero(ends), strict=True)]
 
-    def at(log_s: float) -> float:
-        if log_s not in values:
-            values[log_s] = log_likelihood(10.0**log_s)
-        return values[log_s]
 
+def first_estimate(paths: list[np.ndarray], noise: np.ndarray, dt: float) -> float | None:
+    """Closed-form s [(rad or m)²/s⁵] from the third differences of Gauss–Newton paths.
+
+    Args:
+        paths: per stretch of uniform solved frames, its rows (frames, d) of ``tangent_path``
+            (whose third differences are the configuration's, to first order).
+        noise: the Gauss–Newton variance r_i of each local coordinate (d,) [rad² or m²].
+        dt: frame time [s].
+
+    For the motion model, Var Δ³_L q_i = s (LΔt)⁵ 11/20 + 20 r_i. Each coordinate gives
+    s_i = (V_i − 20 r_i) / ((LΔt)⁵ 11/20) at the first lag L of ``START_LAGS`` where V_i − 20 r_i
+    reaches 20 r_i (the motion as large as the noise); the estimate is their geometric mean. None
+    when no coordinate gets there.
+    """
+    found = np.zeros(len(noise), dtype=bool)
+    logs = []
+    for lag in START_LAGS:
+        third = [x[3 * lag :] - 3 * x[2 * lag : -lag] + 3 * x[lag : -2 * lag] - x[: -3 * lag]
+                 for x in paths if len(x) > 3 * lag]
+        if not third:
+            break
+        motion = np.mean(np.concatenate(third) ** 2, axis=0) - NOISE_THIRD_DIFFERENCE * noise
+        now = ~found & (noise > 0) & (motion >= NOISE_THIRD_DIFFERENCE * noise)
+        logs += list(np.log10(motion[now] / (JERK_THIRD_DIFFERENCE * (lag * dt) ** 5)))
+        found |= now
+    return 10.0 ** float(np.mean(logs)) if logs else None
+
+
+def maximise_log_likelihood(log_likelihood: Callable[[np.ndarray], np.ndarray],
+                            start: float | None) -> float:
+    """Jerk spectral density s [(rad or m)²/s⁵] maximising ``log_likelihood`` (its values for an
+    array of s): at the decade of ``start`` (``LOG_JERK_DEFAULT`` when None) and the two next to it
+    in one call, one decade further per call while the best is at an end, then the vertex of the
+    parabola in log10 s through the best and its neighbours."""
     low, high = LOG_JERK_RANGE
-    best = LOG_JERK_START
-    for direction in (1.0, -1.0):
-        while low <= best + direction <= high and at(best + direction) > at(best):
-            best += direction
-    if low < best < high:
-        y0, y1, y2 = (at(best + e) for e in (-1.0, 0.0, 1.0))
-        curvature = y0 - 2.0 * y1 + y2
-        if curvature < 0:
-            at(best + 0.5 * (y0 - y2) / curvature)
-    return 10.0 ** max(values, key=values.get)
+    best = LOG_JERK_DEFAULT if start is None else min(max(round(math.log10(start)), low), high)
+    values: dict[int, float] = {}
+    while True:
+        new = [e for e in (best - 1, best, best + 1) if low <= e <= high and e not in values]
+        values.update(zip(new, log_likelihood(10.0 ** np.array(new, dtype=float)), strict=True))
+        top = max(values, key=values.get)
+        if top == best:
+            break
+        best = top
+    if best - 1 not in values or best + 1 not in values:
+        return 10.0**best
+    y0, y1, y2 = values[best - 1], values[best], values[best + 1]
+    curvature = y0 - 2.0 * y1 + y2
+    return 10.0 ** (best + (0.5 * (y0 - y2) / curvature if curvature < 0 else 0.0))
+
+
+def tangent_path(ukf, frames: list) -> tuple[np.ndarray, list[np.ndarray | None]]:
+    """The Gauss–Newton solutions as a path in local coordinates: the running sum (n, d) of the
+    increments Bᵀ (q_b ⊖ q_a) between consecutive solved frames a < b (NaN rows where unsolved), and
+    the local basis B (nv, d) of each solved frame (the identity without loops; with loops the basis
+    where the frame is, turned to be closest to the previous one), in which its covariance is taken.
+    To first order in the increments, the filter's local coordinates along the trial."""
+    space, model = ukf.space, ukf.model
+    path = np.full((len(frames), ukf.d), np.nan)
+    bases: list[np.ndarray | None] = [None] * len(frames)
+    position, previous, basis = np.zeros(ukf.d), None, None
+    for k, gn in enumerate(frames):
+        if gn is None:
+            continue
+        basis = space.basis(space.project(gn.q)[1], basis) if space.loops else space.identity
+        if previous is not None:
+            step = pin.difference(model, previous, gn.q)
+            position = position + (step if basis is space.identity else step @ basis)
+        path[k], bases[k], previous = position, basis, gn.q
+    return path, bases
+
+
+def _start(ukf, frames: list, bases: list, values: np.ndarray, steps: tuple[float, float]
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """State (3d,) and covariance (3d, 3d) of the parabola through three frames of the path
+    (``values`` (3, d), oldest first, ``steps`` frames apart) at the newest: ``ManifoldUKF.start`` in
+    the path's coordinates."""
+    P = parabola(steps)
+    cov = sum(np.kron(np.outer(P[:, j], P[:, j]), ukf.frame_covariance(frames[j], bases[j]))
+              for j in range(3))
+    return (P @ values).ravel(), cov
 
 
 @functools.lru_cache(maxsize=64)
-def _motion(steps: float, d: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Transition (3d, 3d) of ``steps`` frames in per-frame rates, and its process noise × ``scale``."""
+def _motion(steps: float, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """Transition (3d, 3d) of ``steps`` frames in per-frame rates, and its process noise per unit of
+    s (steps Δt)⁵."""
     r = steps
     F = np.kron(np.array([[1.0, r, 0.5 * r * r], [0.0, 1.0, r], [0.0, 0.0, 1.0]]), np.eye(d))
     per_frame = np.array([1.0, 1 / r, 1 / r**2])
-    return F, scale * np.kron(JERK_COVARIANCE * np.outer(per_frame, per_frame), np.eye(d))
+    return F, np.kron(JERK_COVARIANCE * np.outer(per_frame, per_frame), np.eye(d))
 
 
-def linearised_log_likelihood(ukf, frames: list, steps: np.ndarray, jerk_density: float) -> float:
-    """Innovation log-likelihood of s = ``jerk_density`` for a linearised Kalman filter of the motion
-    model on one window of Gauss–Newton solutions (no sigma points): the mean moves with
-    ``pin.integrate`` and is corrected with ``pin.difference`` as in the unscented filter, the
-    covariance propagates with the linear motion model (identity Jacobians of the retraction).
+def linearised_log_likelihood(ukf, frames: list, path: np.ndarray, bases: list,
+                              steps: np.ndarray, jerk_densities: np.ndarray) -> np.ndarray:
+    """Innovation log-likelihood of each s of ``jerk_densities`` (k,) for the linear Kalman filter of
+    the motion model with the Gauss–Newton solutions of one window as the measurements, in the
+    coordinates of their ``tangent_path`` (no sigma points, no retraction: the unscented filter's
+    likelihood to first order); the k filters run side by side, their predictions as one stack.
 
     Args:
-        ukf: the filter (``ukf.ManifoldUKF``): its manifold, frame time and Gauss–Newton covariances.
+        ukf: the filter (``ukf.ManifoldUKF``): its frame time and Gauss–Newton covariances.
         frames: the window's Gauss–Newton solutions (``ukf.GNFrame``, None where unsolved).
+        path, bases: their rows of ``tangent_path``.
         steps: each frame's distance to the previous one in frames of Δt (len(frames),).
-        jerk_density: s [(rad or m)²/s⁵].
+        jerk_densities: s [(rad or m)²/s⁵] (k,).
 
-    Starts, like the filter, from the parabola through the first three solved frames.
+    Starts, like the filter, from the parabola through the first three solved frames. A frame whose
+    innovation covariance is not positive definite (in one of the filters) is left out.
     """
-    n, d, space = len(frames), ukf.d, ukf.space
+    n, d = len(frames), ukf.d
+    densities = np.asarray(jerk_densities, dtype=float)
+    total = np.zeros(len(densities))
     start = next((k for k in range(2, n) if all(f is not None for f in frames[k - 2 : k + 1])), None)
     if start is None:
-        return 0.0
-    est = ukf.start(frames[start - 2 : start + 1], (steps[start - 1], steps[start]))
-    q, basis, P = est.q, est.basis, est.cov
-    rates = est.rates @ basis  # (2, d) local
-    total = 0.0
-    log_2pi = np.log(2.0 * np.pi)
+        return total
+    x, P = _start(ukf, frames[start - 2 : start + 1], bases[start - 2 : start + 1],
+                  path[start - 2 : start + 1], (steps[start - 1], steps[start]))
+    x = np.repeat(x[None], len(densities), axis=0)  # (k, 3d)
+    P = np.repeat(P[None], len(densities), axis=0)  # (k, 3d, 3d)
+    F1, unit = _motion(1.0, d)
+    uniform = (densities * ukf.dt**5)[:, None, None] * unit
+    constant = d * math.log(2.0 * math.pi)
     identity = np.eye(d)
     for k in range(start + 1, n):
         r = float(steps[k])
-        F, noise = _motion(r, d, jerk_density * (r * ukf.dt) ** 5)
-        q = space.move(q, basis @ (r * rates[0] + 0.5 * r * r * rates[1]))
-        rates = np.array([rates[0] + r * rates[1], rates[1]])
-        # F P Fᵀ; for a uniform step (the common case) by block additions
-        P = (transition_rows(transition_rows(P).T) if r == 1.0 else F @ P @ F.T) + noise
+        if r == 1.0:  # F P Fᵀ by block additions
+            x = x @ F1.T
+            P = transition_rows(transition_rows(P).swapaxes(-1, -2)) + uniform
+        else:
+            F, noise = _motion(r, d)
+            x = x @ F.T
+            P = F @ P @ F.T + (densities * (r * ukf.dt) ** 5)[:, None, None] * noise
         gn = frames[k]
         if gn is None:
             continue
-        if space.loops:  # the local basis where the frame is, turned to be closest to the old one
-            new = space.basis(space.project(q)[1], basis)
-            rates = rates @ (basis.T @ new)
-            basis = new
-        S = P[:d, :d] + ukf.frame_covariance(gn, basis)
-        innovation = space.local(q, gn.q) @ basis
+        R = ukf.frame_covariance(gn, bases[k])
         try:
-            correction, P, nis, log_det = kalman(P, identity, innovation, S)
+            updates = [kalman(P[i], identity, path[k] - x[i, :d], P[i, :d, :d] + R)
+                       for i in range(len(densities))]
         except np.linalg.LinAlgError:
             continue
-        q = space.move(q, basis @ correction[:d])
-        rates = rates + correction[d:].reshape(2, d)
-        total += -0.5 * (nis + log_det + d * log_2pi)
-    return float(total)
+        for i, (correction, P[i], nis, log_det) in enumerate(updates):
+            x[i] += correction
+            total[i] -= 0.5 * (nis + log_det + constant)
+    return total

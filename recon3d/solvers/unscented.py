@@ -65,15 +65,16 @@ def kalman(
     the correction K·innovation, the corrected covariance cov − K S Kᵀ, the normalised innovation
     squared and log det S (K = cov[:, :k] · sensitivity · S⁻¹)."""
     chol = cholesky(S)
-    W = solve_lower(chol, np.column_stack([sensitivity.T, innovation]))
-    whitened, white = W[:, :-1], W[:, -1]
-    left = cov[:, : len(sensitivity)]
-    return (
-        left @ (whitened.T @ white),
-        cov - left @ (whitened.T @ whitened) @ left.T,
-        float(white @ white),
-        2.0 * float(np.log(np.diag(chol)).sum()),
-    )
+    k = len(sensitivity)
+    B = np.empty((len(S), k + 1))
+    B[:, :k] = sensitivity.T
+    B[:, k] = innovation
+    W = solve_lower(chol, B)  # L⁻¹ [Hᵀ… | ν]: the whitened sensitivity and innovation
+    M = W.T @ W  # [[H S⁻¹ Hᵀ, H S⁻¹ ν], [·, νᵀ S⁻¹ ν]]
+    left = cov[:, :k]
+    G = left @ M[:k]  # [cov[:, :k] H S⁻¹ Hᵀ | the correction]
+    return (G[:, k], cov - G[:, :k] @ left.T, float(M[k, k]),
+            2.0 * float(np.log(chol.diagonal()).sum()))
 
 
 def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
