@@ -87,7 +87,8 @@ def test_standard_deviations_are_calibrated(walk) -> None:
 
 def test_noise_levels_from_the_trial(walk) -> None:
     """σ comes from the Gauss–Newton residuals within a factor 1.5 of the truth (here within 3 %),
-    and the chosen process noise beats a third and three times its value in likelihood."""
+    and the chosen process noise beats a third and three times its value in the likelihood it is
+    chosen by and in the unscented filter's own innovation likelihood."""
     r = walk.result
     assert r.marker_noise_estimated and r.process_noise_estimated and r.noise_estimated
     assert 1 / 1.5 <= r.marker_noise_m / walk.sigma <= 1.5
@@ -95,6 +96,8 @@ def test_noise_levels_from_the_trial(walk) -> None:
     filt = TrialFilter(walk.kin, walk.positions, walk.kin.marker_map.weights, RATE, walk.gn,
                        r.marker_noise_m, walk.kin.nv)
     best, third, thrice = filt.tuning_log_likelihood(r.process_noise * np.array([1.0, 1 / 3, 3.0]))
+    assert best > third and best > thrice
+    best, third, thrice = (filt.run(s).log_likelihood for s in r.process_noise * np.array([1, 1 / 3, 3]))
     assert best > third and best > thrice
 
 

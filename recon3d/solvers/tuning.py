@@ -17,8 +17,7 @@ from collections.abc import Callable
 import numpy as np
 import pinocchio as pin
 
-from .motion import JERK_COVARIANCE, parabola, transition_rows
-from .unscented import kalman
+from .motion import JERK_COVARIANCE, parabola
 
 # Third differences over a lag of L frames, Δ³_L q = q_{3L} − 3 q_{2L} + 3 q_L − q_0, of the motion
 # model's q plus white noise of variance r: Var = s (LΔt)⁵ · 11/20 + 20 r. 11/20 = ∫ M₃² (M₃ the
@@ -127,25 +126,14 @@ def tangent_path(ukf, frames: list) -> tuple[np.ndarray, list[np.ndarray | None]
     return path, bases
 
 
-def _start(ukf, frames: list, bases: list, values: np.ndarray, steps: tuple[float, float]
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """State (3d,) and covariance (3d, 3d) of the parabola through three frames of the path
-    (``values`` (3, d), oldest first, ``steps`` frames apart) at the newest: ``ManifoldUKF.start`` in
-    the path's coordinates."""
-    P = parabola(steps)
-    cov = sum(np.kron(np.outer(P[:, j], P[:, j]), ukf.frame_covariance(frames[j], bases[j]))
-              for j in range(3))
-    return (P @ values).ravel(), cov
-
-
 @functools.lru_cache(maxsize=64)
-def _motion(steps: float, d: int) -> tuple[np.ndarray, np.ndarray]:
-    """Transition (3d, 3d) of ``steps`` frames in per-frame rates, and its process noise per unit of
-    s (steps Δt)⁵."""
+def _motion(steps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Transition (3, 3) of one coordinate's (q, ν, α) over ``steps`` frames in per-frame rates, and
+    its process noise per unit of s (steps Δt)⁵."""
     r = steps
-    F = np.kron(np.array([[1.0, r, 0.5 * r * r], [0.0, 1.0, r], [0.0, 0.0, 1.0]]), np.eye(d))
+    F = np.array([[1.0, r, 0.5 * r * r], [0.0, 1.0, r], [0.0, 0.0, 1.0]])
     per_frame = np.array([1.0, 1 / r, 1 / r**2])
-    return F, np.kron(JERK_COVARIANCE * np.outer(per_frame, per_frame), np.eye(d))
+    return F, JERK_COVARIANCE * np.outer(per_frame, per_frame)
 
 
 def linearised_log_likelihood(ukf, frames: list, path: np.ndarray, bases: list,
@@ -153,7 +141,13 @@ def linearised_log_likelihood(ukf, frames: list, path: np.ndarray, bases: list,
     """Innovation log-likelihood of each s of ``jerk_densities`` (k,) for the linear Kalman filter of
     the motion model with the Gauss–Newton solutions of one window as the measurements, in the
     coordinates of their ``tangent_path`` (no sigma points, no retraction: the unscented filter's
-    likelihood to first order); the k filters run side by side, their predictions as one stack.
+    likelihood to first order).
+
+    F = F₃ ⊗ I and Q = s Q₃ ⊗ I are the same for every direction of the local coordinates, so in the
+    eigenvectors V of the window's mean Gauss–Newton covariance the filter falls apart into one
+    three-state filter per direction and s, measured with the variance diag(Vᵀ R_k V) of each frame
+    (the off-diagonal terms of Vᵀ R_k V, which vanish on average over the window, are left out). All
+    k·d of them run side by side as arrays.
 
     Args:
         ukf: the filter (``ukf.ManifoldUKF``): its frame time and Gauss–Newton covariances.
@@ -162,42 +156,40 @@ def linearised_log_likelihood(ukf, frames: list, path: np.ndarray, bases: list,
         steps: each frame's distance to the previous one in frames of Δt (len(frames),).
         jerk_densities: s [(rad or m)²/s⁵] (k,).
 
-    Starts, like the filter, from the parabola through the first three solved frames. A frame whose
-    innovation covariance is not positive definite (in one of the filters) is left out.
+    Starts, like the filter, from the parabola through the first three solved frames.
     """
     n, d = len(frames), ukf.d
     densities = np.asarray(jerk_densities, dtype=float)
-    total = np.zeros(len(densities))
-    start = next((k for k in range(2, n) if all(f is not None for f in frames[k - 2 : k + 1])), None)
+    k = len(densities)
+    solved = [j for j in range(n) if frames[j] is not None]
+    start = next((j for j in range(2, n) if all(f is not None for f in frames[j - 2 : j + 1])), None)
     if start is None:
-        return total
-    x, P = _start(ukf, frames[start - 2 : start + 1], bases[start - 2 : start + 1],
-                  path[start - 2 : start + 1], (steps[start - 1], steps[start]))
-    x = np.repeat(x[None], len(densities), axis=0)  # (k, 3d)
-    P = np.repeat(P[None], len(densities), axis=0)  # (k, 3d, 3d)
-    F1, unit = _motion(1.0, d)
-    uniform = (densities * ukf.dt**5)[:, None, None] * unit
-    constant = d * math.log(2.0 * math.pi)
-    identity = np.eye(d)
-    for k in range(start + 1, n):
-        r = float(steps[k])
-        if r == 1.0:  # F P Fᵀ by block additions
-            x = x @ F1.T
-            P = transition_rows(transition_rows(P).swapaxes(-1, -2)) + uniform
-        else:
-            F, noise = _motion(r, d)
-            x = x @ F.T
-            P = F @ P @ F.T + (densities * (r * ukf.dt) ** 5)[:, None, None] * noise
-        gn = frames[k]
-        if gn is None:
+        return np.zeros(k)
+    covariances = {j: ukf.frame_covariance(frames[j], bases[j]) for j in solved}
+    V = np.linalg.eigh(sum(covariances.values()) / len(covariances))[1]
+    # per filter (s-major, k·d of them): the measurement and its variance at each solved frame
+    z = {j: np.tile(path[j] @ V, k) for j in solved}
+    variance = {j: np.tile(np.einsum("ij,ij->j", V, covariances[j] @ V), k) for j in solved}
+    density = np.repeat(densities, d)[:, None, None]
+    # the parabola through the first three frames (ManifoldUKF.start, one direction at a time)
+    weights = parabola((steps[start - 1], steps[start]))
+    x = np.column_stack([z[j] for j in range(start - 2, start + 1)]) @ weights.T  # (k·d, 3)
+    P = np.einsum("aj,bj,ij->iab", weights, weights,
+                  np.column_stack([variance[j] for j in range(start - 2, start + 1)]))
+    total = np.zeros(k * d)
+    uniform = _motion(1.0)
+    for j in range(start + 1, n):
+        r = float(steps[j])
+        F, noise = uniform if r == 1.0 else _motion(r)
+        x = x @ F.T
+        P = F @ P @ F.T + (density * (r * ukf.dt) ** 5) * noise
+        if frames[j] is None:
             continue
-        R = ukf.frame_covariance(gn, bases[k])
-        try:
-            updates = [kalman(P[i], identity, path[k] - x[i, :d], P[i, :d, :d] + R)
-                       for i in range(len(densities))]
-        except np.linalg.LinAlgError:
-            continue
-        for i, (correction, P[i], nis, log_det) in enumerate(updates):
-            x[i] += correction
-            total[i] -= 0.5 * (nis + log_det + constant)
-    return total
+        S = P[:, 0, 0] + variance[j]
+        innovation = z[j] - x[:, 0]
+        gain = P[:, :, 0] / S[:, None]
+        x = x + gain * innovation[:, None]
+        P = P - gain[:, :, None] * P[:, None, 0, :]
+        total -= innovation**2 / S + np.log(S)
+    return 0.5 * total.reshape(k, d).sum(axis=1) - 0.5 * len(solved[solved.index(start) + 1 :]) * d * \
+        math.log(2.0 * math.pi)
