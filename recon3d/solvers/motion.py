@@ -36,10 +36,7 @@ def parabola(steps: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
 
 def plus_minus(M: np.ndarray) -> np.ndarray:
     """[M; −M] (2k, n) of M (k, n)."""
-    out = np.empty((2 * len(M), *M.shape[1:]))
-    out[: len(M)] = M
-    np.negative(M, out=out[len(M) :])
-    return out
+    return np.concatenate((M, -M))
 
 
 def rate_scale(steps: float, dimension: int) -> tuple[np.ndarray, np.ndarray]:

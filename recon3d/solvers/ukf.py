@@ -126,6 +126,7 @@ class ManifoldUKF:
         self._variance = marker_noise**2 / np.where(self.weights > 0, self.weights, 1.0)
         self._identity = np.eye(dimension)
         self._variance3 = np.repeat(self._variance[:, None], 3, axis=1)
+        self._variance_rows = self._variance3.ravel()
         self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
         self.max_gated = max(2, kin.n_markers // 4)
         # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
@@ -214,7 +215,8 @@ class ManifoldUKF:
             mean = space.move(est.q, drift)
         mean, ev = space.project(mean)
         basis = space.basis(ev, est.basis)
-        rates = np.array([nu + alpha, alpha])
+        rates = est.rates.copy()
+        rates[0] += alpha
         rotation = None
         if space.loops:
             rotation = basis.T @ est.basis  # the old local rate coordinates in the new basis
@@ -262,9 +264,12 @@ class ManifoldUKF:
         d, space, P = self.d, self.space, pred.cov
         chol = cholesky(P[:d, :d])
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
-        Z = space.markers_around(pred.q, plus_minus(dq))[:, visible].reshape(2 * d + 1, -1)
-        variance = self._variance3[visible].ravel()
-        measured = z[visible].ravel()
+        Z = space.markers_around(pred.q, plus_minus(dq))
+        if visible.all():  # the common case: no copies
+            Z, variance, measured = Z.reshape(2 * d + 1, -1), self._variance_rows, z.ravel()
+        else:
+            Z = Z[:, visible].reshape(2 * d + 1, -1)
+            variance, measured = self._variance3[visible].ravel(), z[visible].ravel()
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
             q_index, values, weights = self.kin.task_targets
             steps = np.vstack([np.zeros(len(values)), dq[:, self.kin.task_v], -dq[:, self.kin.task_v]])
@@ -272,14 +277,16 @@ class ManifoldUKF:
             variance = np.r_[variance, self.sigma**2 / weights]
             measured = np.r_[measured, values]
         dZ = Z[1:] - Z[0]
-        curvature = (dZ[:d] + dZ[d:]) ** 2 @ (0.25 / variance)  # per sigma axis
-        if gn is not None and curvature.max() > CURVATURE_LIMIT:
-            return (*self.gn_update(pred, gn), [])
-        z_mean, S, sensitivity = measurement_moments(Z, chol, variance)
+        if gn is not None:
+            second = dZ[:d] + dZ[d:]  # twice the second-order term along each sigma axis
+            second *= second
+            if (second @ (1.0 / variance)).max() > 4.0 * CURVATURE_LIMIT:
+                return (*self.gn_update(pred, gn), [])
+        z_mean, S, sensitivity = measurement_moments(Z, chol, variance, dZ)
         innovation = measured - z_mean
         gated: list[tuple[int, float, float]] = []
         if self.gate_threshold is not None:
-            keep, gated = self._gate(S, innovation, np.flatnonzero(visible))
+            keep, gated = self._gate(S, innovation, visible)
             if keep is not None:
                 S, sensitivity, innovation = S[np.ix_(keep, keep)], sensitivity[:, keep], innovation[keep]
         correction, cov, nis, log_det = kalman(P, sensitivity, innovation, S)
@@ -287,17 +294,19 @@ class ManifoldUKF:
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis, rows, log_likelihood, gated
 
-    def _gate(self, S: np.ndarray, innovation: np.ndarray, markers: np.ndarray
+    def _gate(self, S: np.ndarray, innovation: np.ndarray, visible: np.ndarray
               ) -> tuple[np.ndarray | None, list[tuple[int, float, float]]]:
-        """Innovation gate per marker: χ² of its 3-D innovation ν_i against its block S_ii of the
-        predicted innovation covariance. Returns the measurement rows to keep (None to keep all:
-        none above K², or more than ``max_gated`` markers above it, when the frame as a whole is
-        implausible and the restart test decides) and the markers kept out."""
-        m = len(markers)  # the marker rows come first; coordinate-task rows are never gated
+        """Innovation gate per marker of the ``visible`` (m,) ones: χ² of its 3-D innovation ν_i
+        against its block S_ii of the predicted innovation covariance. Returns the measurement rows
+        to keep (None to keep all: none above K², or more than ``max_gated`` markers above it, when
+        the frame as a whole is implausible and the restart test decides) and the markers kept out."""
+        variance = self._variance[visible]
+        m = len(variance)  # the marker rows come first; coordinate-task rows are never gated
         nu = innovation[: 3 * m].reshape(m, 3)
         # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
-        if np.max(np.einsum("ij,ij->i", nu, nu) / self._variance[markers]) <= self.gate_threshold:
+        if (np.einsum("ij,ij->i", nu, nu) / variance).max() <= self.gate_threshold:
             return None, []
+        markers = np.flatnonzero(visible)
         blocks = S[: 3 * m, : 3 * m].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :]
         t = np.einsum("ij,ij->i", nu, np.linalg.solve(blocks, nu[:, :, None])[:, :, 0])
         out = t > self.gate_threshold

@@ -77,7 +77,8 @@ def kalman(
             2.0 * float(np.log(chol.diagonal()).sum()))
 
 
-def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
+def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray,
+                        deviations: np.ndarray | None = None
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Moments of a measurement h(x) from its values at the sigma points x̂, x̂ ± SPREAD·L_i.
 
@@ -86,6 +87,7 @@ def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
         chol: the lower Cholesky factor L (k, k) of the covariance of the coordinates the points
             moved along.
         variance: measurement noise variance per row (rows,).
+        deviations: Z[1:] − Z[0] if already computed.
 
     Returns:
         The predicted mean (rows,), the innovation covariance S (rows, rows) and the sensitivity
@@ -93,7 +95,7 @@ def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray
         covariance P[:, :k] Hᵀ.
     """
     k = len(chol)
-    dZ = Z[1:] - Z[0]
+    dZ = Z[1:] - Z[0] if deviations is None else deviations
     z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
     S = dZ.T @ dZ
     S *= POINT_WEIGHT
@@ -114,7 +116,7 @@ def manifold_mean(
         step = weights @ dev
         mean = pin.integrate(model, mean, step)
         dev -= step
-        if np.max(np.abs(step)) <= MEAN_TOLERANCE * np.max(np.abs(dev)):
+        if abs(step).max() <= MEAN_TOLERANCE * abs(dev).max():
             break
     return mean, dev
 
