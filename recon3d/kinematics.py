@@ -145,12 +145,14 @@ class Kinematics:
         forward-kinematics call per configuration, the point transforms batched."""
         m, model, data, fk = self.n_markers, self.model, self.data, pin.forwardKinematics
         if self._placement_rows is not None:
-            rows = self._placement_rows[self._joint_index]
-            T = np.empty((len(Q), *rows.shape))
+            rows = self._placement_rows[self._joint_index].reshape(-1, 3)
+            T = np.empty((len(rows), len(Q), 3))  # every configuration's placements side by side
             for k, q in enumerate(Q):
                 fk(model, data, q)
-                T[k] = rows
-            return self._homogeneous_local[:m] @ T.reshape(len(Q), -1, 3)
+                T[:, k] = rows
+            # one matrix product for all configurations, (m, k, 3) seen as (k, m, 3)
+            return (self._homogeneous_local[:m] @ T.reshape(len(rows), -1)).reshape(m, len(Q), 3
+                                                                                 ).transpose(1, 0, 2)
         T = np.empty((len(Q), len(self._joints), 4, 4))
         for k, q in enumerate(Q):
             pin.forwardKinematics(self.model, self.data, q)
