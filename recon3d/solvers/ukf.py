@@ -141,9 +141,19 @@ class ManifoldUKF:
         self._curved_rows[np.arange(c), curved] = 1.0
         self._curved_rows[c + np.arange(c), dimension + curved] = 1.0
         self._curved_rows[c + np.arange(c), 2 * dimension + curved] = 0.5
-        # SPREAD × the curved columns of the local basis when it is constant (no loops)
-        self._along = None if self.space.loops else SPREAD * np.eye(kin.nv)[:, curved]
+        # SPREAD × the curved columns of the local basis, for the q step and the drift's step
+        # (``_spread_along``), when the basis is constant (no loops); which points move q
+        self._along = None if self.space.loops else self._spread_along(self.space.identity)
+        self._moves_q = [bool(i % (2 * c) < c) for i in range(4 * c)]
         self._mean_weights = np.r_[1.0 - 2.0 * c / 3.0, np.full(4 * c, POINT_WEIGHT)]
+
+    def _spread_along(self, basis: np.ndarray) -> np.ndarray:
+        """[[A, 0], [0, A]] (2c, 2 nv), A = SPREAD × the curved columns of ``basis``, transposed: the
+        map from y = (η_c, η_ν,c + ½η_α,c) to the q step and the drift's step of a sigma point."""
+        c, nv = len(self.curved), self.kin.nv
+        out = np.zeros((2 * c, 2 * nv))
+        out[:c, :nv] = out[c:, nv:] = SPREAD * basis[:, self.curved].T
+        return out
 
     def frame_covariance(self, gn: GNFrame, basis: np.ndarray) -> np.ndarray:
         """Gauss–Newton covariance of a frame in local coordinates (d, d)."""
@@ -196,20 +206,19 @@ class ManifoldUKF:
             TP = self._curved_rows @ P  # T P (2c, 3d)
             chol = cholesky(TP @ self._curved_rows.T)
             G = solve_lower(chol, TP)  # L⁻¹ T P: the state per unit of whitened y, transposed
-            # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points)
-            along = self._along if self._along is not None else SPREAD * est.basis[:, curved]
-            moved = chol[:c, :c].T @ along.T  # (c, nv): only the first c columns of L move q
-            moves = plus_minus(moved)
-            rated = chol[c:].T @ along.T  # (2c, nv)
-            drifts = plus_minus(rated)
+            # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points),
+            # as [the step of q | the drift's step] in tangent coordinates (only the first c
+            # columns of L move q)
+            along = self._along if self._along is not None else self._spread_along(est.basis)
+            steps = plus_minus(chol.T @ along)  # (4c, 2 nv)
+            nv = self.kin.nv
+            moves, drifts = steps[:, :nv], steps[:, nv:]
             drifts += drift
             # One projection per point (after both steps) keeps it on the loops.
             move, integrate, model, q = space.move, pin.integrate, self.model, est.q
-            points = [move(q, drift)]
-            for sign in (0, 2 * c):
-                points += [move(integrate(model, q, moves[sign // 2 + i]), drifts[sign + i])
-                           for i in range(c)]
-                points += [move(q, drifts[sign + i]) for i in range(c, 2 * c)]
+            points = [move(q, drift)] + [
+                move(integrate(model, q, step), shifted) if moving else move(q, shifted)
+                for moving, step, shifted in zip(self._moves_q, moves, drifts, strict=True)]
             mean, dev = manifold_mean(model, points, self._mean_weights)
         else:
             mean = space.move(est.q, drift)
