@@ -36,7 +36,7 @@ ANGLE_COLUMNS = [2, 5]
 CRANK, COUPLER = 0.2, 0.5  # [m], as in models/crank_slider.urdf and its map
 URDF = models_dir() / "crank_slider.urdf"
 # White-jerk spectral density of the UKF [(rad or m)²/s⁵]: run_filter's innovation-likelihood search
-# picks 9.3e2 on the test trial; fixed here because the search costs about 20 filter passes.
+# picks 6.0e2 on the test trial; fixed here so that these tests do not depend on the search.
 PROCESS_NOISE = 1e3
 SETTLING_WINDOW = 0.5  # [s]
 MAX_SETTLING = 1.0  # [s], one crank turn
