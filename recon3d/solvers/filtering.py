@@ -22,6 +22,7 @@ from .robust import OUTLIER_SIGMA, Outlier
 from .smoother import ForwardTrack, extend_backwards, smooth_track, smoother_gain, tangent_std
 from .tuning import (
     first_estimate,
+    first_estimate_frames,
     linearised_log_likelihood,
     maximise_log_likelihood,
     tangent_path,
@@ -207,32 +208,32 @@ class TrialFilter:
             out.log_likelihood = forward.log_likelihood
 
     @functools.cached_property
-    def _path(self) -> tuple[np.ndarray, list]:
-        """The Gauss–Newton solutions' ``tuning.tangent_path``."""
-        return tangent_path(self.ukf, self.frames)
+    def _windows(self) -> list[tuple[range, np.ndarray, list]]:
+        """The tuning windows (``tuning.tuning_windows``) with their ``tuning.tangent_path``."""
+        return [(w, *tangent_path(self.ukf, self.frames[w.start : w.stop]))
+                for w in tuning_windows(len(self.frames))]
 
     @one_blas_thread
     def tuning_log_likelihood(self, jerk_densities: np.ndarray) -> np.ndarray:
-        """Innovation log-likelihood of each s of ``jerk_densities`` (k,) on the windows of
-        ``tuning.tuning_windows``, the Gauss–Newton solutions as measurements
-        (``tuning.linearised_log_likelihood``)."""
-        path, bases = self._path
-        return sum(linearised_log_likelihood(self.ukf, self.frames[w.start : w.stop],
-                                             path[w.start : w.stop], bases[w.start : w.stop],
+        """Innovation log-likelihood of each s of ``jerk_densities`` (k,) on the tuning windows, the
+        Gauss–Newton solutions as measurements (``tuning.linearised_log_likelihood``)."""
+        return sum(linearised_log_likelihood(self.ukf, self.frames[w.start : w.stop], path, bases,
                                              self.steps[w.start : w.stop], jerk_densities)
-                   for w in tuning_windows(len(self.positions)))
+                   for w, path, bases in self._windows)
 
     def first_process_noise(self) -> float | None:
-        """Closed-form s [(rad or m)²/s⁵] from the third differences of the Gauss–Newton path
-        (``tuning.first_estimate``), with their mean variance over the tuning windows."""
+        """Closed-form s [(rad or m)²/s⁵] from the third differences of the Gauss–Newton path over
+        ``tuning.first_estimate_frames`` (``tuning.first_estimate``), with the mean Gauss–Newton
+        variance over the tuning windows."""
         ukf, frames = self.ukf, self.frames
-        path, bases = self._path
-        noise = np.mean([np.diag(ukf.frame_covariance(frames[k], bases[k]))
-                         for w in tuning_windows(len(frames)) for k in w if frames[k] is not None],
-                        axis=0)
-        solved = np.array([f is not None for f in frames])
-        return first_estimate([path[s.start : s.stop] for s in uniform_stretches(solved, self.steps)],
-                              noise, ukf.dt)
+        noise = np.mean([np.diag(ukf.frame_covariance(frames[w.start + j], basis))
+                         for w, _, bases in self._windows for j, basis in enumerate(bases)
+                         if basis is not None], axis=0)
+        span = first_estimate_frames(len(frames))
+        path = tangent_path(ukf, frames[span.start : span.stop])[0]
+        solved = np.array([f is not None for f in frames[span.start : span.stop]])
+        stretches = uniform_stretches(solved, self.steps[span.start : span.stop])
+        return first_estimate([path[s.start : s.stop] for s in stretches], noise, ukf.dt)
 
     def choose_process_noise(self) -> float:
         """Jerk spectral density s [(rad or m)²/s⁵] maximising ``tuning_log_likelihood``, the search

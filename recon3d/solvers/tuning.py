@@ -34,6 +34,7 @@ LOG_JERK_RANGE = (-3, 9)
 LOG_JERK_DEFAULT = 3  # the start when the third differences show no motion above the noise
 TUNING_FRAMES = 300  # frames used to choose s, in TUNING_WINDOWS windows spread over the trial
 TUNING_WINDOWS = 3
+FIRST_ESTIMATE_FRAMES = 3000  # the closed-form start reads at most this many frames, mid-trial
 UNIFORM_STEP = 1e-6  # steps within this of one frame count as uniform
 
 
@@ -44,6 +45,12 @@ def tuning_windows(n: int) -> list[range]:
     length = TUNING_FRAMES // TUNING_WINDOWS
     starts = np.linspace(0, n - length, TUNING_WINDOWS).astype(int)
     return [range(s, s + length) for s in starts]
+
+
+def first_estimate_frames(n: int) -> range:
+    """The frames the closed-form start reads: at most ``FIRST_ESTIMATE_FRAMES`` in the middle."""
+    begin = max(n - FIRST_ESTIMATE_FRAMES, 0) // 2
+    return range(begin, min(begin + FIRST_ESTIMATE_FRAMES, n))
 
 
 def uniform_stretches(solved: np.ndarray, steps: np.ndarray) -> list[range]:
@@ -110,7 +117,7 @@ def tangent_path(ukf, frames: list) -> tuple[np.ndarray, list[np.ndarray | None]
     increments Bᵀ (q_b ⊖ q_a) between consecutive solved frames a < b (NaN rows where unsolved), and
     the local basis B (nv, d) of each solved frame (the identity without loops; with loops the basis
     where the frame is, turned to be closest to the previous one), in which its covariance is taken.
-    To first order in the increments, the filter's local coordinates along the trial."""
+    To first order in the increments, the filter's local coordinates along the frames."""
     space, model = ukf.space, ukf.model
     path = np.full((len(frames), ukf.d), np.nan)
     bases: list[np.ndarray | None] = [None] * len(frames)
@@ -152,7 +159,7 @@ def linearised_log_likelihood(ukf, frames: list, path: np.ndarray, bases: list,
     Args:
         ukf: the filter (``ukf.ManifoldUKF``): its frame time and Gauss–Newton covariances.
         frames: the window's Gauss–Newton solutions (``ukf.GNFrame``, None where unsolved).
-        path, bases: their rows of ``tangent_path``.
+        path, bases: their ``tangent_path``.
         steps: each frame's distance to the previous one in frames of Δt (len(frames),).
         jerk_densities: s [(rad or m)²/s⁵] (k,).
 
@@ -165,31 +172,40 @@ def linearised_log_likelihood(ukf, frames: list, path: np.ndarray, bases: list,
     start = next((j for j in range(2, n) if all(f is not None for f in frames[j - 2 : j + 1])), None)
     if start is None:
         return np.zeros(k)
-    covariances = {j: ukf.frame_covariance(frames[j], bases[j]) for j in solved}
-    V = np.linalg.eigh(sum(covariances.values()) / len(covariances))[1]
-    # per filter (s-major, k·d of them): the measurement and its variance at each solved frame
-    z = {j: np.tile(path[j] @ V, k) for j in solved}
-    variance = {j: np.tile(np.einsum("ij,ij->j", V, covariances[j] @ V), k) for j in solved}
-    density = np.repeat(densities, d)[:, None, None]
-    # the parabola through the first three frames (ManifoldUKF.start, one direction at a time)
+    covariances = np.array([ukf.frame_covariance(frames[j], bases[j]) for j in solved])
+    V = np.linalg.eigh(covariances.mean(axis=0))[1]
+    # per solved frame and filter (s-major, k·d of them): the measurement and its variance
+    row = np.full(n, -1)
+    row[solved] = np.arange(len(solved))
+    z = np.tile(path[solved] @ V, k)
+    variance = np.tile(np.einsum("ji,sjk,ki->si", V, covariances, V), k)
+    density = np.repeat(densities, d)
+    # the parabola through the first three frames (ManifoldUKF.start, one direction at a time);
+    # state (3, k·d) and covariance (3, 3, k·d), the filters along the last axis
     weights = parabola((steps[start - 1], steps[start]))
-    x = np.column_stack([z[j] for j in range(start - 2, start + 1)]) @ weights.T  # (k·d, 3)
-    P = np.einsum("aj,bj,ij->iab", weights, weights,
-                  np.column_stack([variance[j] for j in range(start - 2, start + 1)]))
+    first = row[start - 2 : start + 1]
+    x = weights @ z[first]
+    P = np.einsum("aj,bj,ji->abi", weights, weights, variance[first])
     total = np.zeros(k * d)
     uniform = _motion(1.0)
+    uniform_noise = uniform[1][:, :, None] * (density * ukf.dt**5)
+    filters = len(density)
     for j in range(start + 1, n):
         r = float(steps[j])
         F, noise = uniform if r == 1.0 else _motion(r)
-        x = x @ F.T
-        P = F @ P @ F.T + (density * (r * ukf.dt) ** 5) * noise
-        if frames[j] is None:
+        x = F @ x
+        # F P Fᵀ = F (F P)ᵀ for a symmetric P, each product one matrix product for all filters
+        FP = (F @ P.reshape(3, -1)).reshape(3, 3, filters)
+        P = (F @ FP.transpose(1, 0, 2).reshape(3, -1)).reshape(3, 3, filters)
+        P += uniform_noise if r == 1.0 else noise[:, :, None] * (density * (r * ukf.dt) ** 5)
+        i = row[j]
+        if i < 0:
             continue
-        S = P[:, 0, 0] + variance[j]
-        innovation = z[j] - x[:, 0]
-        gain = P[:, :, 0] / S[:, None]
-        x = x + gain * innovation[:, None]
-        P = P - gain[:, :, None] * P[:, None, 0, :]
+        S = P[0, 0] + variance[i]
+        innovation = z[i] - x[0]
+        gain = P[:, 0] / S
+        x += gain * innovation
+        P -= gain[:, None] * P[0]
         total -= innovation**2 / S + np.log(S)
     return 0.5 * total.reshape(k, d).sum(axis=1) - 0.5 * len(solved[solved.index(start) + 1 :]) * d * \
         math.log(2.0 * math.pi)
