@@ -127,6 +127,7 @@ class ManifoldUKF:
         self._identity = np.eye(dimension)
         self._variance3 = np.repeat(self._variance[:, None], 3, axis=1)
         self._variance_rows = self._variance3.ravel()
+        self._precision_rows = 1.0 / self._variance_rows
         self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
         self.max_gated = max(2, kin.n_markers // 4)
         # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
@@ -276,20 +277,24 @@ class ManifoldUKF:
         Z = space.markers_around(pred.q, plus_minus(dq))
         if visible.all():  # the common case: no copies
             Z, variance, measured = Z.reshape(2 * d + 1, -1), self._variance_rows, z.ravel()
+            precision = self._precision_rows
         else:
             Z = Z[:, visible].reshape(2 * d + 1, -1)
             variance, measured = self._variance3[visible].ravel(), z[visible].ravel()
+            precision = None
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
             q_index, values, weights = self.kin.task_targets
             steps = np.vstack([np.zeros(len(values)), dq[:, self.kin.task_v], -dq[:, self.kin.task_v]])
             Z = np.hstack([Z, pred.q[q_index] + steps])
             variance = np.r_[variance, self.sigma**2 / weights]
             measured = np.r_[measured, values]
+            precision = None
         dZ = Z[1:] - Z[0]
         if gn is not None:
             second = dZ[:d] + dZ[d:]  # twice the second-order term along each sigma axis
             second *= second
-            if (second @ (1.0 / variance)).max() > 4.0 * CURVATURE_LIMIT:
+            if (second @ (1.0 / variance if precision is None else precision)).max() > \
+                    4.0 * CURVATURE_LIMIT:
                 return (*self.gn_update(pred, gn), [])
         z_mean, S, sensitivity = measurement_moments(Z, chol, variance, dZ)
         innovation = measured - z_mean
@@ -423,7 +428,7 @@ class ForwardFilter:
             if nis > ukf.gate[rows // 3] and (restart := self._start()) is not None:
                 self.estimate, self.gap = restart, 0.0  # the restart replaces this update
                 return Step(restart, FrameStatus.CONVERGED, nan, 0, None, True)
-            outliers = tuple(Outlier(frame, *g, "filter") for g in gated)
+            outliers = tuple(Outlier(frame, *g, "filter") for g in gated) if gated else ()
             self.gap = 0.0
         else:
             self.gap += steps
