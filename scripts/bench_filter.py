@@ -6,7 +6,7 @@ the leg (60 s) and the full body (20 s), fits it with Gauss–Newton, then measu
 
 - frames/s of ``run_filter`` for ``ukf`` and ``smooth`` with both noise levels estimated from the
   trial (σ from the residuals, the process noise by the likelihood search: the default path), CPU
-  time of the process, median of ``--runs``; the noise estimation's share of it;
+  time of the process, median of ``--runs``; the noise estimation's share of the filter's wall time;
 - accuracy against the truth and the per-frame Cramér–Rao bound;
 - ``OnlineFilter.step`` latency (median, 95 %), and the part of it spent in the per-frame
   Gauss–Newton (``FrameTracker.step``);
@@ -95,9 +95,9 @@ def filter_rates(kin: Kinematics, positions: np.ndarray, gn, runs: int) -> dict:
             result = run_filter(kin, positions, kin.marker_map.weights, RATE, gn,
                                 smooth=method == "smooth")
             seconds.append(time.process_time() - cpu)
-            tuning.append(result.tuning_seconds)
+            tuning.append(result.tuning_seconds / result.solve_seconds)  # both wall time
         out[method] = {"frames_per_second": n / float(np.median(seconds)),
-                       "noise_estimation_share": float(np.median(np.array(tuning) / seconds)),
+                       "noise_estimation_share": float(np.median(tuning)),
                        "result": result}
     return out
 
