@@ -226,9 +226,12 @@ class TrialFilter:
         ``tuning.first_estimate_frames`` (``tuning.first_estimate``), with the mean Gauss–Newton
         variance over the tuning windows."""
         ukf, frames = self.ukf, self.frames
-        noise = np.mean([np.diag(ukf.frame_covariance(frames[w.start + j], basis))
-                         for w, _, bases in self._windows for j, basis in enumerate(bases)
-                         if basis is not None], axis=0)
+        variances = [np.diag(ukf.frame_covariance(frames[w.start + j], basis))
+                     for w, _, bases in self._windows for j, basis in enumerate(bases)
+                     if basis is not None]
+        if not variances:  # no solved frame in the windows
+            return None
+        noise = np.mean(variances, axis=0)
         span = first_estimate_frames(len(frames))
         path = tangent_path(ukf, frames[span.start : span.stop])[0]
         solved = np.array([f is not None for f in frames[span.start : span.stop]])
