@@ -11,11 +11,12 @@ H_ii the 3×3 diagonal block of the hat matrix A (AᵀA)⁻¹ Aᵀ of the weight
 distance between the measured marker and where the other markers put it, in units of its standard
 deviation: χ²(3) for a Gaussian sample. A marker left out is tested the same way with I₃ + H_ii (its
 predicted residual). The worst marker above K² (K = ``outlier_sigma``) is left out and the frame
-solved again from the same start, while the frame stays observable; when the two worst both exceed
+solved again from the same start (from the fit itself when t < ``MARGINAL`` · K², a sample that
+barely moved it), while the frame stays observable; when the two worst both exceed
 K², their labels are exchanged first and the exchange kept if both then fit. A frame that does not
 converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
-carry over to the next frame, where they are tested again: a left-out marker that fits is taken
-back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
+(but the marginal ones) carry over to the next frame, where they are tested again: a left-out
+marker that fits is taken back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit (or when a
 frame cannot be solved with them). A frame whose fit, with markers left out, jumps from the previous
 frame (a coordinate by more than ``jump_floor``, and more than twice as far as the fit with every
 visible marker) keeps the fit with every marker: the markers left then determine a direction poorly
@@ -32,7 +33,9 @@ they allow). The cheap path of a clean frame is one solve and a screen:
 its statistics with the matrices M_i kept for the same visible markers, or, when some markers are
 missing, for the widest kept set that holds the ones visible (at most ``REFRESH`` frames old); a
 frame they do not pass is tested with its own, and only a frame with a t above K² by its own
-matrices is gated. (Kept matrices drift with the posture, and a missing marker raises its
+matrices is gated. The screen compares each residual norm with √(σ²/λ_i), λ_i the largest
+eigenvalue of the kept w_i M_i / K², and evaluates the exact form only for the markers beyond it.
+(Kept matrices drift with the posture, and a missing marker raises its
 neighbours' leverage, which the wider set's M_i do not show: on clean walking a stale t is within
 0.65–1.5× the exact one for 98 % of the samples, so a sample up to a few times beyond K² can pass
 the screen; the faults this gate is for are hundreds of σ² away.)
@@ -64,6 +67,10 @@ UNTESTABLE = 1e-3  # regularisation of I − H_ii: directions only marker i dete
 # An unlabelled point is tried in place of a left-out marker within RELABEL_RADIUS · K σ/√w_i of the
 # model marker (the fit with it then decides).
 RELABEL_RADIUS = 3.0
+# A sample left out with t below MARGINAL · K² (within 2K σ for the default 4) barely moved the
+# fit: the frame is solved again from that fit, and the next frame starts with every marker (a
+# Gaussian tail sample does not repeat; a fault that persists is left out there again).
+MARGINAL = 4.0
 
 
 @dataclass(frozen=True)
@@ -193,6 +200,42 @@ def marker_statistics(
     return stat, residuals, M, leverage
 
 
+class Screen:
+    """The kept matrices of a visibility set, with which a clean frame is passed without its own.
+
+    Attributes:
+        frame: the frame they were computed at.
+        used: (m,) the markers of the set.
+        matrices: w_i M_i / K² (m, 3, 3) (zero for markers outside the set).
+        bound: the largest eigenvalue of each (m,): eᵀ (w_i M_i / K²) e ≤ bound_i |e|².
+    """
+
+    __slots__ = ("frame", "used", "matrices", "bound", "_sigma2", "_limit")
+
+    def __init__(self, frame: int, used: np.ndarray, matrices: np.ndarray) -> None:
+        self.frame, self.used, self.matrices = frame, used, matrices
+        self.bound = np.linalg.eigvalsh(matrices)[:, -1]
+        self._sigma2, self._limit = math.nan, self.bound
+
+    def passes(self, sol: FrameSolution, sigma2: float) -> bool:
+        """Whether every marker the converged ``sol`` used has eᵀ (w_i M_i / K²) e ≤ ``sigma2``
+        [m²]: first by the eigenvalue bound, as a limit √(σ²/bound_i) on its residual norm (NaN for
+        markers it did not use), then the exact form for the few markers beyond their limit."""
+        if sigma2 != self._sigma2:
+            with np.errstate(divide="ignore"):
+                self._sigma2, self._limit = sigma2, np.sqrt(sigma2 / self.bound)
+        over = (sol.residuals > self._limit).nonzero()[0]
+        if not len(over):
+            return True
+        e, M = sol.residual_vectors, self.matrices
+        # (usually one marker: products of 3-vectors cost less than any array expression)
+        for i in over:
+            ei = e[i]
+            if ei.dot(M[i].dot(ei)) > sigma2:
+                return False
+        return True
+
+
 class RobustGate:
     """Per-frame gating around a ``FrameSolver``. ``solve`` is pure (it starts from the labels and
     left-out markers of the last accepted frame, so a frame may be solved more than once);
@@ -218,10 +261,9 @@ class RobustGate:
         self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
-        self._screen: dict[bytes, tuple[int, np.ndarray]] = {}  # (frame, matrices) per marker set
-        # the kept set with the most markers (used, frame, matrices): the screen of a frame that
-        # lacks some of them
-        self._widest: tuple[np.ndarray, int, np.ndarray] | None = None
+        self._screen: dict[bytes, Screen] = {}  # per marker set
+        # the kept set with the most markers: the screen of a frame that lacks some of them
+        self._widest: Screen | None = None
         self._frame = 0
         self._visible = np.zeros(m, dtype=bool)
         self._nobody = np.zeros(m, dtype=bool)  # no marker tested
@@ -229,6 +271,8 @@ class RobustGate:
         self._identity = np.eye(self.kin.nv)
         self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
         self._carried = False  # a swap or a left-out marker carries over to the next frame
+        # the matrices of the last solution judged with every marker it used (solution, M)
+        self._own: tuple[FrameSolution, np.ndarray] | None = None
         # σ² once it no longer depends on the frame (given, or pooled over MIN_DOF), else None.
         self._settled_sigma2 = None if settings.marker_noise is None else self._sigma2()
 
@@ -248,14 +292,21 @@ class RobustGate:
         its last Gauss–Newton model (Jacobian and the factorised normal matrix, coordinate tasks
         included; no kinematics evaluation), or, with loop closures, at its ``q`` in the
         directions they allow."""
+        own = not np.logical_or.reduce(tested)
+        if own and self._own is not None and self._own[0] is sol:
+            return self._own[1]  # (the screen's, for the same solution)
         lin = sol.linearisation
         if lin is None or lin.factor is None:
-            return marker_statistics(self.kin, sol.q, z, used, tested, self.solver.sqrt_w,
-                                     self.solver.weight_scale)[2]
-        J = lin.evaluation.marker_jacobian * self.solver.sqrt_w[:, None, None]
-        m, _, d = J.shape
-        JC = (J.reshape(-1, d) @ lin.factor.solve(self._identity)).reshape(m, 3, d)
-        return statistic_matrices(JC @ J.transpose(0, 2, 1), used, tested)
+            M = marker_statistics(self.kin, sol.q, z, used, tested, self.solver.sqrt_w,
+                                  self.solver.weight_scale)[2]
+        else:
+            J = lin.evaluation.marker_jacobian * self.solver.sqrt_w[:, None, None]
+            m, _, d = J.shape
+            JC = (J.reshape(-1, d) @ lin.factor.solve(self._identity)).reshape(m, 3, d)
+            M = statistic_matrices(JC @ J.transpose(0, 2, 1), used, tested)
+        if own:
+            self._own = (sol, M)
+        return M
 
     def _statistics(
         self, sol: FrameSolution, z: np.ndarray, used: np.ndarray, tested: np.ndarray
@@ -277,14 +328,15 @@ class RobustGate:
             self._keep_screen(used, M, self._frame)
         return stat / self._sigma2(stat, used), res
 
-    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> tuple[int, np.ndarray]:
-        """Keep the screen's matrices w_i M_i / K² (m, 3, 3) of frame ``frame`` for the markers
-        ``used``: eᵀ (w_i M_i / K²) e ≤ σ² for every residual e [m] means every t ≤ K²."""
-        entry = (frame, M * (self.weights / self.threshold)[:, None, None])
+    def _keep_screen(self, used: np.ndarray, M: np.ndarray, frame: int) -> Screen:
+        """Keep the screen of frame ``frame`` for the markers ``used``: its matrices w_i M_i / K²
+        (m, 3, 3), with which eᵀ (w_i M_i / K²) e ≤ σ² for every residual e [m] means every t ≤ K²."""
+        matrices = M * (self.weights / self.threshold)[:, None, None]
+        entry = Screen(frame, used.copy(), matrices)
         self._screen[used.tobytes()] = entry
         widest = self._widest
-        if widest is None or frame - widest[1] > REFRESH or used.sum() >= widest[0].sum():
-            self._widest = (used.copy(), frame, entry[1])
+        if widest is None or frame - widest.frame > REFRESH or used.sum() >= widest.used.sum():
+            self._widest = entry
         return entry
 
     def _passes_screen(self, sol: FrameSolution, z: np.ndarray, used: np.ndarray) -> bool:
@@ -294,20 +346,19 @@ class RobustGate:
         sigma2 = self._settled_sigma2
         if sigma2 is None:
             return False
-        e = sol.residual_vectors  # the rows of unused markers meet zero matrices
         entry = self._screen.get(used.tobytes())
-        if entry is not None and self._frame - entry[0] <= REFRESH:
-            if np.einsum("ij,ijk,ik->i", e, entry[1], e).max() <= sigma2:
+        if entry is not None and self._frame - entry.frame <= REFRESH:
+            if entry.passes(sol, sigma2):
                 return True
-        elif (widest := self._widest) is not None and self._frame - widest[1] <= REFRESH and not (
-            np.logical_or.reduce(used & ~widest[0])
+        elif (widest := self._widest) is not None and self._frame - widest.frame <= REFRESH and not (
+            np.logical_or.reduce(used & ~widest.used)
         ):  # markers missing from the widest kept set: its matrices for the ones used
-            if np.einsum("ij,ijk,ik->i", e, widest[2], e)[used].max() <= sigma2:
+            if widest.passes(sol, sigma2):
                 return True
         if not self.solver.observable(sol.q, used, sol.linearisation):
             return False  # the caller reports the frame; nothing to screen
-        M = self._keep_screen(used, self._matrices(sol, z, used, self._nobody), self._frame)[1]
-        return bool(np.einsum("ij,ijk,ik->i", e, M, e).max() <= sigma2)
+        return self._keep_screen(used, self._matrices(sol, z, used, self._nobody), self._frame).passes(
+            sol, sigma2)
 
     def _can_leave_out(self, q0: np.ndarray, used: np.ndarray, i: int) -> bool:
         """Whether marker i may be left out too: within the per-frame limit and still observable."""
@@ -380,9 +431,10 @@ class RobustGate:
             if initial is None:
                 initial = (sol, used.copy(), stat, res, zl, labels.copy())
             inside = np.where(used, stat, -np.inf)
-            order = np.argsort(inside)[::-1]
-            worst, second = int(order[0]), int(order[1])
-            if inside[worst] > K2:
+            worst = int(np.argmax(inside))
+            if (largest := inside[worst]) > K2:
+                inside[worst] = -np.inf
+                second = int(np.argmax(inside))
                 if inside[second] > K2:
                     swapped = self._try_exchange(q0, zl, used, worst, second)
                     if swapped is not None:
@@ -392,17 +444,17 @@ class RobustGate:
                 if not self._can_leave_out(q0, used, worst):
                     break
                 used[worst], rejected[worst] = False, True
-                decided[worst] = inside[worst]
-                sol = solver.solve(q0, zl, used)
+                decided[worst] = largest
+                sol = solver.solve(sol.q if largest < MARGINAL * K2 else q0, zl, used)
                 continue
-            back = left & ~rejected & (np.nan_to_num(stat, nan=np.inf) <= K2)
+            back = left & ~rejected & (stat <= K2)  # (NaN: not tested)
             if not back.any():
                 if self.unlabelled is not None and left.any():
                     sol, zl, used, stat, res = self._try_unlabelled(sol, zl, used, left, stat, res,
                                                                     points)
                 break
             used |= back
-            sol = solver.solve(q0, zl, used)
+            sol = solver.solve(sol.q, zl, used)  # from the fit without them: a few steps away
         if sol.status == CONVERGED and self._jumped(sol, self._visible & ~used):
             # the fit with every visible marker (the first one when the labels did not change)
             same = initial is not None and np.array_equal(labels, initial[5]) and (
@@ -496,6 +548,7 @@ class RobustGate:
         and exchanges, carry them to the next frame, pool its residuals into σ."""
         kept = self._decisions.get(id(sol))
         self._decisions.clear()
+        self._own = None
         self._frame = k + 1
         self._previous = sol.q if sol.status == CONVERGED else None
         if kept is None or sol.status != CONVERGED:
@@ -510,9 +563,10 @@ class RobustGate:
         else:
             used, points = decision.used, decision.points
             # A marker measured by an unlabelled point stays left out: its own sample is tested
-            # again in the next frame.
-            self.left_out = (self._visible & ~used) | (points >= 0)
-            for i in np.flatnonzero(self.left_out):
+            # again in the next frame; a marginal one is not carried (``MARGINAL``).
+            out = (self._visible & ~used) | (points >= 0)
+            self.left_out = out & ~(decision.statistics < MARGINAL * self.threshold) | (points >= 0)
+            for i in np.flatnonzero(out):
                 t = decision.statistics[i]
                 sigmas = float(np.sqrt(max(t, 0.0))) if np.isfinite(t) else math.nan
                 point = int(points[i]) if points[i] >= 0 else None
