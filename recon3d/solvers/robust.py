@@ -17,8 +17,8 @@ K², their labels are exchanged first and the exchange kept if both then fit. A 
 converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
 (but the marginal ones) carry over to the next frame, where they are tested again: a left-out
 marker that fits is taken back, and a swap ends when the exchanged pair stops fitting and the
-trial's labels fit (or when a frame cannot be solved with them). A frame whose fit, with markers left out, jumps from the previous
-frame (a coordinate by more than ``jump_floor``, and more than twice as far as the fit with every
+trial's labels fit (or when a frame cannot be solved with them). A frame whose fit, with markers
+left out, jumps from the previous frame (a coordinate by more than ``jump_floor``, and more than twice as far as the fit with every
 visible marker) keeps the fit with every marker: the markers left then determine a direction poorly
 (a straight elbow leaves the upper arm's rotation to two markers) and the fit without the others
 follows the model error of the rest. When the trial has unlabelled points (C3D ``*NN``), a marker
