@@ -12,19 +12,20 @@ distance between the measured marker and where the other markers put it, in unit
 deviation: χ²(3) for a Gaussian sample. A marker left out is tested the same way with I₃ + H_ii (its
 predicted residual). The worst marker above K² (K = ``outlier_sigma``) is left out and the frame
 solved again from the same start (from the fit itself when t < ``MARGINAL`` · K², a sample that
-barely moved it), while the frame stays observable; when the two worst both exceed
-K², their labels are exchanged first and the exchange kept if both then fit. A frame that does not
-converge leaves out the marker farthest from the model at its start. Exchanges and left-out markers
-(but the marginal ones) carry over to the next frame, where they are tested again: a left-out
-marker that fits is taken back, and a swap ends when the exchanged pair stops fitting and the
-trial's labels fit (or when a frame cannot be solved with them). A frame whose fit, with markers
-left out, jumps from the previous frame (a coordinate by more than ``jump_floor``, and more than twice as far as the fit with every
-visible marker) keeps the fit with every marker: the markers left then determine a direction poorly
-(a straight elbow leaves the upper arm's rotation to two markers) and the fit without the others
-follows the model error of the rest. When the trial has unlabelled points (C3D ``*NN``), a marker
-still left out once the frame fits is tried with the nearest of them within ``RELABEL_RADIUS`` · K σ
-of its model position: the point takes the sample's place when the frame solved with it has every
-statistic below K² (the labelled sample stays an outlier, recorded with the point).
+barely moved it), while the frame stays observable; when the two worst both exceed K², their labels
+are exchanged first and the exchange kept if both then fit. A frame that does not converge leaves
+out the marker farthest from the model at its start. Exchanges and left-out markers (but the
+marginal ones) carry over to the next frame, where they are tested again: a left-out marker that
+fits is taken back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit
+(or when a frame cannot be solved with them). A frame whose fit, with markers left out, jumps from
+the previous frame (a coordinate by more than ``jump_floor``, and more than twice as far as the fit
+with every visible marker) keeps the fit with every marker: the markers left then determine a
+direction poorly (a straight elbow leaves the upper arm's rotation to two markers) and the fit
+without the others follows the model error of the rest. When the trial has unlabelled points (C3D
+``*NN``), a marker still left out once the frame fits is tried with the nearest of them within
+``RELABEL_RADIUS`` · K σ of its model position: the point takes the sample's place when the frame
+solved with it has every statistic below K² (the labelled sample stays an outlier, recorded with the
+point).
 
 Every statistic comes from the frame's last Gauss–Newton model (its Jacobian and normal matrix,
 within the negligible last step of the solution) and the solver's first-order residuals: judging a
