@@ -83,14 +83,17 @@ def test_no_jumps_and_unit_quaternions(walk) -> None:
 
 
 def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None:
-    """With room for only 70 frames at a time, the smoother filters each earlier segment again
-    from its checkpoint: the same smoothed values as with the whole trial kept, and the frames it
-    keeps are bounded by the buffer, not the trial."""
+    """With room for only 70 frames at a time, the smoother filters each earlier part again
+    from its checkpoint (and computes the covariances again from priors kept every 9 frames instead
+    of 25): the same smoothed values as with the whole trial kept, to the rounding of the record
+    (1e-9 in q, 1e-7 relative in the standard deviations; the filter's covariances are
+    ill-conditioned: rates per frame² beside configurations), and the frames it keeps are bounded
+    by the buffer, not the trial."""
     from recon3d.solvers import filtering
     from recon3d.solvers.smoother import ForwardTrack
 
     kin = walk.kin
-    per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, False)
+    per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, 6, False)
     monkeypatch.setattr(filtering, "SMOOTHER_BUFFER_BYTES", 70 * per_frame)
     made = []
     empty = ForwardTrack.empty
@@ -98,9 +101,9 @@ def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None
     result = run_filter(kin, walk.positions, kin.marker_map.weights, RATE, walk.gn, smooth=True,
                         marker_noise=walk.result.marker_noise_m,
                         process_noise=walk.result.process_noise)
-    assert made == [70] and len(walk.truth) > 8 * 70
-    np.testing.assert_allclose(result.q, walk.result.q, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(result.std, walk.result.std, rtol=1e-12, atol=0)
+    assert made == [71] and len(walk.truth) > 8 * 70
+    np.testing.assert_allclose(result.q, walk.result.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(result.std, walk.result.std, rtol=1e-7, atol=0)
     np.testing.assert_array_equal(result.filtered, walk.result.filtered)
 
 
@@ -182,14 +185,59 @@ def test_closed_loop(crank_slider_trial) -> None:  # noqa: F811
     assert 0.85 <= np.mean(np.abs(err) <= 2 * r.std) <= 0.99
 
 
-def test_smoother_gain_is_the_closed_form() -> None:
-    """G = C (P⁻)⁻¹ and Σ = P − G Cᵀ for a joint Gaussian of a frame and its prediction."""
-    from recon3d.solvers.smoother import smoother_gain
+def _recorded_chain(kin, positions, gn, sample_times=None):
+    """The forward filter's prior and posterior covariances of every frame, and the priors the
+    smoother computes again from its record (only the first kept)."""
+    from recon3d.manifold import loop_dimension
+    from recon3d.solvers.filtering import TrialFilter
+    from recon3d.solvers.motion import process_covariance
+    from recon3d.solvers.smoother import CovarianceChain, ForwardTrack
+    from recon3d.solvers.ukf import ForwardFilter
 
-    rng = np.random.default_rng(5)
-    A = rng.standard_normal((8, 8))
-    joint = A @ A.T + 0.1 * np.eye(8)  # Cov of (x_k, x_k+1)
-    P, C, P_pred = joint[:4, :4], joint[:4, 4:], joint[4:, 4:]
-    gain, conditional = smoother_gain(P, C, P_pred)
-    np.testing.assert_allclose(gain, C @ np.linalg.inv(P_pred), atol=1e-12)
-    np.testing.assert_allclose(conditional, P - C @ np.linalg.solve(P_pred, C.T), atol=1e-12)
+    d = loop_dimension(kin, gn.q[0])
+    filt = TrialFilter(kin, positions, kin.marker_map.weights, RATE, gn, 0.01, d, sample_times)
+    ukf, n = filt.ukf, len(positions)
+    track = ForwardTrack.empty(n, kin.nq, kin.nv, d, len(ukf.curved), ukf.space.loops)
+    track.reset(0, n)
+    track.stride = n
+    chain = CovarianceChain(d, ukf.curved, process_covariance(1e4, ukf.dt, d))
+    seen = {}
+    record = chain.record
+
+    def spy(track, r, est, link, *args):
+        seen[r] = (est.cov if link is None else link.prediction.cov, est.cov)
+        record(track, r, est, link, *args)
+
+    chain.record = spy
+    filt._steps(ForwardFilter(ukf, 1e4), range(n), None, (track, chain))
+    priors, gains = chain._segment(track, 0, n - 1)
+    return seen, priors, gains, chain
+
+
+@pytest.mark.parametrize("case", ["walk", "gap", "loops"])
+def test_record_gives_the_forward_covariances_again(case, walk, crank_slider_trial) -> None:  # noqa: F811
+    """From the smoother's record (means, the update's information on q, the curved rows'
+    linearisation) and one prior covariance, the covariance chain computed again equals the
+    forward filter's priors and posteriors of every frame to 1e-9 (in units of their standard
+    deviations): on the leg (free flyer: curved rows), across a 5-frame time gap, and on the
+    crank-slider (loops: rotated local bases)."""
+    if case == "loops":
+        kin, _, positions, gn = crank_slider_trial
+        times = None
+    else:
+        kin, positions, gn = walk.kin, walk.positions, walk.gn
+        times = None
+        if case == "gap":
+            keep = np.r_[0:100, 105 : len(positions)]
+            positions, times = positions[keep], keep / RATE
+            gn = fit_trajectory(kin, positions, kin.marker_map.weights)
+    seen, priors, gains, chain = _recorded_chain(kin, positions, gn, times)
+    assert len(seen) > 0.9 * len(positions)
+    worst = 0.0
+    for r, (prior, posterior) in seen.items():
+        scale = np.sqrt(np.outer(np.diag(prior), np.diag(prior)))
+        worst = max(worst, np.max(np.abs(priors[r] - prior) / scale))
+        again = chain.update(priors[r], gains[r])
+        scale = np.sqrt(np.outer(np.diag(posterior), np.diag(posterior)))
+        worst = max(worst, np.max(np.abs(again - posterior) / scale))
+    assert worst <= 1e-9

@@ -18,8 +18,9 @@ from ..manifold import loop_dimension
 from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
+from .motion import process_covariance
 from .robust import OUTLIER_SIGMA, Outlier
-from .smoother import ForwardTrack, extend_backwards, smooth_track, smoother_gain, tangent_std
+from .smoother import CovarianceChain, ForwardTrack, extend_backwards, tangent_std
 from .tuning import (
     first_estimate,
     first_estimate_frames,
@@ -31,8 +32,9 @@ from .tuning import (
 )
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
 
-# The smoother keeps what its backward pass needs for at most this many bytes of frames at a time
-# (a segment); longer trials filter each earlier segment again from a checkpoint.
+# The smoother keeps its record of the forward pass (``smoother.ForwardTrack``) for at most this
+# many bytes of frames at a time (a part); longer trials filter each earlier part again from a
+# checkpoint of the forward filter.
 SMOOTHER_BUFFER_BYTES = 256 * 2**20
 
 
@@ -131,16 +133,17 @@ class TrialFilter:
         """Filter, then the backward pass: the forward pass, the smoothed configurations (n, nq) and
         their tangent standard deviations (n, nv).
 
-        What the backward pass needs is kept for at most ``SMOOTHER_BUFFER_BYTES`` of frames at a
-        time: the forward filter's state is saved at the start of each such segment, and every
-        segment but the last is filtered again from its checkpoint when the backward pass reaches
-        it (the same arithmetic, so the same values)."""
+        The forward pass's record (``smoother.ForwardTrack``) is kept for at most
+        ``SMOOTHER_BUFFER_BYTES`` of frames at a time: the forward filter's state is saved at the
+        start of each such part, and every part but the last is filtered again from its checkpoint
+        when the backward pass reaches it (the same arithmetic, so the same values)."""
         kin, ukf = self.kin, self.ukf
         n, loops = len(self.positions), ukf.space.loops
-        per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, ukf.d, loops)
+        per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, ukf.d, len(ukf.curved), loops)
         length = int(min(n, max(SMOOTHER_BUFFER_BYTES // per_frame, 1)))
         starts = list(range(0, n, length))
-        track = ForwardTrack.empty(length, kin.nq, kin.nv, ukf.d, loops)
+        track = ForwardTrack.empty(length + 1, kin.nq, kin.nv, ukf.d, len(ukf.curved), loops)
+        chain = CovarianceChain(ukf.d, ukf.curved, process_covariance(jerk_density, ukf.dt, ukf.d))
         out = self._new_pass()
         forward = ForwardFilter(ukf, jerk_density)
         checkpoints = []
@@ -148,17 +151,17 @@ class TrialFilter:
             checkpoints.append(forward.checkpoint())
             last = e == n
             if last:
-                track.reset(b)
-            self._steps(forward, range(b, e), out, track if last else None)
+                track.reset(b, e - b)
+            self._steps(forward, range(b, e), out, (track, chain) if last else None)
         q, std = np.full((n, kin.nq), np.nan), np.full((n, kin.nv), np.nan)
         later = None
         for i in range(len(starts) - 1, -1, -1):
             b = starts[i]
             e = starts[i + 1] if i + 1 < len(starts) else n
-            if e < n:  # filter the segment again, one frame past it for its last link
-                track.reset(b)
-                self._steps(checkpoints[i], range(b, e + 1), None, track)
-            later = smooth_track(track, ukf.space, q[b:e], std[b:e], e - b, later)
+            if e < n:  # filter the part again, one frame past it for its last link
+                track.reset(b, e - b)
+                self._steps(checkpoints[i], range(b, e + 1), None, (track, chain))
+            later = chain.smooth(track, ukf.space, q[b:e], std[b:e], e - b, later)
         return out, q, std
 
     def _new_pass(self) -> ForwardPass:
@@ -167,10 +170,10 @@ class TrialFilter:
                            np.zeros(n, dtype=int))
 
     def _steps(self, forward: ForwardFilter, frames: range, out: ForwardPass | None,
-               track: ForwardTrack | None = None) -> None:
+               record: tuple[ForwardTrack, CovarianceChain] | None = None) -> None:
         """Filter ``frames`` from the state of ``forward``; the estimates and diagnostics into
-        ``out`` (if given), what the smoother needs into the rows of ``track`` (if given) that
-        cover its frames."""
+        ``out`` (if given), the smoother's record into the rows of the track of ``record`` (if
+        given) that cover its frames."""
         ukf = self.ukf
         loops = ukf.space.loops
         for k in frames:
@@ -187,23 +190,13 @@ class TrialFilter:
                         out.restarts.append(k)
                     out.outliers.extend(step.outliers)
                     out.q[k] = est.q
-                    out.std[k] = tangent_std(est.basis if loops else None, est.cov)
+                    out.std[k] = tangent_std(est.basis if loops else None, est.cov[: ukf.d, : ukf.d])
                     out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
-            if track is None or est is None:
+            if record is None or est is None:
                 continue
-            r = k - track.start
-            if r < len(track.q):
-                track.q[r], track.rates[r], track.conditional[r] = est.q, est.rates, est.cov
-                if track.basis is not None:
-                    track.basis[r] = est.basis
-            link = step.link
-            if link is not None and 0 < r <= len(track.q):
-                track.gain[r - 1], track.conditional[r - 1] = smoother_gain(
-                    link.previous.cov, link.cross, link.prediction.cov)
-                track.linked[r - 1] = True
-                track.q_next[r - 1], track.rates_next[r - 1] = link.prediction.q, link.prediction.rates
-                if track.basis_next is not None:
-                    track.basis_next[r - 1] = link.prediction.basis
+            track, chain = record
+            chain.record(track, k - track.start, est, step.link, self.steps[k], step.nis_dof > 0,
+                         loops)
         if out is not None:
             out.log_likelihood = forward.log_likelihood
 

@@ -1,30 +1,49 @@
-"""Unscented Rauch–Tung–Striebel smoother: the backward pass over a forward filter's stored estimates
-and predictions, on the configuration manifold.
+"""Unscented Rauch–Tung–Striebel smoother: the backward pass over a forward filter's estimates on the
+configuration manifold, from a compact record of the forward pass.
 
-For every frame k the forward filter (``ukf.py``) keeps its estimate x̂_k (configuration q̂_k, rates,
-covariance P_k of the local coordinates), its prediction x̂⁻_{k+1} of the next frame, and the smoother
-gain G_k = C_k (P⁻_{k+1})⁻¹, C_k the sigma points' cross-covariance of x_k and x_{k+1}. Backwards,
+Backwards, with G_k = C_k (P⁻_{k+1})⁻¹ (C_k the cross-covariance of x_k and x_{k+1}),
 
-    x^s_k = x̂_k ⊕ G_k (x^s_{k+1} ⊖ x̂⁻_{k+1}),    P^s_k = Σ_k + G_k P^s_{k+1} G_kᵀ,
+    x^s_k = x̂_k ⊕ G_k (x^s_{k+1} ⊖ x̂⁻_{k+1}),    P^s_k = P_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ;
 
-with Σ_k = P_k − G_k P⁻_{k+1} G_kᵀ the covariance of x_k given x_{k+1}; ⊖ is ``pin.difference`` read in
-the prediction's local basis and ⊕ the filter's retraction in frame k's basis. Where the forward
-chain breaks (before the filter starts, at a restart, at the end) the smoothed value is the
-filtered one.
+⊖ is ``pin.difference`` read in the prediction's local basis and ⊕ the filter's retraction in frame
+k's basis. Where the forward chain breaks (before the filter starts, at a restart, at the end) the
+smoothed value is the filtered one.
 
-The forward pass stores these for a bounded segment of frames at a time (``ForwardTrack``); the
-driver (``filtering.TrialFilter.smooth``) filters earlier segments again from checkpoints.
+What is stored. The filter's prediction (``ukf.py``) has the moments of a linear model in the local
+coordinates x = (η, η_ν, η_α), x_{k+1} = F_k x_k + w_k: F_k the constant-acceleration transition
+(``motion.py``; the rates turned into the new local basis R = B_{k+1}ᵀ B_k with loops) whose curved q
+rows are A_k T_k, T_k picking y = (η_c, r η_ν,c + ½r² η_α,c) of the c curved coordinates over a step
+of r frames and A_k (c, 2c) the sigma points' statistical linearisation; Cov(w_k) is the process
+noise with the curved block of P⁻_{k+1} the points' own. The update measures q alone, so
+P_k = P⁻_k − B_k M_k B_kᵀ with B_k = P⁻_k[:, :d] and M_k (d, d) symmetric. Per frame the record
+(``ForwardTrack``) keeps the filtered and the predicted means, M_k (its upper triangle), A_k, the
+curved block of P⁻_{k+1} and r (with loops also the local bases): 10 kB for the full body (d = 42)
+in place of the covariances' 2 × 127 kB. All in double precision.
+
+The covariances are computed again from it (``CovarianceChain``), forward over segments of about √n
+frames from the prior covariances P⁻ kept at each segment's first frame and at each start of the
+filter; backwards the covariance recursion runs in the Bryson–Frazier form,
+
+    Λ̂_k = F_kᵀ Λ_{k+1} F_k,   Λ_k = E M_k Eᵀ + J_kᵀ Λ̂_k J_k,   J_k = I − B_k M_k Eᵀ,
+    P^s_k = P_k − P_k Λ̂_k P_k,
+
+(E the first d columns of I; the RTS covariance exactly, without the (3d)³ products of the gain), and
+the mean's correction is G_k v = P_k F_kᵀ (P⁻_{k+1})⁻¹ v with one Cholesky factor of P⁻_{k+1}.
+
+Trials whose record exceeds the driver's buffer (``filtering.TrialFilter.smooth``) are filtered again
+from checkpoints of the forward filter, one part at a time.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
 
-from .unscented import cholesky, solve_lower
+from .unscented import cho_factor, cho_solve, cholesky
 
 
 class Retraction(Protocol):
@@ -38,109 +57,334 @@ class Retraction(Protocol):
 
 @dataclass
 class ForwardTrack:
-    """What the forward filter stores for the backward pass over a run of frames; row r is frame
-    ``start`` + r.
-
-    Local coordinates have dimension d per block (q, ν, α); ν = vΔt and α = aΔt² are the rates.
+    """The forward filter's record for the backward pass over a run of frames; row r is frame
+    ``start`` + r. Local coordinates have dimension d per block (q, ν, α); ν = vΔt and α = aΔt²
+    are the rates; c is the number of curved coordinates.
 
     Attributes:
         start: the first frame of the rows.
         q: filtered configurations (n, nq); NaN rows where the filter had not started.
         rates: filtered rates (n, 2, nv) [rad or m per frame, per frame²].
+        information: W_k, the update's information on q (``CovarianceChain.information``), upper
+            triangle row by row (n, d(d+1)/2); 0 without an update.
+        measured: (n,) the frame had an update.
         q_next: configuration of frame k + 1 predicted from frame k (n, nq).
         rates_next: rates predicted for frame k + 1 (n, 2, nv).
-        gain: G_k (n, 3d, 3d), single precision (half the memory; its rounding is far below the
-            statistical errors).
-        conditional: Σ_k (n, 3d, 3d), or P_k where frame k + 1 is not linked; single precision.
+        curved_gain: A_k (n, c, 2c).
+        curved_cov: the curved block of P⁻_{k+1} (n, c, c).
+        steps: the step r from frame k to k + 1 [frames] (n,).
         linked: (n,) frame k + 1 was predicted from frame k.
         basis: local bases of the estimates (n, nv, d); None means the identity (no loops).
         basis_next: local bases of the predictions of frame k + 1 (n, nv, d), or None.
+        priors: P⁻_k (3d, 3d) by frame, every ``stride`` frames from ``start`` and where the filter
+            started (there P_k itself, and M_k = 0).
+        stride: the frames between kept priors (a segment of the backward pass).
     """
 
     start: int
     q: np.ndarray
     rates: np.ndarray
+    information: np.ndarray
+    measured: np.ndarray
     q_next: np.ndarray
     rates_next: np.ndarray
-    gain: np.ndarray
-    conditional: np.ndarray
+    curved_gain: np.ndarray
+    curved_cov: np.ndarray
+    steps: np.ndarray
     linked: np.ndarray
     basis: np.ndarray | None
     basis_next: np.ndarray | None
+    priors: dict[int, np.ndarray] = field(default_factory=dict)
+    stride: int = 1
 
     @classmethod
-    def empty(cls, n: int, nq: int, nv: int, dimension: int, loops: bool) -> ForwardTrack:
+    def empty(cls, n: int, nq: int, nv: int, dimension: int, curved: int, loops: bool
+              ) -> ForwardTrack:
         """Storage for ``n`` frames; bases are kept only with ``loops``."""
-        s = 3 * dimension
+        d, c = dimension, curved
         return cls(
             0,
             np.full((n, nq), np.nan),
             np.zeros((n, 2, nv)),
+            np.zeros((n, d * (d + 1) // 2)),
+            np.zeros(n, bool),
             np.full((n, nq), np.nan),
             np.zeros((n, 2, nv)),
-            np.zeros((n, s, s), np.float32),
-            np.zeros((n, s, s), np.float32),
+            np.zeros((n, c, 2 * c)),
+            np.zeros((n, c, c)),
+            np.ones(n),
             np.zeros(n, bool),
-            np.zeros((n, nv, dimension)) if loops else None,
-            np.zeros((n, nv, dimension)) if loops else None,
+            np.zeros((n, nv, d)) if loops else None,
+            np.zeros((n, nv, d)) if loops else None,
         )
 
     @staticmethod
-    def frame_bytes(nq: int, nv: int, dimension: int, loops: bool) -> int:
-        """Bytes stored per frame."""
-        return 8 * (2 * nq + 4 * nv + (2 * nv * dimension if loops else 0)) + 8 * 9 * dimension**2
+    def frame_bytes(nq: int, nv: int, dimension: int, curved: int, loops: bool) -> int:
+        """Bytes stored per frame (the record, not the priors)."""
+        d, c = dimension, curved
+        return 8 * (2 * nq + 4 * nv + d * (d + 1) // 2 + 3 * c * c + 1
+                    + (2 * nv * d if loops else 0)) + 2
 
-    def reset(self, start: int) -> None:
-        """Reuse the storage for the frames from ``start`` on."""
+    @property
+    def rows(self) -> int:
+        """Frames the storage holds."""
+        return len(self.q)
+
+    def reset(self, start: int, frames: int) -> None:
+        """Reuse the storage for ``frames`` frames from ``start`` on (priors every √frames)."""
         self.start = start
+        self.stride = max(math.isqrt(max(frames, 1) - 1) + 1, 1)
         self.q[:] = np.nan
         self.linked[:] = False
-
-
-def smoother_gain(cov: np.ndarray, cross: np.ndarray, predicted: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """The gain G = C (P⁻)⁻¹ and the conditional covariance Σ = P − G Cᵀ of a frame with covariance
-    ``cov`` P, cross-covariance ``cross`` C with the next frame and that frame's prediction
-    covariance ``predicted`` P⁻: with P⁻ = L Lᵀ and W = L⁻¹ Cᵀ, Σ = P − WᵀW and Gᵀ = L⁻ᵀ W."""
-    chol = cholesky(predicted)
-    W = solve_lower(chol, cross.T)
-    return solve_lower(chol, W, transpose=True).T, cov - W.T @ W
+        self.measured[:] = False
+        self.priors = {}
 
 
 def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
-    """Standard deviations (nv,) of δq = B η for η ~ N(0, cov[:d, :d]) [rad or m]; ``basis``
+    """Standard deviations (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad or m]; ``basis``
     None is the identity (no loops)."""
     if basis is None:
-        return np.sqrt(np.maximum(np.diag(cov)[: len(cov) // 3], 0.0))
-    d = basis.shape[1]
-    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov[:d, :d], basis), 0.0))
+        return np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov, basis), 0.0))
 
 
-Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, cov) of the next frame
+def _span(index: np.ndarray, offset: int) -> slice | np.ndarray:
+    """``index`` + ``offset`` as a slice when contiguous (views instead of copies)."""
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]) + offset, int(index[0]) + offset + len(index))
+    return index + offset
 
 
-def smooth_track(track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.ndarray,
-                 rows: int, later: Later = None) -> Later:
-    """Backward pass over the first ``rows`` rows of ``track``: writes the smoothed configurations
-    into ``q`` (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is
-    the smoothed frame after the last row (None: none). Returns the smoothed first row, the
-    ``later`` of the rows before."""
-    d = track.gain.shape[1] // 3
-    loops, model = track.basis is not None, space.model
-    for r in range(rows - 1, -1, -1):
-        if not np.isfinite(track.q[r, 0]):
-            later = None
-            continue
-        cov = track.conditional[r].astype(float)
-        if track.linked[r] and later is not None:
-            q_next, rates_next, cov_next = later
-            step = pin.difference(model, track.q_next[r], q_next)
+class CovarianceChain:
+    """The covariance algebra of a ``ForwardTrack``: what to record from a forward step, the
+    prediction and update again from the record, and the backward pass.
+
+    Args:
+        dimension: d.
+        curved: local q coordinates the prediction moves nonlinearly (``ManifoldUKF.curved``).
+        process: Cov(w) of one frame (3d, 3d).
+    """
+
+    def __init__(self, dimension: int, curved: np.ndarray, process: np.ndarray) -> None:
+        d = self.d = dimension
+        self.c = len(curved)
+        self.process = process
+        self._q, self._nu, self._alpha = (_span(np.asarray(curved), o) for o in (0, d, 2 * d))
+        self._curved_q = np.ix_(curved, curved)
+        self._upper = np.triu_indices(d)
+        self._lower = (self._upper[1], self._upper[0])
+        self._noise: dict[float, np.ndarray] = {1.0: process}
+
+    # -- the record ---------------------------------------------------------------------------
+
+    def record(self, track: ForwardTrack, r: int, estimate, link, steps: float, measured: bool,
+               loops: bool) -> None:
+        """Row ``r`` of ``track`` from a forward step: its ``estimate``, its ``link`` to the previous
+        frame (None at a start; that frame's link fields go into row r − 1), the ``steps`` of that
+        link and whether the frame had an update."""
+        track.q[r], track.rates[r] = estimate.q, estimate.rates
+        if loops:
+            track.basis[r] = estimate.basis
+        frame = track.start + r
+        if link is None:
+            track.priors[frame] = estimate.cov
+            track.information[r] = 0.0
+            return
+        prior = link.prediction.cov
+        if r % track.stride == 0:
+            track.priors[frame] = prior
+        track.measured[r] = measured
+        track.information[r] = self.information(prior, estimate.cov)[self._upper] if measured else 0.0
+        if r == 0:
+            return
+        p = r - 1
+        track.linked[p], track.steps[p] = True, steps
+        track.q_next[p], track.rates_next[p] = link.prediction.q, link.prediction.rates
+        if loops:
+            track.basis_next[p] = link.prediction.basis
+        track.curved_gain[p] = self.curved_gain(link.previous.cov, link.cross, steps)
+        track.curved_cov[p] = prior[self._curved_q]
+
+    def information(self, prior: np.ndarray, posterior: np.ndarray) -> np.ndarray:
+        """W (d, d), the update's information on q: posterior_qq⁻¹ = prior_qq⁻¹ + W. With it the
+        update again from a prior is the Kalman update (``gain``), which damps rounding errors
+        along the chain instead of accumulating them."""
+        d = self.d
+        identity = np.eye(d)
+        W = (cho_solve(cholesky(posterior[:d, :d]), identity)
+             - cho_solve(cholesky(prior[:d, :d]), identity))
+        return 0.5 * (W + W.T)
+
+    @staticmethod
+    def gain(prior_q: np.ndarray, W: np.ndarray) -> np.ndarray:
+        """M = (P⁻_qq + W⁻¹)⁻¹ = (I + W P⁻_qq)⁻¹ W (W may be singular), with P = P⁻ − B M Bᵀ."""
+        M = np.linalg.solve(np.eye(len(W)) + W @ prior_q, W)
+        return 0.5 * (M + M.T)
+
+    def _y(self, X: np.ndarray, steps: float) -> np.ndarray:
+        """T X: the rows (η_c, r η_ν,c + ½r² η_α,c) of X (3d, …)."""
+        drift = X[self._nu] * steps + X[self._alpha] * (0.5 * steps * steps)
+        return np.concatenate([X[self._q], drift])
+
+    def curved_gain(self, cov: np.ndarray, cross: np.ndarray, steps: float) -> np.ndarray:
+        """A (c, 2c) with cross[:, curved] = P Tᵀ Aᵀ: Aᵀ = (T P Tᵀ)⁻¹ T cross[:, curved]."""
+        if not self.c:
+            return np.zeros((0, 0))
+        TP = self._y(cov, steps)
+        return cho_solve(cholesky(self._y(TP.T, steps)), self._y(cross[:, self._q], steps)).T
+
+    def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
+        M = np.empty((self.d, self.d))
+        M[self._upper] = track.information[r]
+        M[self._lower] = track.information[r]
+        return M
+
+    # -- the linear model of a link -------------------------------------------------------------
+
+    def _rotation(self, track: ForwardTrack, p: int) -> np.ndarray | None:
+        return None if track.basis is None else track.basis_next[p].T @ track.basis[p]
+
+    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, R: np.ndarray | None) -> np.ndarray:
+        """F X for the link from row ``p`` (X (3d, …))."""
+        d, r = self.d, track.steps[p]
+        q, nu, alpha = X[:d], X[d : 2 * d], X[2 * d :]
+        out = np.empty_like(X)
+        if r == 1.0:
+            np.add(q, nu, out=out[:d])
+            rate = nu + alpha
+        else:
+            np.add(q, nu * r, out=out[:d])
+            rate = nu + alpha * r
+        out[:d] += alpha * (0.5 * r * r)
+        if R is None:
+            out[d : 2 * d] = rate
+            out[2 * d :] = alpha
+        else:
+            np.matmul(R, rate, out=out[d : 2 * d])
+            np.matmul(R, alpha, out=out[2 * d :])
+        if self.c:
+            out[self._q] = track.curved_gain[p] @ self._y(X, r)
+        return out
+
+    def transposed_rows(self, X: np.ndarray, track: ForwardTrack, p: int, R: np.ndarray | None
+                        ) -> np.ndarray:
+        """Fᵀ X for the link from row ``p`` (X (3d, …))."""
+        d, r, c = self.d, track.steps[p], self.c
+        out = np.empty_like(X)
+        q = out[:d]
+        q[:] = X[:d]
+        if c:
+            Z = track.curved_gain[p].T @ X[self._q]  # (2c, …)
+            q[self._q] = 0.0
+        nu, alpha = (X[d : 2 * d], X[2 * d :]) if R is None else (R.T @ X[d : 2 * d], R.T @ X[2 * d :])
+        np.add(q * (0.5 * r * r), alpha, out=out[2 * d :])
+        if r == 1.0:
+            np.add(q, nu, out=out[d : 2 * d])
+            out[2 * d :] += nu
+        else:
+            np.add(q * r, nu, out=out[d : 2 * d])
+            out[2 * d :] += nu * r
+        if c:
+            q[self._q] = Z[:c]
+            out[self._nu] += Z[c:] * r
+            out[self._alpha] += Z[c:] * (0.5 * r * r)
+        return out
+
+    def _process(self, steps: float) -> np.ndarray:
+        """Cov(w) of a step of ``steps`` frames in per-frame rates (``ukf.ManifoldUKF.predict``)."""
+        if steps not in self._noise:
+            scale = np.repeat([1.0, steps, steps * steps], self.d)
+            self._noise[steps] = self.process * steps**5 / np.outer(scale, scale)
+        return self._noise[steps]
+
+    def predict(self, cov: np.ndarray, track: ForwardTrack, p: int) -> np.ndarray:
+        """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``."""
+        R = self._rotation(track, p)
+        FP = self.rows(cov, track, p, R)
+        prior = self.rows(FP.T, track, p, R)
+        prior += self._process(track.steps[p])
+        prior[self._curved_q] = track.curved_cov[p]
+        return 0.5 * (prior + prior.T)
+
+    def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
+        B = prior[:, : self.d]
+        cov = prior - (B @ M) @ B.T
+        return 0.5 * (cov + cov.T)
+
+    # -- the backward pass ----------------------------------------------------------------------
+
+    def _segment(self, track: ForwardTrack, first: int, stop: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Prior covariances (rows first … stop, inclusive where held) and the unpacked M of the
+        rows, computed forward from the kept priors."""
+        last = min(stop, track.rows - 1)
+        count = last - first + 1
+        s = 3 * self.d
+        priors, infos = np.zeros((count, s, s)), np.zeros((count, self.d, self.d))
+        cov = None
+        for i, r in enumerate(range(first, last + 1)):
+            if not np.isfinite(track.q[r, 0]):
+                cov = None
+                continue
+            prior = track.priors.get(track.start + r)
+            if prior is None:
+                prior = self.predict(cov, track, r - 1)
+            priors[i] = prior
+            if track.measured[r]:
+                infos[i] = self.gain(prior[: self.d, : self.d], self._unpack(track, r))
+            if i < count - 1:
+                cov = self.update(prior, infos[i]) if track.measured[r] else prior
+        return priors, infos
+
+    def smooth(self, track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.ndarray,
+               rows: int, later: Later = None) -> Later:
+        """Backward pass over the first ``rows`` rows of ``track`` (the row after them, if held,
+        links the last one to ``later``): writes the smoothed configurations into ``q``
+        (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is the
+        smoothed frame after the last row (None: none). Returns the smoothed first row, the
+        ``later`` of the rows before."""
+        stride = track.stride
+        for first in range((rows - 1) // stride * stride, -1, -stride):
+            stop = min(first + stride, rows)
+            priors, infos = self._segment(track, first, stop)
+            for r in range(stop - 1, first - 1, -1):
+                i = r - first
+                if not np.isfinite(track.q[r, 0]):
+                    later = None
+                    continue
+                following = priors[i + 1] if track.linked[r] and later is not None else None
+                later = self._frame(track, space, r, priors[i], infos[i], following, later,
+                                    q, std)
+        return later
+
+    def _frame(self, track: ForwardTrack, space: Retraction, r: int, prior: np.ndarray,
+               M: np.ndarray, following: np.ndarray | None, later: Later, q: np.ndarray,
+               std: np.ndarray) -> Later:
+        """One frame of the backward pass: ``prior`` P⁻_k, ``M`` M_k, ``following`` P⁻_{k+1}
+        (None where the chain breaks)."""
+        d = self.d
+        B, Bq = prior[:, :d], prior[:d, :d]
+        BqM = Bq @ M
+        cov_q = Bq - BqM @ Bq  # P_k[:d, :d]
+        loops = track.basis is not None
+        if following is None:
+            q[r], rates = track.q[r], track.rates[r]
+            lam = np.zeros_like(prior)
+            lam[:d, :d] = M
+        else:
+            q_next, rates_next, lam_next = later
+            R = self._rotation(track, r)
+            H = self.transposed_rows(lam_next, track, r, R)
+            lam = self.transposed_rows(H.T, track, r, R)  # Λ̂_k = Fᵀ Λ_{k+1} F
+            lam = 0.5 * (lam + lam.T)
+            step = pin.difference(space.model, track.q_next[r], q_next)
             rate_step = rates_next - track.rates_next[r]
             if loops:  # in the prediction's local basis
-                basis_next = track.basis_next[r]
-                step, rate_step = step @ basis_next, rate_step @ basis_next
-            gain = track.gain[r].astype(float)
-            correction = gain @ np.concatenate([step, rate_step.ravel()])
+                step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
+            v = np.concatenate([step, rate_step.ravel()])
+            w = self.transposed_rows(cho_solve(cho_factor(following), v), track, r, R)
+            correction = prior @ w - B @ (M @ (B.T @ w))  # P_k Fᵀ (P⁻_{k+1})⁻¹ v
             if loops:
                 basis = track.basis[r]
                 q[r] = space.retract(track.q[r], basis @ correction[:d])[0]
@@ -148,12 +392,20 @@ def smooth_track(track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.
             else:
                 q[r] = space.retract(track.q[r], correction[:d])[0]
                 rates = track.rates[r] + correction[d:].reshape(2, d)
-            cov += gain @ cov_next @ gain.T
-        else:
-            q[r], rates = track.q[r], track.rates[r]
-        std[r] = tangent_std(track.basis[r] if loops else None, cov)
-        later = (q[r], rates, cov)
-    return later
+            Y = lam @ B
+            X = B.T @ Y  # Bᵀ Λ̂ B
+            N = np.eye(d) - BqM
+            cov_q = cov_q - N @ X @ N.T  # P_k − P_k Λ̂ P_k, with P_k[:, :d] = B Nᵀ
+            if track.measured[r]:
+                V = Y @ M
+                lam[:, :d] -= V
+                lam[:d, :] -= V.T
+                lam[:d, :d] += M @ X @ M + M
+        std[r] = tangent_std(track.basis[r] if loops else None, cov_q)
+        return q[r], rates, lam
+
+
+Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, Λ) of the next frame
 
 
 def extend_backwards(q: np.ndarray, std: np.ndarray, fallback: np.ndarray,

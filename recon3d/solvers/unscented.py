@@ -127,3 +127,14 @@ def chi2_quantile(probability: float, dof: np.ndarray) -> np.ndarray:
     from scipy.special import gammainccinv
 
     return 2.0 * gammainccinv(0.5 * np.asarray(dof, dtype=float), probability)
+
+
+def cho_factor(P: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of P for ``cho_solve`` alone (its upper triangle is left as it was)."""
+    chol, info = _lapack().dpotrf(P, lower=1, clean=0)
+    return chol if info == 0 else cholesky(P)
+
+
+def cho_solve(chol: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """P⁻¹ B from the lower Cholesky factor ``chol`` of P (LAPACK ``dpotrs``)."""
+    return _lapack().dpotrs(chol, B, lower=1)[0]
