@@ -210,7 +210,9 @@ def _recorded_chain(kin, positions, gn, sample_times=None):
 
     chain.record = spy
     filt._steps(ForwardFilter(ukf, 1e4), range(n), None, (track, chain))
-    priors, gains = chain._segment(track, 0, n - 1)
+    s = 3 * d
+    priors, gains = np.zeros((n, s, s)), np.zeros((n, d, d))
+    chain._segment(track, 0, n - 1, priors, gains)
     return seen, priors, gains, chain
 
 

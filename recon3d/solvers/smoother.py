@@ -43,7 +43,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
-from .unscented import cho_factor, cho_solve, cholesky
+from .unscented import cho_factor, cho_solve, cholesky, inverse_upper, solve
 
 
 class Retraction(Protocol):
@@ -76,8 +76,8 @@ class ForwardTrack:
         linked: (n,) frame k + 1 was predicted from frame k.
         basis: local bases of the estimates (n, nv, d); None means the identity (no loops).
         basis_next: local bases of the predictions of frame k + 1 (n, nv, d), or None.
-        priors: P⁻_k (3d, 3d) by frame, every ``stride`` frames from ``start`` and where the filter
-            started (there P_k itself, and M_k = 0).
+        priors: P⁻_k by frame, its lower triangle row by row (3d(3d+1)/2,), every ``stride``
+            frames from ``start`` and where the filter started (there P_k itself, and W_k = 0).
         stride: the frames between kept priors (a segment of the backward pass).
     """
 
@@ -131,9 +131,11 @@ class ForwardTrack:
         return len(self.q)
 
     def reset(self, start: int, frames: int) -> None:
-        """Reuse the storage for ``frames`` frames from ``start`` on (priors every √frames)."""
+        """Reuse the storage for ``frames`` frames from ``start`` on: priors every √(frames / 2)
+        frames, which minimises their memory and the segment's (a kept prior, its lower triangle,
+        is half a covariance of the segment)."""
         self.start = start
-        self.stride = max(math.isqrt(max(frames, 1) - 1) + 1, 1)
+        self.stride = math.isqrt(max(frames, 1) // 2) + 1
         self.q[:] = np.nan
         self.linked[:] = False
         self.measured[:] = False
@@ -173,6 +175,7 @@ class CovarianceChain:
         self._curved_q = np.ix_(curved, curved)
         self._upper = np.triu_indices(d)
         self._lower = (self._upper[1], self._upper[0])
+        self._packed = np.tril_indices(3 * d)
         self._noise: dict[float, np.ndarray] = {1.0: process}
 
     # -- the record ---------------------------------------------------------------------------
@@ -187,14 +190,14 @@ class CovarianceChain:
             track.basis[r] = estimate.basis
         frame = track.start + r
         if link is None:
-            track.priors[frame] = estimate.cov
+            track.priors[frame] = estimate.cov[self._packed]
             track.information[r] = 0.0
             return
         prior = link.prediction.cov
         if r % track.stride == 0:
-            track.priors[frame] = prior
+            track.priors[frame] = prior[self._packed]
         track.measured[r] = measured
-        track.information[r] = self.information(prior, estimate.cov)[self._upper] if measured else 0.0
+        track.information[r] = self.information(prior, estimate.cov) if measured else 0.0
         if r == 0:
             return
         p = r - 1
@@ -206,19 +209,18 @@ class CovarianceChain:
         track.curved_cov[p] = prior[self._curved_q]
 
     def information(self, prior: np.ndarray, posterior: np.ndarray) -> np.ndarray:
-        """W (d, d), the update's information on q: posterior_qq⁻¹ = prior_qq⁻¹ + W. With it the
-        update again from a prior is the Kalman update (``gain``), which damps rounding errors
-        along the chain instead of accumulating them."""
+        """The upper triangle (d(d+1)/2,) of W, the update's information on q:
+        posterior_qq⁻¹ = prior_qq⁻¹ + W. With it the update again from a prior is the Kalman
+        update (``gain``), which damps rounding errors along the chain instead of accumulating
+        them."""
         d = self.d
-        identity = np.eye(d)
-        W = (cho_solve(cholesky(posterior[:d, :d]), identity)
-             - cho_solve(cholesky(prior[:d, :d]), identity))
-        return 0.5 * (W + W.T)
+        return (inverse_upper(posterior[:d, :d])[self._upper]
+                - inverse_upper(prior[:d, :d])[self._upper])
 
     @staticmethod
     def gain(prior_q: np.ndarray, W: np.ndarray) -> np.ndarray:
         """M = (P⁻_qq + W⁻¹)⁻¹ = (I + W P⁻_qq)⁻¹ W (W may be singular), with P = P⁻ − B M Bᵀ."""
-        M = np.linalg.solve(np.eye(len(W)) + W @ prior_q, W)
+        M = solve(np.eye(len(W)) + W @ prior_q, W)
         return 0.5 * (M + M.T)
 
     def _y(self, X: np.ndarray, steps: float) -> np.ndarray:
@@ -304,7 +306,7 @@ class CovarianceChain:
         prior = self.rows(FP.T, track, p, R)
         prior += self._process(track.steps[p])
         prior[self._curved_q] = track.curved_cov[p]
-        return 0.5 * (prior + prior.T)
+        return prior
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
         """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
@@ -314,28 +316,30 @@ class CovarianceChain:
 
     # -- the backward pass ----------------------------------------------------------------------
 
-    def _segment(self, track: ForwardTrack, first: int, stop: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Prior covariances (rows first … stop, inclusive where held) and the unpacked M of the
-        rows, computed forward from the kept priors."""
+    def _segment(self, track: ForwardTrack, first: int, stop: int, priors: np.ndarray,
+                 infos: np.ndarray) -> None:
+        """Prior covariances of rows first … stop (inclusive where held) into ``priors`` and the
+        M of the rows into ``infos``, computed forward from the kept priors."""
         last = min(stop, track.rows - 1)
         count = last - first + 1
-        s = 3 * self.d
-        priors, infos = np.zeros((count, s, s)), np.zeros((count, self.d, self.d))
         cov = None
         for i, r in enumerate(range(first, last + 1)):
             if not np.isfinite(track.q[r, 0]):
                 cov = None
                 continue
-            prior = track.priors.get(track.start + r)
-            if prior is None:
-                prior = self.predict(cov, track, r - 1)
-            priors[i] = prior
+            kept = track.priors.get(track.start + r)
+            if kept is None:
+                priors[i] = self.predict(cov, track, r - 1)
+            else:
+                priors[i][self._packed] = kept
+                priors[i].T[self._packed] = kept
+            prior = priors[i]
             if track.measured[r]:
                 infos[i] = self.gain(prior[: self.d, : self.d], self._unpack(track, r))
+            else:
+                infos[i] = 0.0
             if i < count - 1:
                 cov = self.update(prior, infos[i]) if track.measured[r] else prior
-        return priors, infos
 
     def smooth(self, track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.ndarray,
                rows: int, later: Later = None) -> Later:
@@ -344,10 +348,11 @@ class CovarianceChain:
         (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is the
         smoothed frame after the last row (None: none). Returns the smoothed first row, the
         ``later`` of the rows before."""
-        stride = track.stride
+        stride, s = track.stride, 3 * self.d
+        priors, infos = np.zeros((stride + 1, s, s)), np.zeros((stride + 1, self.d, self.d))
         for first in range((rows - 1) // stride * stride, -1, -stride):
             stop = min(first + stride, rows)
-            priors, infos = self._segment(track, first, stop)
+            self._segment(track, first, stop, priors, infos)
             for r in range(stop - 1, first - 1, -1):
                 i = r - first
                 if not np.isfinite(track.q[r, 0]):
