@@ -15,20 +15,24 @@ coordinates x = (η, η_ν, η_α), x_{k+1} = F_k x_k + w_k: F_k the constant-ac
 rows are A_k T_k, T_k picking y = (η_c, r η_ν,c + ½r² η_α,c) of the c curved coordinates over a step
 of r frames and A_k (c, 2c) the sigma points' statistical linearisation; Cov(w_k) is the process
 noise with the curved block of P⁻_{k+1} the points' own. The update measures q alone, so
-P_k = P⁻_k − B_k M_k B_kᵀ with B_k = P⁻_k[:, :d] and M_k (d, d) symmetric. Per frame the record
-(``ForwardTrack``) keeps the filtered and the predicted means, M_k (its upper triangle), A_k, the
-curved block of P⁻_{k+1} and r (with loops also the local bases): 10 kB for the full body (d = 42)
-in place of the covariances' 2 × 127 kB. All in double precision.
+P_k = P⁻_k − B_k M_k B_kᵀ with B_k = P⁻_k[:, :d] and M_k = B_q⁻¹ (B_q − P_qq) B_q⁻¹ (d, d) from the
+q blocks of P⁻_k and P_k. Per frame the record (``ForwardTrack``) keeps the filtered and predicted
+means, P_k's q block (its upper triangle), A_k, the curved block of P⁻_{k+1} and r (with loops also
+the local bases): 10 kB for the full body (d = 42, c = 6) in place of the covariances' 2 × 127 kB;
+all in double precision.
 
-The covariances are computed again from it (``CovarianceChain``), forward over segments of about √n
-frames from the prior covariances P⁻ kept at each segment's first frame and at each start of the
-filter; backwards the covariance recursion runs in the Bryson–Frazier form,
+The covariances are computed again from it (``CovarianceChain``), forward over segments of about
+√(n/2) frames from the prior covariances P⁻ kept (lower triangles) at each segment's first frame and
+at each start of the filter; M_k from the kept q block keeps the chain's rounding from accumulating
+(1e-12 of the standard deviations after 400 frames). Backwards the covariance recursion runs in the
+Bryson–Frazier form,
 
     Λ̂_k = F_kᵀ Λ_{k+1} F_k,   Λ_k = E M_k Eᵀ + J_kᵀ Λ̂_k J_k,   J_k = I − B_k M_k Eᵀ,
-    P^s_k = P_k − P_k Λ̂_k P_k,
+    P^s_k = P_k − P_k Λ̂_k P_k
 
-(E the first d columns of I; the RTS covariance exactly, without the (3d)³ products of the gain), and
-the mean's correction is G_k v = P_k F_kᵀ (P⁻_{k+1})⁻¹ v with one Cholesky factor of P⁻_{k+1}.
+(E the first d columns of I; the RTS covariance exactly, without the (3d)³ products of the gain;
+only the q block of P^s_k is formed), and the mean's correction is G_k v = P_k F_kᵀ (P⁻_{k+1})⁻¹ v
+with one Cholesky factor of P⁻_{k+1}.
 
 Trials whose record exceeds the driver's buffer (``filtering.TrialFilter.smooth``) are filtered again
 from checkpoints of the forward filter, one part at a time.
@@ -43,7 +47,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
-from .unscented import cho_factor, cho_solve, cholesky, inverse_upper, solve
+from .unscented import cho_factor, cho_solve, cholesky
 
 
 class Retraction(Protocol):
@@ -65,8 +69,8 @@ class ForwardTrack:
         start: the first frame of the rows.
         q: filtered configurations (n, nq); NaN rows where the filter had not started.
         rates: filtered rates (n, 2, nv) [rad or m per frame, per frame²].
-        information: W_k, the update's information on q (``CovarianceChain.information``), upper
-            triangle row by row (n, d(d+1)/2); 0 without an update.
+        posterior_q: the filtered covariance of q, P_k[:d, :d], upper triangle row by row
+            (n, d(d+1)/2); 0 without an update.
         measured: (n,) the frame had an update.
         q_next: configuration of frame k + 1 predicted from frame k (n, nq).
         rates_next: rates predicted for frame k + 1 (n, 2, nv).
@@ -84,7 +88,7 @@ class ForwardTrack:
     start: int
     q: np.ndarray
     rates: np.ndarray
-    information: np.ndarray
+    posterior_q: np.ndarray
     measured: np.ndarray
     q_next: np.ndarray
     rates_next: np.ndarray
@@ -176,6 +180,7 @@ class CovarianceChain:
         self._upper = np.triu_indices(d)
         self._lower = (self._upper[1], self._upper[0])
         self._packed = np.tril_indices(3 * d)
+        self._identity = np.eye(d)
         self._noise: dict[float, np.ndarray] = {1.0: process}
 
     # -- the record ---------------------------------------------------------------------------
@@ -191,13 +196,13 @@ class CovarianceChain:
         frame = track.start + r
         if link is None:
             track.priors[frame] = estimate.cov[self._packed]
-            track.information[r] = 0.0
+            track.posterior_q[r] = 0.0
             return
         prior = link.prediction.cov
         if r % track.stride == 0:
             track.priors[frame] = prior[self._packed]
         track.measured[r] = measured
-        track.information[r] = self.information(prior, estimate.cov) if measured else 0.0
+        track.posterior_q[r] = estimate.cov[self._upper] if measured else 0.0
         if r == 0:
             return
         p = r - 1
@@ -208,19 +213,14 @@ class CovarianceChain:
         track.curved_gain[p] = self.curved_gain(link.previous.cov, link.cross, steps)
         track.curved_cov[p] = prior[self._curved_q]
 
-    def information(self, prior: np.ndarray, posterior: np.ndarray) -> np.ndarray:
-        """The upper triangle (d(d+1)/2,) of W, the update's information on q:
-        posterior_qq⁻¹ = prior_qq⁻¹ + W. With it the update again from a prior is the Kalman
-        update (``gain``), which damps rounding errors along the chain instead of accumulating
-        them."""
-        d = self.d
-        return (inverse_upper(posterior[:d, :d])[self._upper]
-                - inverse_upper(prior[:d, :d])[self._upper])
-
     @staticmethod
-    def gain(prior_q: np.ndarray, W: np.ndarray) -> np.ndarray:
-        """M = (P⁻_qq + W⁻¹)⁻¹ = (I + W P⁻_qq)⁻¹ W (W may be singular), with P = P⁻ − B M Bᵀ."""
-        M = solve(np.eye(len(W)) + W @ prior_q, W)
+    def gain(prior_q: np.ndarray, posterior_q: np.ndarray) -> np.ndarray:
+        """M (d, d) with P = P⁻ − B M Bᵀ, B = P⁻[:, :d], for the prior's q block ``prior_q`` and
+        the filtered one ``posterior_q``: M = B_q⁻¹ (B_q − P_qq) B_q⁻¹. Computed again along the
+        chain from the filter's own P_qq, it keeps the chain's rounding from accumulating."""
+        chol = cholesky(prior_q)
+        X = cho_solve(chol, prior_q - posterior_q)
+        M = cho_solve(chol, X.T)
         return 0.5 * (M + M.T)
 
     def _y(self, X: np.ndarray, steps: float) -> np.ndarray:
@@ -236,10 +236,10 @@ class CovarianceChain:
         return cho_solve(cholesky(self._y(TP.T, steps)), self._y(cross[:, self._q], steps)).T
 
     def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
-        M = np.empty((self.d, self.d))
-        M[self._upper] = track.information[r]
-        M[self._lower] = track.information[r]
-        return M
+        P = np.empty((self.d, self.d))
+        P[self._upper] = track.posterior_q[r]
+        P[self._lower] = track.posterior_q[r]
+        return P
 
     # -- the linear model of a link -------------------------------------------------------------
 
@@ -371,18 +371,17 @@ class CovarianceChain:
         d = self.d
         B, Bq = prior[:, :d], prior[:d, :d]
         BqM = Bq @ M
-        cov_q = Bq - BqM @ Bq  # P_k[:d, :d]
         loops = track.basis is not None
         if following is None:
             q[r], rates = track.q[r], track.rates[r]
             lam = np.zeros_like(prior)
             lam[:d, :d] = M
+            reduction = None
         else:
             q_next, rates_next, lam_next = later
             R = self._rotation(track, r)
             H = self.transposed_rows(lam_next, track, r, R)
             lam = self.transposed_rows(H.T, track, r, R)  # Λ̂_k = Fᵀ Λ_{k+1} F
-            lam = 0.5 * (lam + lam.T)
             step = pin.difference(space.model, track.q_next[r], q_next)
             rate_step = rates_next - track.rates_next[r]
             if loops:  # in the prediction's local basis
@@ -399,14 +398,22 @@ class CovarianceChain:
                 rates = track.rates[r] + correction[d:].reshape(2, d)
             Y = lam @ B
             X = B.T @ Y  # Bᵀ Λ̂ B
-            N = np.eye(d) - BqM
-            cov_q = cov_q - N @ X @ N.T  # P_k − P_k Λ̂ P_k, with P_k[:, :d] = B Nᵀ
-            if track.measured[r]:
-                V = Y @ M
-                lam[:, :d] -= V
-                lam[:d, :] -= V.T
+            N = self._identity - BqM  # P_k[:, :d] = B Nᵀ
+            reduction = N @ X  # P_k Λ̂ P_k = N X Nᵀ on the q block
+            if track.measured[r]:  # Λ_k = sym(Λ̂ − 2 V Eᵀ) + E (M X M + M) Eᵀ, V = Λ̂ B M
+                lam[:, :d] -= 2.0 * (Y @ M)
                 lam[:d, :d] += M @ X @ M + M
-        std[r] = tangent_std(track.basis[r] if loops else None, cov_q)
+            lam = 0.5 * (lam + lam.T)
+        if loops:
+            cov_q = Bq - BqM @ Bq
+            if reduction is not None:
+                cov_q -= reduction @ N.T
+            std[r] = tangent_std(track.basis[r], cov_q)
+        else:
+            var = np.diag(Bq) - np.einsum("ij,ji->i", BqM, Bq)
+            if reduction is not None:
+                var -= np.einsum("ij,ij->i", reduction, N)
+            std[r] = np.sqrt(np.maximum(var, 0.0))
         return q[r], rates, lam
 
 

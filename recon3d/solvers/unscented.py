@@ -139,13 +139,3 @@ def cho_solve(chol: np.ndarray, B: np.ndarray) -> np.ndarray:
     """P⁻¹ B from the lower Cholesky factor ``chol`` of P (LAPACK ``dpotrs``)."""
     return _lapack().dpotrs(chol, B, lower=1)[0]
 
-
-def inverse_upper(P: np.ndarray) -> np.ndarray:
-    """The upper triangle of P⁻¹ for a symmetric positive definite P (LAPACK ``dpotri``; the
-    strict lower triangle is not set)."""
-    return _lapack().dpotri(cholesky(P).T, lower=0)[0]
-
-
-def solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """A⁻¹ B for a general square A (LAPACK ``dgesv``)."""
-    return _lapack().dgesv(A, B)[2]
