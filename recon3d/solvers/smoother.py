@@ -154,6 +154,14 @@ def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov, basis), 0.0))
 
 
+def _symmetric_index(n: int, triangle: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(n, n) positions in the packed ``triangle`` of a symmetric matrix's entries."""
+    index = np.empty((n, n), dtype=np.intp)
+    index[triangle] = np.arange(len(triangle[0]))
+    index[triangle[1], triangle[0]] = index[triangle]
+    return index
+
+
 def _span(index: np.ndarray, offset: int) -> slice | np.ndarray:
     """``index`` + ``offset`` as a slice when contiguous (views instead of copies)."""
     if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
@@ -178,8 +186,10 @@ class CovarianceChain:
         self._q, self._nu, self._alpha = (_span(np.asarray(curved), o) for o in (0, d, 2 * d))
         self._curved_q = np.ix_(curved, curved)
         self._upper = np.triu_indices(d)
-        self._lower = (self._upper[1], self._upper[0])
         self._packed = np.tril_indices(3 * d)
+        # index of each entry of a symmetric matrix in its packed triangle
+        self._from_upper = _symmetric_index(d, self._upper)
+        self._from_packed = _symmetric_index(3 * d, self._packed)
         self._identity = np.eye(d)
         self._noise: dict[float, np.ndarray] = {1.0: process}
 
@@ -236,10 +246,7 @@ class CovarianceChain:
         return cho_solve(cholesky(self._y(TP.T, steps)), self._y(cross[:, self._q], steps)).T
 
     def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
-        P = np.empty((self.d, self.d))
-        P[self._upper] = track.posterior_q[r]
-        P[self._lower] = track.posterior_q[r]
-        return P
+        return track.posterior_q[r].take(self._from_upper)
 
     # -- the linear model of a link -------------------------------------------------------------
 
@@ -299,14 +306,12 @@ class CovarianceChain:
             self._noise[steps] = self.process * steps**5 / np.outer(scale, scale)
         return self._noise[steps]
 
-    def predict(self, cov: np.ndarray, track: ForwardTrack, p: int) -> np.ndarray:
-        """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``."""
+    def predict(self, cov: np.ndarray, track: ForwardTrack, p: int, out: np.ndarray) -> None:
+        """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``, into ``out``."""
         R = self._rotation(track, p)
         FP = self.rows(cov, track, p, R)
-        prior = self.rows(FP.T, track, p, R)
-        prior += self._process(track.steps[p])
-        prior[self._curved_q] = track.curved_cov[p]
-        return prior
+        np.add(self.rows(FP.T, track, p, R), self._process(track.steps[p]), out=out)
+        out[self._curved_q] = track.curved_cov[p]
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
         """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
@@ -329,10 +334,9 @@ class CovarianceChain:
                 continue
             kept = track.priors.get(track.start + r)
             if kept is None:
-                priors[i] = self.predict(cov, track, r - 1)
+                self.predict(cov, track, r - 1, priors[i])
             else:
-                priors[i][self._packed] = kept
-                priors[i].T[self._packed] = kept
+                kept.take(self._from_packed, out=priors[i])
             prior = priors[i]
             if track.measured[r]:
                 infos[i] = self.gain(prior[: self.d, : self.d], self._unpack(track, r))
