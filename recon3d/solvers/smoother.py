@@ -47,6 +47,7 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from .motion import DENSE_TRANSITION
 from .unscented import cho_factor, cho_solve, cholesky
 
 
@@ -57,6 +58,10 @@ class Retraction(Protocol):
 
     def retract(self, q: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, object]:
         """Configuration reached from ``q`` along the tangent vector ``delta``."""
+
+
+Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, Λ) of the next frame
+Link = tuple[np.ndarray | None, np.ndarray | None]  # (R, F as a matrix) of ``CovarianceChain.link``
 
 
 @dataclass
@@ -182,6 +187,7 @@ class CovarianceChain:
     def __init__(self, dimension: int, curved: np.ndarray, process: np.ndarray) -> None:
         d = self.d = dimension
         self.c = len(curved)
+        self._curved = np.asarray(curved)
         self.process = process
         self._q, self._nu, self._alpha = (_span(np.asarray(curved), o) for o in (0, d, 2 * d))
         self._curved_q = np.ix_(curved, curved)
@@ -192,6 +198,10 @@ class CovarianceChain:
         self._from_packed = _symmetric_index(3 * d, self._packed)
         self._identity = np.eye(d)
         self._noise: dict[float, np.ndarray] = {1.0: process}
+        # Up to DENSE_TRANSITION coordinates F is a matrix (fewer array operations); above, block
+        # operations (no O(d³) product).
+        self.dense = d <= DENSE_TRANSITION
+        self._dense: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
     # -- the record ---------------------------------------------------------------------------
 
@@ -235,6 +245,8 @@ class CovarianceChain:
 
     def _y(self, X: np.ndarray, steps: float) -> np.ndarray:
         """T X: the rows (η_c, r η_ν,c + ½r² η_α,c) of X (3d, …)."""
+        if self.dense:
+            return self._matrices(steps)[1] @ X
         drift = X[self._nu] * steps + X[self._alpha] * (0.5 * steps * steps)
         return np.concatenate([X[self._q], drift])
 
@@ -250,11 +262,38 @@ class CovarianceChain:
 
     # -- the linear model of a link -------------------------------------------------------------
 
-    def _rotation(self, track: ForwardTrack, p: int) -> np.ndarray | None:
-        return None if track.basis is None else track.basis_next[p].T @ track.basis[p]
+    def _matrices(self, steps: float) -> tuple[np.ndarray, np.ndarray]:
+        """F without its curved rows' linearisation and rotation, and T, as matrices."""
+        if steps not in self._dense:
+            d, c, r = self.d, self.c, steps
+            F = np.kron(np.array([[1.0, r, 0.5 * r * r], [0.0, 1.0, r], [0.0, 0.0, 1.0]]), np.eye(d))
+            T = np.zeros((2 * c, 3 * d))
+            T[np.arange(c), self._curved] = 1.0
+            T[c + np.arange(c), d + self._curved] = r
+            T[c + np.arange(c), 2 * d + self._curved] = 0.5 * r * r
+            self._dense[steps] = F, T
+        return self._dense[steps]
 
-    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, R: np.ndarray | None) -> np.ndarray:
+    def link(self, track: ForwardTrack, p: int) -> Link:
+        """The linear model of the link from row ``p``: the rotation R of its rates (None without
+        loops) and, for small d, F as a matrix."""
+        R = None if track.basis is None else track.basis_next[p].T @ track.basis[p]
+        if not self.dense:
+            return R, None
+        d, r = self.d, track.steps[p]
+        F, T = self._matrices(r)
+        F = F.copy()
+        if R is not None:
+            F[d : 2 * d, d : 2 * d], F[d : 2 * d, 2 * d :], F[2 * d :, 2 * d :] = R, R * r, R
+        if self.c:
+            F[self._q] = track.curved_gain[p] @ T
+        return R, F
+
+    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link) -> np.ndarray:
         """F X for the link from row ``p`` (X (3d, …))."""
+        R, F = link
+        if F is not None:
+            return F @ X
         d, r = self.d, track.steps[p]
         q, nu, alpha = X[:d], X[d : 2 * d], X[2 * d :]
         out = np.empty_like(X)
@@ -275,9 +314,12 @@ class CovarianceChain:
             out[self._q] = track.curved_gain[p] @ self._y(X, r)
         return out
 
-    def transposed_rows(self, X: np.ndarray, track: ForwardTrack, p: int, R: np.ndarray | None
+    def transposed_rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link
                         ) -> np.ndarray:
         """Fᵀ X for the link from row ``p`` (X (3d, …))."""
+        R, F = link
+        if F is not None:
+            return F.T @ X
         d, r, c = self.d, track.steps[p], self.c
         out = np.empty_like(X)
         q = out[:d]
@@ -308,9 +350,9 @@ class CovarianceChain:
 
     def predict(self, cov: np.ndarray, track: ForwardTrack, p: int, out: np.ndarray) -> None:
         """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``, into ``out``."""
-        R = self._rotation(track, p)
-        FP = self.rows(cov, track, p, R)
-        np.add(self.rows(FP.T, track, p, R), self._process(track.steps[p]), out=out)
+        link = self.link(track, p)
+        FP = self.rows(cov, track, p, link)
+        np.add(self.rows(FP.T, track, p, link), self._process(track.steps[p]), out=out)
         out[self._curved_q] = track.curved_cov[p]
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
@@ -383,15 +425,15 @@ class CovarianceChain:
             reduction = None
         else:
             q_next, rates_next, lam_next = later
-            R = self._rotation(track, r)
-            H = self.transposed_rows(lam_next, track, r, R)
-            lam = self.transposed_rows(H.T, track, r, R)  # Λ̂_k = Fᵀ Λ_{k+1} F
+            link = self.link(track, r)
+            H = self.transposed_rows(lam_next, track, r, link)
+            lam = self.transposed_rows(H.T, track, r, link)  # Λ̂_k = Fᵀ Λ_{k+1} F
             step = pin.difference(space.model, track.q_next[r], q_next)
             rate_step = rates_next - track.rates_next[r]
             if loops:  # in the prediction's local basis
                 step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
             v = np.concatenate([step, rate_step.ravel()])
-            w = self.transposed_rows(cho_solve(cho_factor(following), v), track, r, R)
+            w = self.transposed_rows(cho_solve(cho_factor(following), v), track, r, link)
             correction = prior @ w - B @ (M @ (B.T @ w))  # P_k Fᵀ (P⁻_{k+1})⁻¹ v
             if loops:
                 basis = track.basis[r]
@@ -421,7 +463,6 @@ class CovarianceChain:
         return q[r], rates, lam
 
 
-Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, Λ) of the next frame
 
 
 def extend_backwards(q: np.ndarray, std: np.ndarray, fallback: np.ndarray,
