@@ -84,17 +84,19 @@ def test_no_jumps_and_unit_quaternions(walk) -> None:
 
 def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None:
     """With room for only 70 frames at a time, the smoother filters each earlier part again
-    from its checkpoint (and computes the covariances again from priors kept every 9 frames instead
-    of 25): the same smoothed values as with the whole trial kept, to the rounding of the record
+    from its checkpoint and computes the covariances again from priors kept every 6 frames (instead
+    of keeping every frame's): the same smoothed values as with the whole trial kept, to the
+    rounding of the record
     (1e-9 in q, 1e-7 relative in the standard deviations; the filter's covariances are
     ill-conditioned: rates per frame² beside configurations), and the frames it keeps are bounded
     by the buffer, not the trial."""
-    from recon3d.solvers import filtering
+    from recon3d.solvers import filtering, smoother
     from recon3d.solvers.smoother import ForwardTrack
 
     kin = walk.kin
     per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, 6, False)
     monkeypatch.setattr(filtering, "SMOOTHER_BUFFER_BYTES", 70 * per_frame)
+    monkeypatch.setattr(smoother, "KEEP_EVERY_PRIOR_BYTES", 0)
     made = []
     empty = ForwardTrack.empty
     monkeypatch.setattr(ForwardTrack, "empty", lambda n, *a: made.append(n) or empty(n, *a))

@@ -60,6 +60,12 @@ class Retraction(Protocol):
         """Configuration reached from ``q`` along the tangent vector ``delta``."""
 
 
+# Priors (lower triangles) of at most this many bytes are kept for every frame (the leg's 5 kB):
+# no covariance is computed again, for less memory than the record of the full body.
+KEEP_EVERY_PRIOR_BYTES = 8 * 2**10
+# Frames of a segment of the backward pass where every prior is kept.
+SEGMENT_FRAMES = 64
+
 Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, Λ) of the next frame
 Link = tuple[np.ndarray | None, np.ndarray | None]  # (R, F as a matrix) of ``CovarianceChain.link``
 
@@ -142,9 +148,12 @@ class ForwardTrack:
     def reset(self, start: int, frames: int) -> None:
         """Reuse the storage for ``frames`` frames from ``start`` on: priors every √(frames / 2)
         frames, which minimises their memory and the segment's (a kept prior, its lower triangle,
-        is half a covariance of the segment)."""
+        is half a covariance of the segment); every frame's where a prior is at most
+        ``KEEP_EVERY_PRIOR_BYTES``."""
         self.start = start
-        self.stride = math.isqrt(max(frames, 1) // 2) + 1
+        d = (math.isqrt(8 * self.posterior_q.shape[1] + 1) - 1) // 2
+        small = 8 * 3 * d * (3 * d + 1) // 2 <= KEEP_EVERY_PRIOR_BYTES
+        self.stride = 1 if small else math.isqrt(max(frames, 1) // 2) + 1
         self.q[:] = np.nan
         self.linked[:] = False
         self.measured[:] = False
@@ -368,24 +377,20 @@ class CovarianceChain:
         """Prior covariances of rows first … stop (inclusive where held) into ``priors`` and the
         M of the rows into ``infos``, computed forward from the kept priors."""
         last = min(stop, track.rows - 1)
-        count = last - first + 1
-        cov = None
+        d = self.d
         for i, r in enumerate(range(first, last + 1)):
             if not np.isfinite(track.q[r, 0]):
-                cov = None
                 continue
             kept = track.priors.get(track.start + r)
-            if kept is None:
-                self.predict(cov, track, r - 1, priors[i])
-            else:
+            if kept is not None:
                 kept.take(self._from_packed, out=priors[i])
-            prior = priors[i]
+            else:  # after a frame of this segment with an estimate
+                cov = self.update(priors[i - 1], infos[i - 1]) if track.measured[r - 1] else priors[i - 1]
+                self.predict(cov, track, r - 1, priors[i])
             if track.measured[r]:
-                infos[i] = self.gain(prior[: self.d, : self.d], self._unpack(track, r))
+                infos[i] = self.gain(priors[i][:d, :d], self._unpack(track, r))
             else:
                 infos[i] = 0.0
-            if i < count - 1:
-                cov = self.update(prior, infos[i]) if track.measured[r] else prior
 
     def smooth(self, track: ForwardTrack, space: Retraction, q: np.ndarray, std: np.ndarray,
                rows: int, later: Later = None) -> Later:
@@ -394,10 +399,10 @@ class CovarianceChain:
         (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is the
         smoothed frame after the last row (None: none). Returns the smoothed first row, the
         ``later`` of the rows before."""
-        stride, s = track.stride, 3 * self.d
-        priors, infos = np.zeros((stride + 1, s, s)), np.zeros((stride + 1, self.d, self.d))
-        for first in range((rows - 1) // stride * stride, -1, -stride):
-            stop = min(first + stride, rows)
+        length, s = track.stride if track.stride > 1 else SEGMENT_FRAMES, 3 * self.d
+        priors, infos = np.zeros((length + 1, s, s)), np.zeros((length + 1, self.d, self.d))
+        for first in range((rows - 1) // length * length, -1, -length):
+            stop = min(first + length, rows)
             self._segment(track, first, stop, priors, infos)
             for r in range(stop - 1, first - 1, -1):
                 i = r - first
