@@ -109,6 +109,29 @@ def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None
     np.testing.assert_array_equal(result.filtered, walk.result.filtered)
 
 
+@pytest.mark.parametrize("case", ["walk", "loops"])
+def test_bryson_frazier_form_equals_the_rts_form(case, walk, crank_slider_trial,  # noqa: F811
+                                                 monkeypatch) -> None:
+    """The backward pass of large models (the Bryson–Frazier covariance recursion, the state
+    dimension past ``DENSE_TRANSITION``, priors computed again every √(n/2) frames) gives the
+    small models' RTS form (gains from every frame's kept prior): 1e-9 in q, 1e-7 relative in
+    the standard deviations, on the leg and on the crank-slider (loops)."""
+    from recon3d.solvers import smoother
+
+    if case == "loops":
+        kin, _, positions, gn = crank_slider_trial
+        rts = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True)
+    else:
+        kin, positions, gn, rts = walk.kin, walk.positions, walk.gn, walk.result
+    monkeypatch.setattr(smoother, "DENSE_TRANSITION", 0)
+    monkeypatch.setattr(smoother, "KEEP_EVERY_PRIOR_BYTES", 0)
+    bf = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True,
+                    marker_noise=rts.marker_noise_m, process_noise=rts.process_noise)
+    np.testing.assert_allclose(bf.q, rts.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(bf.std, rts.std, rtol=1e-7, atol=0)
+    assert np.abs(rts.q - rts.filtered).max() > 1e3 * 1e-9  # smoothing moved the estimates
+
+
 def test_linear_gaussian_model_gives_the_batch_posterior(tmp_path) -> None:
     """A plate on two prismatic joints: markers are linear in q, so the filter and smoother must
     give exactly the posterior mean and standard deviation of the batch least-squares problem

@@ -378,12 +378,26 @@ class CovarianceChain:
         M of the rows into ``infos``, computed forward from the kept priors."""
         last = min(stop, track.rows - 1)
         d = self.d
-        for i, r in enumerate(range(first, last + 1)):
-            if not np.isfinite(track.q[r, 0]):
+        rows = np.arange(first, last + 1)
+        held = np.isfinite(track.q[rows, 0])
+        kept = [track.priors.get(track.start + r) for r in rows]
+        if all(k is not None for k, h in zip(kept, held, strict=True) if h):
+            for i in np.flatnonzero(held):  # every prior kept: the gains at once
+                kept[i].take(self._from_packed, out=priors[i])
+            infos[: len(rows)] = 0.0
+            measured = np.flatnonzero(held & track.measured[rows])
+            if len(measured):
+                prior_q = priors[measured, :d, :d]
+                posterior_q = track.posterior_q[rows[measured]][:, self._from_upper]
+                X = np.linalg.solve(prior_q, prior_q - posterior_q)
+                M = np.linalg.solve(prior_q, X.transpose(0, 2, 1))
+                infos[measured] = 0.5 * (M + M.transpose(0, 2, 1))
+            return
+        for i, r in enumerate(rows):
+            if not held[i]:
                 continue
-            kept = track.priors.get(track.start + r)
-            if kept is not None:
-                kept.take(self._from_packed, out=priors[i])
+            if kept[i] is not None:
+                kept[i].take(self._from_packed, out=priors[i])
             else:  # after a frame of this segment with an estimate
                 cov = self.update(priors[i - 1], infos[i - 1]) if track.measured[r - 1] else priors[i - 1]
                 self.predict(cov, track, r - 1, priors[i])
@@ -399,29 +413,96 @@ class CovarianceChain:
         (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is the
         smoothed frame after the last row (None: none). Returns the smoothed first row, the
         ``later`` of the rows before."""
-        length, s = track.stride if track.stride > 1 else SEGMENT_FRAMES, 3 * self.d
-        priors, infos = np.zeros((length + 1, s, s)), np.zeros((length + 1, self.d, self.d))
+        d = self.d
+        length, s = track.stride if track.stride > 1 else SEGMENT_FRAMES, 3 * d
+        priors, infos = np.zeros((length + 1, s, s)), np.zeros((length + 1, d, d))
         for first in range((rows - 1) // length * length, -1, -length):
             stop = min(first + length, rows)
             self._segment(track, first, stop, priors, infos)
+            count = stop - first
+            if self.dense:
+                later = self._gains_backward(track, space, first, count, priors, infos, later,
+                                             q, std)
+                continue
+            BqM = priors[:count, :d, :d] @ infos[:count]  # B_q M_k of every row
+            # the filtered variances of q: diag(B_q − B_q M B_q)
+            filtered = (np.diagonal(priors[:count, :d, :d], axis1=1, axis2=2)
+                        - np.einsum("nij,nji->ni", BqM, priors[:count, :d, :d]))
             for r in range(stop - 1, first - 1, -1):
                 i = r - first
                 if not np.isfinite(track.q[r, 0]):
                     later = None
                     continue
                 following = priors[i + 1] if track.linked[r] and later is not None else None
-                later = self._frame(track, space, r, priors[i], infos[i], following, later,
-                                    q, std)
+                later = self._frame(track, space, r, priors[i], infos[i], BqM[i], filtered[i],
+                                    following, later, q, std)
         return later
 
+    def _gains_backward(self, track: ForwardTrack, space: Retraction, first: int, count: int,
+                        priors: np.ndarray, infos: np.ndarray, later: Later, q: np.ndarray,
+                        std: np.ndarray) -> Later:
+        """The backward pass over a segment of a small model in the RTS form: the filtered
+        covariances P_k, the gains G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and Σ_k = P_k − G_k P⁻_{k+1} G_kᵀ of
+        all its frames at once (few operations on small matrices), then
+        P^s_k = Σ_k + G_k P^s_{k+1} G_kᵀ frame by frame; ``later`` holds P^s."""
+        d, rows = self.d, np.arange(first, first + count)
+        B = priors[:count, :, :d]
+        cov = priors[:count] - (B @ infos[:count]) @ B.transpose(0, 2, 1)
+        cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+        # links whose next prior is held: the segment's next frame or the row after it
+        held = np.isfinite(track.q[np.minimum(rows + 1, track.rows - 1), 0]) & (rows + 1 < track.rows)
+        linked = np.flatnonzero(track.linked[rows] & held)
+        gains = sigma = None
+        if len(linked):
+            F = np.array([self.link(track, r)[1] for r in rows[linked]])
+            cross = cov[linked] @ F.transpose(0, 2, 1)  # C_k = P_k Fᵀ
+            gains = np.linalg.solve(priors[linked + 1], cross.transpose(0, 2, 1)).transpose(0, 2, 1)
+            sigma = cov[linked] - gains @ cross.transpose(0, 2, 1)
+        slot = np.full(count, -1)
+        slot[linked] = np.arange(len(linked))
+        loops = track.basis is not None
+        for i in range(count - 1, -1, -1):
+            r = first + i
+            if not np.isfinite(track.q[r, 0]):
+                later = None
+                continue
+            j = slot[i]
+            if j >= 0 and later is not None:
+                q_next, rates_next, cov_next = later
+                step = pin.difference(space.model, track.q_next[r], q_next)
+                rate_step = rates_next - track.rates_next[r]
+                if loops:  # in the prediction's local basis
+                    step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
+                gain = gains[j]
+                correction = gain @ np.concatenate([step, rate_step.ravel()])
+                q[r], rates = self._moved(track, space, r, correction)
+                smoothed = sigma[j] + gain @ cov_next @ gain.T
+            else:
+                q[r], rates, smoothed = track.q[r], track.rates[r], cov[i]
+            std[r] = tangent_std(track.basis[r] if loops else None, smoothed[:d, :d])
+            later = (q[r], rates, smoothed)
+        return later
+
+    def _moved(self, track: ForwardTrack, space: Retraction, r: int, correction: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Row ``r``'s filtered configuration and rates moved by a local ``correction`` (3d,)."""
+        d = self.d
+        if track.basis is None:
+            return (space.retract(track.q[r], correction[:d])[0],
+                    track.rates[r] + correction[d:].reshape(2, d))
+        basis = track.basis[r]
+        return (space.retract(track.q[r], basis @ correction[:d])[0],
+                track.rates[r] + correction[d:].reshape(2, d) @ basis.T)
+
     def _frame(self, track: ForwardTrack, space: Retraction, r: int, prior: np.ndarray,
-               M: np.ndarray, following: np.ndarray | None, later: Later, q: np.ndarray,
-               std: np.ndarray) -> Later:
-        """One frame of the backward pass: ``prior`` P⁻_k, ``M`` M_k, ``following`` P⁻_{k+1}
-        (None where the chain breaks)."""
+               M: np.ndarray, BqM: np.ndarray, filtered: np.ndarray,
+               following: np.ndarray | None, later: Later, q: np.ndarray, std: np.ndarray
+               ) -> Later:
+        """One frame of the backward pass: ``prior`` P⁻_k, ``M`` M_k, ``BqM`` its B_q M_k,
+        ``filtered`` the diagonal of P_k's q block, ``following`` P⁻_{k+1} (None where the chain
+        breaks)."""
         d = self.d
         B, Bq = prior[:, :d], prior[:d, :d]
-        BqM = Bq @ M
         loops = track.basis is not None
         if following is None:
             q[r], rates = track.q[r], track.rates[r]
@@ -440,13 +521,7 @@ class CovarianceChain:
             v = np.concatenate([step, rate_step.ravel()])
             w = self.transposed_rows(cho_solve(cho_factor(following), v), track, r, link)
             correction = prior @ w - B @ (M @ (B.T @ w))  # P_k Fᵀ (P⁻_{k+1})⁻¹ v
-            if loops:
-                basis = track.basis[r]
-                q[r] = space.retract(track.q[r], basis @ correction[:d])[0]
-                rates = track.rates[r] + correction[d:].reshape(2, d) @ basis.T
-            else:
-                q[r] = space.retract(track.q[r], correction[:d])[0]
-                rates = track.rates[r] + correction[d:].reshape(2, d)
+            q[r], rates = self._moved(track, space, r, correction)
             Y = lam @ B
             X = B.T @ Y  # Bᵀ Λ̂ B
             N = self._identity - BqM  # P_k[:, :d] = B Nᵀ
@@ -461,9 +536,7 @@ class CovarianceChain:
                 cov_q -= reduction @ N.T
             std[r] = tangent_std(track.basis[r], cov_q)
         else:
-            var = np.diag(Bq) - np.einsum("ij,ji->i", BqM, Bq)
-            if reduction is not None:
-                var -= np.einsum("ij,ij->i", reduction, N)
+            var = filtered if reduction is None else filtered - np.einsum("ij,ij->i", reduction, N)
             std[r] = np.sqrt(np.maximum(var, 0.0))
         return q[r], rates, lam
 
