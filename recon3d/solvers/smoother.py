@@ -24,8 +24,10 @@ all in double precision.
 The covariances are computed again from it (``CovarianceChain``), forward over segments of about
 √(n/2) frames from the prior covariances P⁻ kept (lower triangles) at each segment's first frame and
 at each start of the filter; M_k from the kept q block keeps the chain's rounding from accumulating
-(1e-12 of the standard deviations after 400 frames). Backwards the covariance recursion runs in the
-Bryson–Frazier form,
+(1e-12 of the standard deviations after 400 frames); where a prior takes at most
+``KEEP_EVERY_PRIOR_BYTES`` (the leg's 5 kB) every frame's is kept. Small models
+(d ≤ ``motion.DENSE_TRANSITION``) run the backward pass in the RTS form above (few operations on
+small matrices); larger ones run the covariance recursion in the Bryson–Frazier form,
 
     Λ̂_k = F_kᵀ Λ_{k+1} F_k,   Λ_k = E M_k Eᵀ + J_kᵀ Λ̂_k J_k,   J_k = I − B_k M_k Eᵀ,
     P^s_k = P_k − P_k Λ̂_k P_k
@@ -382,16 +384,11 @@ class CovarianceChain:
         held = np.isfinite(track.q[rows, 0])
         kept = [track.priors.get(track.start + r) for r in rows]
         if all(k is not None for k, h in zip(kept, held, strict=True) if h):
-            for i in np.flatnonzero(held):  # every prior kept: the gains at once
+            for i in np.flatnonzero(held):  # every prior kept
                 kept[i].take(self._from_packed, out=priors[i])
             infos[: len(rows)] = 0.0
-            measured = np.flatnonzero(held & track.measured[rows])
-            if len(measured):
-                prior_q = priors[measured, :d, :d]
-                posterior_q = track.posterior_q[rows[measured]][:, self._from_upper]
-                X = np.linalg.solve(prior_q, prior_q - posterior_q)
-                M = np.linalg.solve(prior_q, X.transpose(0, 2, 1))
-                infos[measured] = 0.5 * (M + M.transpose(0, 2, 1))
+            for i in np.flatnonzero(held & track.measured[rows]):
+                infos[i] = self.gain(priors[i][:d, :d], self._unpack(track, rows[i]))
             return
         for i, r in enumerate(rows):
             if not held[i]:
@@ -441,42 +438,30 @@ class CovarianceChain:
     def _gains_backward(self, track: ForwardTrack, space: Retraction, first: int, count: int,
                         priors: np.ndarray, infos: np.ndarray, later: Later, q: np.ndarray,
                         std: np.ndarray) -> Later:
-        """The backward pass over a segment of a small model in the RTS form: the filtered
-        covariances P_k, the gains G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and Σ_k = P_k − G_k P⁻_{k+1} G_kᵀ of
-        all its frames at once (few operations on small matrices), then
-        P^s_k = Σ_k + G_k P^s_{k+1} G_kᵀ frame by frame; ``later`` holds P^s."""
-        d, rows = self.d, np.arange(first, first + count)
+        """The backward pass over a segment of a small model in the RTS form (few operations on
+        small matrices): the filtered covariances P_k of all its frames at once, then frame by
+        frame the gain G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and P^s_k = P_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ;
+        ``later`` holds P^s."""
+        d = self.d
         B = priors[:count, :, :d]
-        cov = priors[:count] - (B @ infos[:count]) @ B.transpose(0, 2, 1)
-        cov = 0.5 * (cov + cov.transpose(0, 2, 1))
-        # links whose next prior is held: the segment's next frame or the row after it
-        held = np.isfinite(track.q[np.minimum(rows + 1, track.rows - 1), 0]) & (rows + 1 < track.rows)
-        linked = np.flatnonzero(track.linked[rows] & held)
-        gains = sigma = None
-        if len(linked):
-            F = np.array([self.link(track, r)[1] for r in rows[linked]])
-            cross = cov[linked] @ F.transpose(0, 2, 1)  # C_k = P_k Fᵀ
-            gains = np.linalg.solve(priors[linked + 1], cross.transpose(0, 2, 1)).transpose(0, 2, 1)
-            sigma = cov[linked] - gains @ cross.transpose(0, 2, 1)
-        slot = np.full(count, -1)
-        slot[linked] = np.arange(len(linked))
+        cov = priors[:count] - (B @ infos[:count]) @ B.transpose(0, 2, 1)  # P_k of every row
         loops = track.basis is not None
         for i in range(count - 1, -1, -1):
             r = first + i
             if not np.isfinite(track.q[r, 0]):
                 later = None
                 continue
-            j = slot[i]
-            if j >= 0 and later is not None:
+            if track.linked[r] and later is not None:
                 q_next, rates_next, cov_next = later
                 step = pin.difference(space.model, track.q_next[r], q_next)
                 rate_step = rates_next - track.rates_next[r]
                 if loops:  # in the prediction's local basis
                     step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
-                gain = gains[j]
-                correction = gain @ np.concatenate([step, rate_step.ravel()])
-                q[r], rates = self._moved(track, space, r, correction)
-                smoothed = sigma[j] + gain @ cov_next @ gain.T
+                cross = cov[i] @ self.link(track, r)[1].T  # C_k = P_k Fᵀ
+                gain = cho_solve(cho_factor(priors[i + 1]), cross.T).T
+                q[r], rates = self._moved(track, space, r,
+                                          gain @ np.concatenate([step, rate_step.ravel()]))
+                smoothed = cov[i] + gain @ (cov_next - priors[i + 1]) @ gain.T
             else:
                 q[r], rates, smoothed = track.q[r], track.rates[r], cov[i]
             std[r] = tangent_std(track.basis[r] if loops else None, smoothed[:d, :d])
