@@ -68,7 +68,8 @@ KEEP_EVERY_PRIOR_BYTES = 8 * 2**10
 # Frames of a segment of the backward pass where every prior is kept.
 SEGMENT_FRAMES = 64
 
-Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None  # smoothed (q, rates, Λ) of the next frame
+# smoothed (q, rates, Λ) of the next frame, P^s in place of Λ in the RTS form
+Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None
 Link = tuple[np.ndarray | None, np.ndarray | None]  # (R, F as a matrix) of ``CovarianceChain.link``
 
 
@@ -94,8 +95,8 @@ class ForwardTrack:
         basis: local bases of the estimates (n, nv, d); None means the identity (no loops).
         basis_next: local bases of the predictions of frame k + 1 (n, nv, d), or None.
         priors: P⁻_k by frame, its lower triangle row by row (3d(3d+1)/2,), every ``stride``
-            frames from ``start`` and where the filter started (there P_k itself, and W_k = 0).
-        stride: the frames between kept priors (a segment of the backward pass).
+            frames from ``start`` and where the filter started (there P_k itself, without an update).
+        stride: the frames between kept priors (a segment of the backward pass, unless 1).
     """
 
     start: int
