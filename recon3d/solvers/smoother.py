@@ -50,7 +50,7 @@ import numpy as np
 import pinocchio as pin
 
 from .motion import DENSE_TRANSITION
-from .unscented import cho_factor, cho_solve, cholesky
+from .unscented import cho_factor, cho_solve
 
 
 class Retraction(Protocol):
@@ -250,7 +250,7 @@ class CovarianceChain:
         """M (d, d) with P = P⁻ − B M Bᵀ, B = P⁻[:, :d], for the prior's q block ``prior_q`` and
         the filtered one ``posterior_q``: M = B_q⁻¹ (B_q − P_qq) B_q⁻¹. Computed again along the
         chain from the filter's own P_qq, it keeps the chain's rounding from accumulating."""
-        chol = cholesky(prior_q)
+        chol = cho_factor(prior_q)
         X = cho_solve(chol, prior_q - posterior_q)
         M = cho_solve(chol, X.T)
         return 0.5 * (M + M.T)
@@ -267,7 +267,7 @@ class CovarianceChain:
         if not self.c:
             return np.zeros((0, 0))
         TP = self._y(cov, steps)
-        return cho_solve(cholesky(self._y(TP.T, steps)), self._y(cross[:, self._q], steps)).T
+        return cho_solve(cho_factor(self._y(TP.T, steps)), self._y(cross[:, self._q], steps)).T
 
     def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
         return track.posterior_q[r].take(self._from_upper)
