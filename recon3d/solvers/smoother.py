@@ -50,7 +50,7 @@ import numpy as np
 import pinocchio as pin
 
 from .motion import DENSE_TRANSITION
-from .unscented import cho_factor, cho_solve
+from .unscented import cho_factor, cho_inverse, cho_solve
 
 
 class Retraction(Protocol):
@@ -250,9 +250,8 @@ class CovarianceChain:
         """M (d, d) with P = P⁻ − B M Bᵀ, B = P⁻[:, :d], for the prior's q block ``prior_q`` and
         the filtered one ``posterior_q``: M = B_q⁻¹ (B_q − P_qq) B_q⁻¹. Computed again along the
         chain from the filter's own P_qq, it keeps the chain's rounding from accumulating."""
-        chol = cho_factor(prior_q)
-        X = cho_solve(chol, prior_q - posterior_q)
-        M = cho_solve(chol, X.T)
+        inverse = cho_inverse(cho_factor(prior_q))
+        M = inverse @ (prior_q - posterior_q) @ inverse
         return 0.5 * (M + M.T)
 
     def _y(self, X: np.ndarray, steps: float) -> np.ndarray:

@@ -139,3 +139,9 @@ def cho_solve(chol: np.ndarray, B: np.ndarray) -> np.ndarray:
     """P⁻¹ B from the lower Cholesky factor ``chol`` of P (LAPACK ``dpotrs``)."""
     return _lapack().dpotrs(chol, B, lower=1)[0]
 
+
+
+def cho_inverse(chol: np.ndarray) -> np.ndarray:
+    """P⁻¹ from the lower Cholesky factor ``chol`` of P (LAPACK ``dpotri``), both triangles."""
+    inverse = np.tril(_lapack().dpotri(chol, lower=1)[0])
+    return inverse + np.tril(inverse, -1).T
