@@ -109,20 +109,10 @@ def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None
     np.testing.assert_array_equal(result.filtered, walk.result.filtered)
 
 
-@pytest.mark.parametrize("case", ["walk", "loops"])
-def test_bryson_frazier_form_equals_the_rts_form(case, walk, crank_slider_trial,  # noqa: F811
-                                                 monkeypatch) -> None:
-    """The backward pass of large models (the Bryson–Frazier covariance recursion, the state
-    dimension past ``DENSE_TRANSITION``, priors computed again every √(n/2) frames) gives the
-    small models' RTS form (gains from every frame's kept prior): 1e-9 in q, 1e-7 relative in
-    the standard deviations, on the leg and on the crank-slider (loops)."""
+def _bryson_frazier_equals_rts(kin, positions, gn, rts: FilterResult, monkeypatch) -> None:
+    """The smoother with the Bryson–Frazier form and priors computed again equals ``rts``."""
     from recon3d.solvers import smoother
 
-    if case == "loops":
-        kin, _, positions, gn = crank_slider_trial
-        rts = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True)
-    else:
-        kin, positions, gn, rts = walk.kin, walk.positions, walk.gn, walk.result
     monkeypatch.setattr(smoother, "DENSE_TRANSITION", 0)
     monkeypatch.setattr(smoother, "KEEP_EVERY_PRIOR_BYTES", 0)
     bf = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True,
@@ -130,6 +120,21 @@ def test_bryson_frazier_form_equals_the_rts_form(case, walk, crank_slider_trial,
     np.testing.assert_allclose(bf.q, rts.q, rtol=0, atol=1e-9)
     np.testing.assert_allclose(bf.std, rts.std, rtol=1e-7, atol=0)
     assert np.abs(rts.q - rts.filtered).max() > 1e3 * 1e-9  # smoothing moved the estimates
+
+
+def test_bryson_frazier_form_equals_the_rts_form(walk, monkeypatch) -> None:
+    """The backward pass of large models (the Bryson–Frazier covariance recursion, the state
+    dimension past ``DENSE_TRANSITION``, priors computed again every √(n/2) frames) gives the
+    small models' RTS form (gains from every frame's kept prior): 1e-9 in q, 1e-7 relative in
+    the standard deviations."""
+    _bryson_frazier_equals_rts(walk.kin, walk.positions, walk.gn, walk.result, monkeypatch)
+
+
+def test_bryson_frazier_form_on_loops(crank_slider_trial, monkeypatch) -> None:  # noqa: F811
+    """The same on the crank-slider (loops: local bases turning from frame to frame)."""
+    kin, _, positions, gn = crank_slider_trial
+    rts = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True)
+    _bryson_frazier_equals_rts(kin, positions, gn, rts, monkeypatch)
 
 
 def test_linear_gaussian_model_gives_the_batch_posterior(tmp_path) -> None:
@@ -241,23 +246,7 @@ def _recorded_chain(kin, positions, gn, sample_times=None):
     return seen, priors, gains, chain
 
 
-@pytest.mark.parametrize("case", ["walk", "gap", "loops"])
-def test_record_gives_the_forward_covariances_again(case, walk, crank_slider_trial) -> None:  # noqa: F811
-    """From the smoother's record (means, the update's information on q, the curved rows'
-    linearisation) and one prior covariance, the covariance chain computed again equals the
-    forward filter's priors and posteriors of every frame to 1e-9 (in units of their standard
-    deviations): on the leg (free flyer: curved rows), across a 5-frame time gap, and on the
-    crank-slider (loops: rotated local bases)."""
-    if case == "loops":
-        kin, _, positions, gn = crank_slider_trial
-        times = None
-    else:
-        kin, positions, gn = walk.kin, walk.positions, walk.gn
-        times = None
-        if case == "gap":
-            keep = np.r_[0:100, 105 : len(positions)]
-            positions, times = positions[keep], keep / RATE
-            gn = fit_trajectory(kin, positions, kin.marker_map.weights)
+def _chain_is_the_forward_one(kin, positions, gn, times=None) -> None:
     seen, priors, gains, chain = _recorded_chain(kin, positions, gn, times)
     assert len(seen) > 0.9 * len(positions)
     worst = 0.0
@@ -268,3 +257,23 @@ def test_record_gives_the_forward_covariances_again(case, walk, crank_slider_tri
         scale = np.sqrt(np.outer(np.diag(posterior), np.diag(posterior)))
         worst = max(worst, np.max(np.abs(again - posterior) / scale))
     assert worst <= 1e-9
+
+
+@pytest.mark.parametrize("gap", [False, True], ids=["uniform", "gap"])
+def test_record_gives_the_forward_covariances_again(gap, walk) -> None:
+    """From the smoother's record (means, the filtered q block, the curved rows' linearisation)
+    and one prior covariance, the covariance chain computed again equals the forward filter's
+    priors and posteriors of every frame to 1e-9 (in units of their standard deviations): on the
+    leg (free flyer: curved rows), and across a 5-frame time gap."""
+    positions, times, gn = walk.positions, None, walk.gn
+    if gap:
+        keep = np.r_[0:100, 105 : len(positions)]
+        positions, times = positions[keep], keep / RATE
+        gn = fit_trajectory(walk.kin, positions, walk.kin.marker_map.weights)
+    _chain_is_the_forward_one(walk.kin, positions, gn, times)
+
+
+def test_record_gives_the_forward_covariances_on_loops(crank_slider_trial) -> None:  # noqa: F811
+    """The same on the crank-slider (loops: rotated local bases)."""
+    kin, _, positions, gn = crank_slider_trial
+    _chain_is_the_forward_one(kin, positions, gn)
