@@ -3,6 +3,7 @@ synchronisation (several times slower on a busy machine) and compete for the cal
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
 from collections.abc import Callable
@@ -14,6 +15,10 @@ Params = ParamSpec("Params")
 Result = TypeVar("Result")
 
 
+# Modules that load a BLAS library of their own (scipy.special loads scipy's without scipy.linalg).
+_OWN_BLAS = ("scipy.linalg", "scipy.special", "sklearn")
+
+
 @functools.cache
 def _controller_for(loaded: frozenset[str]) -> ThreadpoolController:
     """The BLAS libraries loaded while the modules ``loaded`` are imported."""
@@ -23,7 +28,11 @@ def _controller_for(loaded: frozenset[str]) -> ThreadpoolController:
 def _controller() -> ThreadpoolController:
     """The BLAS libraries loaded now: numpy's, and scipy's own OpenBLAS once scipy is imported (a
     controller made before that import would not limit it)."""
-    return _controller_for(frozenset(m for m in ("scipy.linalg", "sklearn") if m in sys.modules))
+    return _controller_for(frozenset(m for m in _OWN_BLAS if m in sys.modules))
+
+
+# The limits of the running ``one_blas_thread`` calls, innermost last, with their controller.
+_active: list[tuple[contextlib.ExitStack, ThreadpoolController]] = []
 
 
 def one_blas_thread(function: Callable[Params, Result]) -> Callable[Params, Result]:
@@ -31,7 +40,26 @@ def one_blas_thread(function: Callable[Params, Result]) -> Callable[Params, Resu
 
     @functools.wraps(function)
     def wrapper(*args: Params.args, **kwargs: Params.kwargs) -> Result:
-        with _controller().limit(limits=1, user_api="blas"):
-            return function(*args, **kwargs)
+        with contextlib.ExitStack() as stack:
+            controller = _controller()
+            stack.enter_context(controller.limit(limits=1, user_api="blas"))
+            _active.append((stack, controller))
+            try:
+                return function(*args, **kwargs)
+            finally:
+                _active.pop()
 
     return wrapper
+
+
+def limit_loaded() -> None:
+    """Extend the running ``one_blas_thread`` limit to BLAS libraries loaded since it began (call
+    after importing scipy inside a solver: scipy brings its own OpenBLAS, which would otherwise run
+    with every core's threads until the call returns)."""
+    if not _active:
+        return
+    stack, controller = _active[-1]
+    now = _controller()
+    if now is not controller:
+        stack.enter_context(now.limit(limits=1, user_api="blas"))
+        _active[-1] = (stack, now)

@@ -16,6 +16,8 @@ import math
 import numpy as np
 import pinocchio as pin
 
+from .blas import limit_loaded
+
 SPREAD = math.sqrt(3.0)
 POINT_WEIGHT = 1.0 / 6.0
 # Iterated mean: stop when the step is below this fraction of the points' spread; what remains is of
@@ -31,6 +33,7 @@ def _lapack():
     overhead is the cost."""
     from scipy.linalg import lapack
 
+    limit_loaded()  # (scipy's own OpenBLAS, if this is the first import inside a solver)
     return lapack
 
 
@@ -126,6 +129,7 @@ def chi2_quantile(probability: float, dof: np.ndarray) -> np.ndarray:
     through the inverse regularised gamma function: no scipy.stats import)."""
     from scipy.special import gammainccinv
 
+    limit_loaded()
     return 2.0 * gammainccinv(0.5 * np.asarray(dof, dtype=float), probability)
 
 
