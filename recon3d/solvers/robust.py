@@ -559,9 +559,7 @@ class RobustGate:
                 self._record_swaps(k - 1, self.identity)
             return
         decision = kept[1]
-        if decision is None:
-            used = self._visible
-        else:
+        if decision is not None:
             used, points = decision.used, decision.points
             # A marker measured by an unlabelled point stays left out: its own sample is tested
             # again in the next frame; a marginal one is not carried (``MARGINAL``).

@@ -50,7 +50,7 @@ import numpy as np
 import pinocchio as pin
 
 from .motion import DENSE_TRANSITION
-from .unscented import cho_factor, cho_inverse, cho_solve
+from .unscented import cho_inverse, cho_solve, cholesky
 
 
 class Retraction(Protocol):
@@ -250,7 +250,7 @@ class CovarianceChain:
         """M (d, d) with P = P⁻ − B M Bᵀ, B = P⁻[:, :d], for the prior's q block ``prior_q`` and
         the filtered one ``posterior_q``: M = B_q⁻¹ (B_q − P_qq) B_q⁻¹. Computed again along the
         chain from the filter's own P_qq, it keeps the chain's rounding from accumulating."""
-        inverse = cho_inverse(cho_factor(prior_q))
+        inverse = cho_inverse(cholesky(prior_q, clean=False))
         M = inverse @ (prior_q - posterior_q) @ inverse
         return 0.5 * (M + M.T)
 
@@ -266,7 +266,8 @@ class CovarianceChain:
         if not self.c:
             return np.zeros((0, 0))
         TP = self._y(cov, steps)
-        return cho_solve(cho_factor(self._y(TP.T, steps)), self._y(cross[:, self._q], steps)).T
+        factor = cholesky(self._y(TP.T, steps), clean=False)
+        return cho_solve(factor, self._y(cross[:, self._q], steps)).T
 
     def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
         return track.posterior_q[r].take(self._from_upper)
@@ -458,7 +459,7 @@ class CovarianceChain:
                 if loops:  # in the prediction's local basis
                     step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
                 cross = cov[i] @ self.link(track, r)[1].T  # C_k = P_k Fᵀ
-                gain = cho_solve(cho_factor(priors[i + 1]), cross.T).T
+                gain = cho_solve(cholesky(priors[i + 1], clean=False), cross.T).T
                 q[r], rates = self._moved(track, space, r,
                                           gain @ np.concatenate([step, rate_step.ravel()]))
                 smoothed = cov[i] + gain @ (cov_next - priors[i + 1]) @ gain.T
@@ -504,7 +505,7 @@ class CovarianceChain:
             if loops:  # in the prediction's local basis
                 step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
             v = np.concatenate([step, rate_step.ravel()])
-            w = self.transposed_rows(cho_solve(cho_factor(following), v), track, r, link)
+            w = self.transposed_rows(cho_solve(cholesky(following, clean=False), v), track, r, link)
             correction = prior @ w - B @ (M @ (B.T @ w))  # P_k Fᵀ (P⁻_{k+1})⁻¹ v
             q[r], rates = self._moved(track, space, r, correction)
             Y = lam @ B

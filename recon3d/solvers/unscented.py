@@ -37,11 +37,12 @@ def _lapack():
     return lapack
 
 
-def cholesky(P: np.ndarray) -> np.ndarray:
+def cholesky(P: np.ndarray, clean: bool = True) -> np.ndarray:
     """Lower Cholesky factor of P (its lower triangle is read), with a growing diagonal jitter if
-    needed."""
+    needed; ``clean`` False leaves the upper triangle as it was (a factor for ``cho_solve`` and
+    ``cho_inverse`` alone, one pass less)."""
     dpotrf = _lapack().dpotrf
-    chol, info = dpotrf(P, lower=1)
+    chol, info = dpotrf(P, lower=1, clean=int(clean))
     if info == 0:
         return chol
     P = 0.5 * (P + P.T)
@@ -133,16 +134,9 @@ def chi2_quantile(probability: float, dof: np.ndarray) -> np.ndarray:
     return 2.0 * gammainccinv(0.5 * np.asarray(dof, dtype=float), probability)
 
 
-def cho_factor(P: np.ndarray) -> np.ndarray:
-    """Lower Cholesky factor of P for ``cho_solve`` alone (its upper triangle is left as it was)."""
-    chol, info = _lapack().dpotrf(P, lower=1, clean=0)
-    return chol if info == 0 else cholesky(P)
-
-
 def cho_solve(chol: np.ndarray, B: np.ndarray) -> np.ndarray:
     """P⁻¹ B from the lower Cholesky factor ``chol`` of P (LAPACK ``dpotrs``)."""
     return _lapack().dpotrs(chol, B, lower=1)[0]
-
 
 
 def cho_inverse(chol: np.ndarray) -> np.ndarray:
