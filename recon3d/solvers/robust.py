@@ -44,6 +44,9 @@ the screen; the faults this gate is for are hundreds of σ² away.)
 σ is ``marker_noise`` when given, else the pooled estimate Σ w|e|² / Σ(3 m_used − d) over the frames
 accepted so far (the degrees-of-freedom correction of ``uncertainty.estimate_marker_noise``); before
 ``MIN_DOF`` degrees of freedom are pooled, the frame's own median statistic over the median of χ²(3).
+The screen uses the pooled σ from ``SCREEN_DOF`` degrees of freedom on (a few frames: a σ² 25 %
+too large passes samples up to 1.1 K σ, while the faults are hundreds of σ away); the first frames
+are gated by their own statistics.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
 
 OUTLIER_SIGMA = 4.5  # default K: χ²(3) > 4.5² has probability 1.5e-4 for a Gaussian sample
 MIN_DOF = 300  # pooled degrees of freedom before the pooled σ replaces the per-frame median
+SCREEN_DOF = 30  # pooled degrees of freedom before the screen uses the pooled σ (module docstring)
 MIN_SIGMA = 1e-4  # [m] floor of σ: below it the residuals are convergence error, not noise
 REFRESH = 100  # frames the screen's matrices of a visibility set are kept (module docstring)
 POOL_EVERY = 100  # accepted frames between updates of the pooled σ
@@ -274,7 +278,8 @@ class RobustGate:
         self._carried = False  # a swap or a left-out marker carries over to the next frame
         # the matrices of the last solution judged with every marker it used (solution, M)
         self._own: tuple[FrameSolution, np.ndarray] | None = None
-        # σ² once it no longer depends on the frame (given, or pooled over MIN_DOF), else None.
+        # σ² of the screen: given, or pooled over SCREEN_DOF (MIN_DOF: then also the statistics'),
+        # else None.
         self._settled_sigma2 = None if settings.marker_noise is None else self._sigma2()
 
     def _sigma2(self, stat: np.ndarray | None = None, used: np.ndarray | None = None) -> float:
@@ -588,8 +593,9 @@ class RobustGate:
         counted = dof > 0
         self._sum += float(np.nansum(squares[counted] * self.weights))
         self._dof += int(dof[counted].sum())
-        if self._dof >= MIN_DOF:
-            self._settled_sigma2 = self._sigma2()
+        if self._dof >= SCREEN_DOF:
+            self._settled_sigma2 = self._sigma2() if self._dof >= MIN_DOF else max(
+                self._sum / self._dof, MIN_SIGMA**2)
 
     def _record_swaps(self, k: int, labels: np.ndarray) -> None:
         """Open a swap for every exchanged pair of ``labels``, close the ones that ended."""
