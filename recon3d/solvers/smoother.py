@@ -164,11 +164,12 @@ class ForwardTrack:
 
 
 def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
-    """Standard deviations (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad or m]; ``basis``
-    None is the identity (no loops)."""
+    """Standard deviations (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad or m], or of each
+    of a stack ((n, nv, d) bases, (n, d, d) covariances); ``basis`` None is the identity (no
+    loops)."""
     if basis is None:
-        return np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", basis, cov, basis), 0.0))
+        return np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
+    return np.sqrt(np.maximum(np.einsum("...ij,...jk,...ik->...i", basis, cov, basis), 0.0))
 
 
 def _symmetric_index(n: int, triangle: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -198,16 +199,19 @@ class CovarianceChain:
 
     def __init__(self, dimension: int, curved: np.ndarray, process: np.ndarray) -> None:
         d = self.d = dimension
+        s = 3 * d
         self.c = len(curved)
         self._curved = np.asarray(curved)
         self.process = process
         self._q, self._nu, self._alpha = (_span(np.asarray(curved), o) for o in (0, d, 2 * d))
-        self._curved_q = np.ix_(curved, curved)
-        self._upper = np.triu_indices(d)
-        self._packed = np.tril_indices(3 * d)
+        # flat positions in a (3d, 3d) matrix (``take`` is faster than a pair of index arrays):
+        # its lower triangle row by row, its q block's upper triangle, its curved q block (c, c)
+        self._packed = np.ravel_multi_index(np.tril_indices(s), (s, s))
+        self._upper = np.ravel_multi_index(np.triu_indices(d), (s, s))
+        self._curved_q = np.ravel_multi_index(np.ix_(curved, curved), (s, s))
         # index of each entry of a symmetric matrix in its packed triangle
-        self._from_upper = _symmetric_index(d, self._upper)
-        self._from_packed = _symmetric_index(3 * d, self._packed)
+        self._from_upper = _symmetric_index(d, np.triu_indices(d))
+        self._from_packed = _symmetric_index(s, np.tril_indices(s))
         self._identity = np.eye(d)
         self._noise: dict[float, np.ndarray] = {1.0: process}
         # Up to DENSE_TRANSITION coordinates F is a matrix (fewer array operations); above, block
@@ -227,14 +231,14 @@ class CovarianceChain:
             track.basis[r] = estimate.basis
         frame = track.start + r
         if link is None:
-            track.priors[frame] = estimate.cov[self._packed]
+            track.priors[frame] = estimate.cov.take(self._packed)
             track.posterior_q[r] = 0.0
             return
         prior = link.prediction.cov
         if r % track.stride == 0:
-            track.priors[frame] = prior[self._packed]
+            track.priors[frame] = prior.take(self._packed)
         track.measured[r] = measured
-        track.posterior_q[r] = estimate.cov[self._upper] if measured else 0.0
+        track.posterior_q[r] = estimate.cov.take(self._upper) if measured else 0.0
         if r == 0:
             return
         p = r - 1
@@ -243,14 +247,14 @@ class CovarianceChain:
         if loops:
             track.basis_next[p] = link.prediction.basis
         track.curved_gain[p] = self.curved_gain(link.previous.cov, link.cross, steps)
-        track.curved_cov[p] = prior[self._curved_q]
+        track.curved_cov[p] = prior.take(self._curved_q)
 
     @staticmethod
     def gain(prior_q: np.ndarray, posterior_q: np.ndarray) -> np.ndarray:
         """M (d, d) with P = P⁻ − B M Bᵀ, B = P⁻[:, :d], for the prior's q block ``prior_q`` and
         the filtered one ``posterior_q``: M = B_q⁻¹ (B_q − P_qq) B_q⁻¹. Computed again along the
         chain from the filter's own P_qq, it keeps the chain's rounding from accumulating."""
-        inverse = cho_inverse(cholesky(prior_q, clean=False))
+        inverse = cho_inverse(cholesky(prior_q))
         M = inverse @ (prior_q - posterior_q) @ inverse
         return 0.5 * (M + M.T)
 
@@ -365,7 +369,7 @@ class CovarianceChain:
         link = self.link(track, p)
         FP = self.rows(cov, track, p, link)
         np.add(self.rows(FP.T, track, p, link), self._process(track.steps[p]), out=out)
-        out[self._curved_q] = track.curved_cov[p]
+        out.flat[self._curved_q] = track.curved_cov[p]
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
         """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
@@ -384,12 +388,14 @@ class CovarianceChain:
         rows = np.arange(first, last + 1)
         held = np.isfinite(track.q[rows, 0])
         kept = [track.priors.get(track.start + r) for r in rows]
-        if all(k is not None for k, h in zip(kept, held, strict=True) if h):
-            for i in np.flatnonzero(held):  # every prior kept
-                kept[i].take(self._from_packed, out=priors[i])
+        if all(k is not None for k, h in zip(kept, held, strict=True) if h):  # every prior kept
+            held = np.flatnonzero(held)
+            if len(held):
+                priors[held] = np.take(np.stack([kept[i] for i in held]), self._from_packed,
+                                       axis=1)
             infos[: len(rows)] = 0.0
-            for i in np.flatnonzero(held & track.measured[rows]):
-                infos[i] = self.gain(priors[i][:d, :d], self._unpack(track, rows[i]))
+            for i in held[track.measured[rows[held]]]:
+                infos[i] = self.gain(priors[i, :d, :d], self._unpack(track, rows[i]))
             return
         for i, r in enumerate(rows):
             if not held[i]:
@@ -440,34 +446,66 @@ class CovarianceChain:
                         priors: np.ndarray, infos: np.ndarray, later: Later, q: np.ndarray,
                         std: np.ndarray) -> Later:
         """The backward pass over a segment of a small model in the RTS form (few operations on
-        small matrices): the filtered covariances P_k of all its frames at once, then frame by
-        frame the gain G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and P^s_k = P_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ;
-        ``later`` holds P^s."""
+        small matrices). For all its frames at once: the filtered covariances P_k, the gains
+        G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and P_k − G_k P⁻_{k+1} G_kᵀ; then frame by frame the means and
+        P^s_k = P_k − G_k P⁻_{k+1} G_kᵀ + G_k P^s_{k+1} G_kᵀ; ``later`` holds P^s."""
         d = self.d
+        rows = np.arange(first, first + count)
         B = priors[:count, :, :d]
         cov = priors[:count] - (B @ infos[:count]) @ B.transpose(0, 2, 1)  # P_k of every row
+        held = np.isfinite(track.q[rows, 0])
+        linked = np.flatnonzero(held & track.linked[rows])  # (the next row is held)
+        slot = np.full(count, -1)
+        slot[linked] = np.arange(len(linked))
+        if len(linked):
+            cross = cov[linked] @ self.transitions(track, rows[linked]).transpose(0, 2, 1)
+            gains = np.empty_like(cross)
+            for j, i in enumerate(linked):
+                np.matmul(cross[j], cho_inverse(cholesky(priors[i + 1])), out=gains[j])
+            reduced = cov[linked] - gains @ cross.transpose(0, 2, 1)  # P_k − G_k P⁻_{k+1} G_kᵀ
+        smoothed = cov.copy()
         loops = track.basis is not None
+        correction = np.empty(3 * d)
         for i in range(count - 1, -1, -1):
             r = first + i
-            if not np.isfinite(track.q[r, 0]):
+            if not held[i]:
                 later = None
                 continue
-            if track.linked[r] and later is not None:
+            j = slot[i]
+            if j >= 0 and later is not None:
                 q_next, rates_next, cov_next = later
                 step = pin.difference(space.model, track.q_next[r], q_next)
                 rate_step = rates_next - track.rates_next[r]
                 if loops:  # in the prediction's local basis
                     step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
-                cross = cov[i] @ self.link(track, r)[1].T  # C_k = P_k Fᵀ
-                gain = cho_solve(cholesky(priors[i + 1], clean=False), cross.T).T
-                q[r], rates = self._moved(track, space, r,
-                                          gain @ np.concatenate([step, rate_step.ravel()]))
-                smoothed = cov[i] + gain @ (cov_next - priors[i + 1]) @ gain.T
+                correction[:d], correction[d:] = step, rate_step.ravel()
+                gain = gains[j]
+                q[r], rates = self._moved(track, space, r, gain @ correction)
+                np.add(reduced[j], gain @ cov_next @ gain.T, out=smoothed[i])
             else:
-                q[r], rates, smoothed = track.q[r], track.rates[r], cov[i]
-            std[r] = tangent_std(track.basis[r] if loops else None, smoothed[:d, :d])
-            later = (q[r], rates, smoothed)
+                q[r], rates = track.q[r], track.rates[r]
+            later = (q[r], rates, smoothed[i])
+        std[rows[held]] = tangent_std(track.basis[rows[held]] if loops else None,
+                                      smoothed[held, :d, :d])
         return later
+
+    def transitions(self, track: ForwardTrack, rows: np.ndarray) -> np.ndarray:
+        """F of the links from ``rows`` as matrices (len(rows), 3d, 3d): the motion of their steps,
+        the rates turned into the next local basis (loops), the curved rows A_k T_k."""
+        d, steps = self.d, track.steps[rows]
+        F = np.empty((len(rows), 3 * d, 3 * d))
+        for value in np.unique(steps):
+            same = np.flatnonzero(steps == value)
+            block, T = self._matrices(float(value))
+            block = np.repeat(block[None], len(same), axis=0)
+            if track.basis is not None:
+                R = track.basis_next[rows[same]].transpose(0, 2, 1) @ track.basis[rows[same]]
+                block[:, d : 2 * d, d : 2 * d] = block[:, 2 * d :, 2 * d :] = R
+                block[:, d : 2 * d, 2 * d :] = R * value
+            if self.c:
+                block[:, self._q] = track.curved_gain[rows[same]] @ T
+            F[same] = block
+        return F
 
     def _moved(self, track: ForwardTrack, space: Retraction, r: int, correction: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:

@@ -140,6 +140,8 @@ def cho_solve(chol: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def cho_inverse(chol: np.ndarray) -> np.ndarray:
-    """P⁻¹ from the lower Cholesky factor ``chol`` of P (LAPACK ``dpotri``), both triangles."""
-    inverse = np.tril(_lapack().dpotri(chol, lower=1)[0])
-    return inverse + np.tril(inverse, -1).T
+    """P⁻¹ = L⁻ᵀ L⁻¹ from the lower Cholesky factor ``chol`` = L of P, its upper triangle zero
+    (``cholesky(P)``): LAPACK ``dtrtri`` and one product (faster than ``dpotri`` and filling in
+    the other triangle)."""
+    inverse = _lapack().dtrtri(chol, lower=1)[0]
+    return inverse.T @ inverse
