@@ -213,7 +213,7 @@ class CovarianceChain:
         self._from_upper = _symmetric_index(d, np.triu_indices(d))
         self._from_packed = _symmetric_index(s, np.tril_indices(s))
         self._identity = np.eye(d)
-        self._noise: dict[float, np.ndarray] = {1.0: process}
+        self._noise: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         # Up to DENSE_TRANSITION coordinates F is a matrix (fewer array operations); above, block
         # operations (no O(d³) product).
         self.dense = d <= DENSE_TRANSITION
@@ -305,27 +305,30 @@ class CovarianceChain:
             F[self._q] = track.curved_gain[p] @ T
         return R, F
 
-    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link) -> np.ndarray:
-        """F X for the link from row ``p`` (X (3d, …))."""
+    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link,
+             out: np.ndarray | None = None) -> np.ndarray:
+        """F X for the link from row ``p`` (X (3d, …)), into ``out`` if given."""
         R, F = link
         if F is not None:
-            return F @ X
+            return np.matmul(F, X, out=out)
         d, r = self.d, track.steps[p]
         q, nu, alpha = X[:d], X[d : 2 * d], X[2 * d :]
-        out = np.empty_like(X)
+        out = np.empty_like(X) if out is None else out
+        top, middle, bottom = out[:d], out[d : 2 * d], out[2 * d :]
+        np.multiply(alpha, 0.5 * r * r, out=top)
+        top += q
         if r == 1.0:
-            np.add(q, nu, out=out[:d])
-            rate = nu + alpha
+            top += nu
+            rate = alpha
         else:
-            np.add(q, nu * r, out=out[:d])
-            rate = nu + alpha * r
-        out[:d] += alpha * (0.5 * r * r)
+            top += nu * r
+            rate = alpha * r
         if R is None:
-            out[d : 2 * d] = rate
-            out[2 * d :] = alpha
+            np.add(nu, rate, out=middle)
+            bottom[...] = alpha
         else:
-            np.matmul(R, rate, out=out[d : 2 * d])
-            np.matmul(R, alpha, out=out[2 * d :])
+            np.matmul(R, nu + rate, out=middle)
+            np.matmul(R, alpha, out=bottom)
         if self.c:
             out[self._q] = track.curved_gain[p] @ self._y(X, r)
         return out
@@ -338,38 +341,46 @@ class CovarianceChain:
             return F.T @ X
         d, r, c = self.d, track.steps[p], self.c
         out = np.empty_like(X)
-        q = out[:d]
-        q[:] = X[:d]
+        top, middle, bottom = out[:d], out[d : 2 * d], out[2 * d :]
+        top[...] = X[:d]
         if c:
             Z = track.curved_gain[p].T @ X[self._q]  # (2c, …)
-            q[self._q] = 0.0
+            top[self._q] = 0.0
         nu, alpha = (X[d : 2 * d], X[2 * d :]) if R is None else (R.T @ X[d : 2 * d], R.T @ X[2 * d :])
-        np.add(q * (0.5 * r * r), alpha, out=out[2 * d :])
+        np.multiply(top, 0.5 * r * r, out=bottom)
+        bottom += alpha
         if r == 1.0:
-            np.add(q, nu, out=out[d : 2 * d])
-            out[2 * d :] += nu
+            np.add(top, nu, out=middle)
+            bottom += nu
         else:
-            np.add(q * r, nu, out=out[d : 2 * d])
-            out[2 * d :] += nu * r
+            np.multiply(top, r, out=middle)
+            middle += nu
+            bottom += nu * r
         if c:
-            q[self._q] = Z[:c]
+            top[self._q] = Z[:c]
             out[self._nu] += Z[c:] * r
             out[self._alpha] += Z[c:] * (0.5 * r * r)
         return out
 
-    def _process(self, steps: float) -> np.ndarray:
-        """Cov(w) of a step of ``steps`` frames in per-frame rates (``ukf.ManifoldUKF.predict``)."""
+    def _process(self, steps: float) -> tuple[np.ndarray, np.ndarray]:
+        """Cov(w) of a step of ``steps`` frames in per-frame rates (``ukf.ManifoldUKF.predict``):
+        its nonzero entries (on the diagonals of its d × d blocks) and their flat positions."""
         if steps not in self._noise:
             scale = np.repeat([1.0, steps, steps * steps], self.d)
-            self._noise[steps] = self.process * steps**5 / np.outer(scale, scale)
+            noise = self.process * steps**5 / np.outer(scale, scale)
+            where = np.flatnonzero(noise)
+            self._noise[steps] = noise.ravel()[where], where
         return self._noise[steps]
 
     def predict(self, cov: np.ndarray, track: ForwardTrack, p: int, out: np.ndarray) -> None:
-        """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``, into ``out``."""
+        """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``, into ``out``
+        (C-contiguous)."""
         link = self.link(track, p)
-        FP = self.rows(cov, track, p, link)
-        np.add(self.rows(FP.T, track, p, link), self._process(track.steps[p]), out=out)
-        out.flat[self._curved_q] = track.curved_cov[p]
+        self.rows(self.rows(cov, track, p, link).T, track, p, link, out=out)
+        values, where = self._process(track.steps[p])
+        flat = out.reshape(-1)
+        flat[where] += values
+        flat[self._curved_q] = track.curved_cov[p]
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
         """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
