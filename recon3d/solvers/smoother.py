@@ -505,17 +505,20 @@ class CovarianceChain:
         the rates turned into the next local basis (loops), the curved rows A_k T_k."""
         d, steps = self.d, track.steps[rows]
         F = np.empty((len(rows), 3 * d, 3 * d))
-        for value in np.unique(steps):
+        values = np.unique(steps)
+        for value in values:
             same = np.flatnonzero(steps == value)
+            group = F if len(values) == 1 else np.empty_like(F[same])
             block, T = self._matrices(float(value))
-            block = np.repeat(block[None], len(same), axis=0)
+            group[:] = block
             if track.basis is not None:
                 R = track.basis_next[rows[same]].transpose(0, 2, 1) @ track.basis[rows[same]]
-                block[:, d : 2 * d, d : 2 * d] = block[:, 2 * d :, 2 * d :] = R
-                block[:, d : 2 * d, 2 * d :] = R * value
+                group[:, d : 2 * d, d : 2 * d] = group[:, 2 * d :, 2 * d :] = R
+                group[:, d : 2 * d, 2 * d :] = R * value
             if self.c:
-                block[:, self._q] = track.curved_gain[rows[same]] @ T
-            F[same] = block
+                group[:, self._q] = track.curved_gain[rows[same]] @ T
+            if group is not F:
+                F[same] = group
         return F
 
     def _moved(self, track: ForwardTrack, space: Retraction, r: int, correction: np.ndarray
