@@ -66,7 +66,7 @@ class Retraction(Protocol):
 # no covariance is computed again, for less memory than the record of the full body.
 KEEP_EVERY_PRIOR_BYTES = 8 * 2**10
 # Frames of a segment of the backward pass where every prior is kept.
-SEGMENT_FRAMES = 64
+SEGMENT_FRAMES = 32
 
 # smoothed (q, rates, Λ) of the next frame, P^s in place of Λ in the RTS form
 Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None
@@ -474,7 +474,8 @@ class CovarianceChain:
             for j, i in enumerate(linked):
                 np.matmul(cross[j], cho_inverse(cholesky(priors[i + 1])), out=gains[j])
             reduced = cov[linked] - gains @ cross.transpose(0, 2, 1)  # P_k − G_k P⁻_{k+1} G_kᵀ
-        smoothed = cov.copy()
+            del cross
+        smoothed = cov  # P^s_k in place of P_k, row by row
         loops = track.basis is not None
         correction = np.empty(3 * d)
         for i in range(count - 1, -1, -1):
