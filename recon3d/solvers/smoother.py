@@ -172,6 +172,14 @@ def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(np.einsum("...ij,...jk,...ik->...i", basis, cov, basis), 0.0))
 
 
+def _entries(P: np.ndarray, positions: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """The entries of ``P`` at flat ``positions`` (in P, in Pᵀ), read without copying P when it
+    is C- or Fortran-ordered."""
+    if P.flags.f_contiguous and not P.flags.c_contiguous:
+        return P.T.take(positions[1])
+    return P.take(positions[0])
+
+
 def _symmetric_index(n: int, triangle: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """(n, n) positions in the packed ``triangle`` of a symmetric matrix's entries."""
     index = np.empty((n, n), dtype=np.intp)
@@ -206,9 +214,11 @@ class CovarianceChain:
         self._q, self._nu, self._alpha = (_span(np.asarray(curved), o) for o in (0, d, 2 * d))
         # flat positions in a (3d, 3d) matrix (``take`` is faster than a pair of index arrays):
         # its lower triangle row by row, its q block's upper triangle, its curved q block (c, c)
-        self._packed = np.ravel_multi_index(np.tril_indices(s), (s, s))
-        self._upper = np.ravel_multi_index(np.triu_indices(d), (s, s))
-        self._curved_q = np.ravel_multi_index(np.ix_(curved, curved), (s, s))
+        # and the same positions in its transpose (a Fortran-ordered matrix is read through its
+        # C-ordered transpose: ``take`` would copy it first)
+        self._packed, self._upper, self._curved_q = (
+            (np.ravel_multi_index((i, j), (s, s)), np.ravel_multi_index((j, i), (s, s)))
+            for i, j in (np.tril_indices(s), np.triu_indices(d), np.ix_(curved, curved)))
         # index of each entry of a symmetric matrix in its packed triangle
         self._from_upper = _symmetric_index(d, np.triu_indices(d))
         self._from_packed = _symmetric_index(s, np.tril_indices(s))
@@ -231,14 +241,14 @@ class CovarianceChain:
             track.basis[r] = estimate.basis
         frame = track.start + r
         if link is None:
-            track.priors[frame] = estimate.cov.take(self._packed)
+            track.priors[frame] = _entries(estimate.cov, self._packed)
             track.posterior_q[r] = 0.0
             return
         prior = link.prediction.cov
         if r % track.stride == 0:
-            track.priors[frame] = prior.take(self._packed)
+            track.priors[frame] = _entries(prior, self._packed)
         track.measured[r] = measured
-        track.posterior_q[r] = estimate.cov.take(self._upper) if measured else 0.0
+        track.posterior_q[r] = _entries(estimate.cov, self._upper) if measured else 0.0
         if r == 0:
             return
         p = r - 1
@@ -247,7 +257,7 @@ class CovarianceChain:
         if loops:
             track.basis_next[p] = link.prediction.basis
         track.curved_gain[p] = self.curved_gain(link.previous.cov, link.cross, steps)
-        track.curved_cov[p] = prior.take(self._curved_q)
+        track.curved_cov[p] = _entries(prior, self._curved_q)
 
     @staticmethod
     def gain(prior_q: np.ndarray, posterior_q: np.ndarray) -> np.ndarray:
@@ -380,7 +390,7 @@ class CovarianceChain:
         values, where = self._process(track.steps[p])
         flat = out.reshape(-1)
         flat[where] += values
-        flat[self._curved_q] = track.curved_cov[p]
+        flat[self._curved_q[0]] = track.curved_cov[p]
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
         """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
