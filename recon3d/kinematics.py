@@ -23,6 +23,14 @@ from .model import Skeleton, frame_id
 
 _TRAJECTORY_BLOCK = 4096  # frames per block of marker_trajectory
 
+# Joints whose configuration is their tangent coordinate (pin.integrate(q, v) = q + v): the motion
+# moves them linearly, and a step along them alone needs no ``pin.integrate``.
+VECTOR_JOINTS = frozenset({
+    "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
+    "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned",
+    "JointModelTranslation",
+})
+
 
 class Evaluation(NamedTuple):
     """Kinematics at one configuration.
@@ -91,6 +99,21 @@ class Kinematics:
         self._no_phi, self._no_phi_jacobian = np.zeros(0), np.zeros((0, self.model.nv))
         self.marker_joints = np.array(joints[: self.n_markers], dtype=int)
         self.marker_local = self._local[: self.n_markers]
+        # The markers as a product with the placements seen as (3, 4 · joints): column 4·slot + a
+        # of joint slot ``slot`` holds (s, 1)[a] of marker k (``_placement_columns``).
+        n_slots = len(self._joints)
+        self._marker_columns = np.zeros((self.n_markers, 4 * n_slots))
+        for k, (slot, s) in enumerate(zip(self._slot[: self.n_markers], self.marker_local,
+                                          strict=True)):
+            self._marker_columns[k, slot + n_slots * np.arange(4)] = (*s, 1.0)
+        self._placement_columns = (None if self._placement_rows is None else np.lib.stride_tricks.
+                                   as_strided(self._placement_rows[self._joint_index],
+                                              (3, 4, n_slots), (8, 24, 96), writeable=False))
+        # tangent and configuration indices of the VECTOR_JOINTS, and the other tangent indices
+        vector = [j for j in list(self.model.joints)[1:] if j.shortname() in VECTOR_JOINTS]
+        self._vector_v = np.array([j.idx_v + i for j in vector for i in range(j.nv)], dtype=int)
+        self._vector_q = np.array([j.idx_q + i for j in vector for i in range(j.nq)], dtype=int)
+        self._curved_v = np.setdiff1d(np.arange(self.model.nv), self._vector_v)
         self._init_couplings_and_tasks(marker_map)
 
     def _init_couplings_and_tasks(self, marker_map: MarkerMap) -> None:
@@ -141,18 +164,20 @@ class Kinematics:
         return self.points(q)[: self.n_markers]
 
     def marker_positions_many(self, Q: np.ndarray) -> np.ndarray:
-        """Model marker positions [m] at each configuration of ``Q`` (k, nq), shape (k, m, 3): one
-        forward-kinematics call per configuration, the point transforms batched."""
+        """Model marker positions [m] at each configuration of ``Q`` (k, nq), shape (k, m, 3) (a
+        view of a (k, 3, m) array): one forward-kinematics call per configuration, the point
+        transforms batched."""
         m, model, data, fk = self.n_markers, self.model, self.data, pin.forwardKinematics
-        if self._placement_rows is not None:
-            rows = self._placement_rows[self._joint_index].reshape(-1, 3)
-            T = np.empty((len(rows), len(Q), 3))  # every configuration's placements side by side
+        if self._placement_columns is not None:
+            columns = self._placement_columns
+            # every configuration's placements, as (3, 4 · joints): coordinate c, column a, joint
+            T = np.empty((len(Q),) + columns.shape)
             for k, q in enumerate(Q):
                 fk(model, data, q)
-                T[:, k] = rows
-            # one matrix product for all configurations, (m, k, 3) seen as (k, m, 3)
-            return (self._homogeneous_local[:m] @ T.reshape(len(rows), -1)).reshape(m, len(Q), 3
-                                                                                 ).transpose(1, 0, 2)
+                T[k] = columns
+            # one matrix product for all configurations, (k · 3, m) seen as (k, m, 3)
+            points = T.reshape(3 * len(Q), -1) @ self._marker_columns.T
+            return points.reshape(len(Q), 3, m).transpose(0, 2, 1)
         T = np.empty((len(Q), len(self._joints), 4, 4))
         for k, q in enumerate(Q):
             pin.forwardKinematics(self.model, self.data, q)
@@ -215,9 +240,14 @@ class Kinematics:
     def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
         ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration
-        (``marker_positions_many``)."""
+        (``marker_positions_many``); ``pin.integrate`` only for the δ that move a joint other than
+        the ``VECTOR_JOINTS`` (q + δ for the others)."""
+        Q = np.tile(q, (len(deltas) + 1, 1))
+        Q[1:, self._vector_q] += deltas[:, self._vector_v]
         integrate, model = pin.integrate, self.model
-        return self.marker_positions_many([q] + [integrate(model, q, delta) for delta in deltas])
+        for i in np.flatnonzero(deltas[:, self._curved_v].any(axis=1)):
+            Q[i + 1] = integrate(model, q, deltas[i])
+        return self.marker_positions_many(Q)
 
 
 def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:

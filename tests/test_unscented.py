@@ -17,38 +17,66 @@ from recon3d.solvers.unscented import (
     cholesky,
     kalman,
     manifold_mean,
-    measurement_moments,
+    sigma_point_update,
 )
 
 
 def test_unscented_update_of_a_linear_measurement_is_the_kalman_update():
     rng = np.random.default_rng(3)
-    n, rows = 6, 4
+    n, k, rows = 9, 6, 4  # the measurement sees the first k of n coordinates
     A = rng.standard_normal((n, n))
     P = A @ A.T + 0.1 * np.eye(n)
     x = rng.standard_normal(n)
-    H = rng.standard_normal((rows, n))
+    H = np.hstack([rng.standard_normal((rows, k)), np.zeros((rows, n - k))])
     R = np.diag(rng.uniform(0.1, 0.5, rows))
     z = rng.standard_normal(rows)
-    L = cholesky(P)
-    points = np.vstack([x, x + SPREAD * L.T, x - SPREAD * L.T])
-    Z = points @ H.T
-    z_mean, S, sensitivity = measurement_moments(Z, L, np.diag(R))
-    np.testing.assert_allclose(sensitivity, H.T, atol=1e-12)  # the statistical linearisation
-    correction, cov, nis, log_det = kalman(P, sensitivity, z - z_mean, S)
+    L = cholesky(P[:k, :k])
+    steps = SPREAD * L.T
+    points = np.vstack([x[:k], x[:k] + steps, x[:k] - steps])
+    Z = points @ H[:, :k].T
+    z_mean = Z[0] + POINT_WEIGHT * (Z[1:] - Z[0]).sum(axis=0)
+    correction, cov, nis, log_det = sigma_point_update(P, L, Z[1:] - Z[0], z - z_mean,
+                                                       1.0 / np.diag(R))
     # closed form
     S_ref = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S_ref)
     np.testing.assert_allclose(z_mean, H @ x, atol=1e-12)
-    np.testing.assert_allclose(S, S_ref, atol=1e-12)
     np.testing.assert_allclose(correction, K @ (z - H @ x), atol=1e-12)
     np.testing.assert_allclose(cov, (np.eye(n) - K @ H) @ P, atol=1e-12)
     innovation = z - H @ x
     assert nis == pytest.approx(innovation @ np.linalg.solve(S_ref, innovation), rel=1e-12)
     assert log_det == pytest.approx(np.linalg.slogdet(S_ref)[1], rel=1e-12)
-    # the weights: 2n points of POINT_WEIGHT and the central one sum to one, and reproduce P
-    dev = points[1:] - x
-    np.testing.assert_allclose(POINT_WEIGHT * dev.T @ dev, P, atol=1e-12)
+    # the closed form with its linear measurement's Hᵀ (the Gauss–Newton update's ``kalman``)
+    linear = kalman(P, H[:, :k].T, innovation, S_ref)
+    for a, b in zip(linear, (correction, cov, nis, log_det), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    # the weights: 2k points of POINT_WEIGHT and the central one sum to one, and reproduce P
+    dev = points[1:] - x[:k]
+    np.testing.assert_allclose(POINT_WEIGHT * dev.T @ dev, P[:k, :k], atol=1e-12)
+
+
+def test_sigma_point_update_with_more_rows_than_points_and_curvature():
+    """The 2k-dimensional (Woodbury) form against the innovation covariance S = w ΔZᵀΔZ + R formed
+    in full, for a nonlinear measurement with more rows than sigma points."""
+    rng = np.random.default_rng(5)
+    n, k, rows = 7, 3, 11
+    A = rng.standard_normal((n, n))
+    P = A @ A.T + 0.1 * np.eye(n)
+    L = cholesky(P[:k, :k])
+    H = rng.standard_normal((rows, k))
+    points = np.vstack([np.zeros(k), SPREAD * L.T, -SPREAD * L.T])
+    Z = points @ H.T + 0.3 * (points**2) @ rng.standard_normal((k, rows))  # curved
+    dZ = Z[1:] - Z[0]
+    variance = rng.uniform(0.1, 0.5, rows)
+    innovation = rng.standard_normal(rows)
+    correction, cov, nis, log_det = sigma_point_update(P, L, dZ, innovation, 1.0 / variance)
+    S = POINT_WEIGHT * dZ.T @ dZ + np.diag(variance)
+    cross = P[:, :k] @ np.linalg.solve(L.T, POINT_WEIGHT * SPREAD * (dZ[:k] - dZ[k:]))
+    K = cross @ np.linalg.inv(S)
+    np.testing.assert_allclose(correction, K @ innovation, atol=1e-12)
+    np.testing.assert_allclose(cov, P - K @ S @ K.T, atol=1e-12)
+    assert nis == pytest.approx(innovation @ np.linalg.solve(S, innovation), rel=1e-12)
+    assert log_det == pytest.approx(np.linalg.slogdet(S)[1], rel=1e-12)
 
 
 def test_cholesky_of_a_semidefinite_matrix():

@@ -16,6 +16,8 @@ import functools
 import numpy as np
 import pinocchio as pin
 
+from ..kinematics import VECTOR_JOINTS
+
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
 
@@ -76,15 +78,6 @@ def transition_rows(M: np.ndarray, rotation: np.ndarray | None = None) -> np.nda
         np.matmul(rotation, nu + alpha, out=out[..., d : 2 * d, :])
         np.matmul(rotation, alpha, out=out[..., 2 * d :, :])
     return out
-
-
-# Joints whose configuration is their tangent coordinate (pin.integrate(q, v) = q + v): the motion
-# moves them linearly.
-VECTOR_JOINTS = frozenset({
-    "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
-    "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned",
-    "JointModelTranslation",
-})
 
 
 def curved_coordinates(model: pin.Model) -> np.ndarray:

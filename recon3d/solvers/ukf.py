@@ -62,7 +62,7 @@ from .unscented import (
     cholesky,
     kalman,
     manifold_mean,
-    measurement_moments,
+    sigma_point_update,
     solve_lower,
 )
 
@@ -125,9 +125,8 @@ class ManifoldUKF:
         self.gate = chi2_quantile(RESTART_PROBABILITY, np.maximum(3 * np.arange(kin.n_markers + 1), 1))
         self._variance = marker_noise**2 / np.where(self.weights > 0, self.weights, 1.0)
         self._identity = np.eye(dimension)
-        self._variance3 = np.repeat(self._variance[:, None], 3, axis=1)
-        self._variance_rows = self._variance3.ravel()
-        self._precision_rows = 1.0 / self._variance_rows
+        # per measurement row, coordinate-major (x of every marker, then y, then z)
+        self._precision_rows = 1.0 / np.tile(self._variance, 3)
         self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
         self.max_gated = max(2, kin.n_markers // 4)
         # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
@@ -274,61 +273,61 @@ class ManifoldUKF:
         d, space, P = self.d, self.space, pred.cov
         chol = cholesky(P[:d, :d])
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
-        Z = space.markers_around(pred.q, plus_minus(dq))
+        # measurement rows coordinate-major: x of every visible marker, then y, then z
+        Z = space.markers_around(pred.q, plus_minus(dq)).transpose(0, 2, 1)
         if visible.all():  # the common case: no copies
-            Z, variance, measured = Z.reshape(2 * d + 1, -1), self._variance_rows, z.ravel()
-            precision = self._precision_rows
+            Z, measured, precision = Z.reshape(2 * d + 1, -1), z.T.ravel(), self._precision_rows
         else:
-            Z = Z[:, visible].reshape(2 * d + 1, -1)
-            variance, measured = self._variance3[visible].ravel(), z[visible].ravel()
-            precision = None
+            Z, measured = Z[:, :, visible].reshape(2 * d + 1, -1), z.T[:, visible].ravel()
+            precision = 1.0 / np.tile(self._variance[visible], 3)
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
             q_index, values, weights = self.kin.task_targets
             steps = np.vstack([np.zeros(len(values)), dq[:, self.kin.task_v], -dq[:, self.kin.task_v]])
             Z = np.hstack([Z, pred.q[q_index] + steps])
-            variance = np.r_[variance, self.sigma**2 / weights]
+            precision = np.r_[precision, weights / self.sigma**2]
             measured = np.r_[measured, values]
-            precision = None
         dZ = Z[1:] - Z[0]
         if gn is not None:
             second = dZ[:d] + dZ[d:]  # twice the second-order term along each sigma axis
             second *= second
-            if (second @ (1.0 / variance if precision is None else precision)).max() > \
-                    4.0 * CURVATURE_LIMIT:
+            if (second @ precision).max() > 4.0 * CURVATURE_LIMIT:
                 return (*self.gn_update(pred, gn), [])
-        z_mean, S, sensitivity = measurement_moments(Z, chol, variance, dZ)
-        innovation = measured - z_mean
+        innovation = measured - (Z[0] + POINT_WEIGHT * dZ.sum(axis=0))
         gated: list[tuple[int, float, float]] = []
         if self.gate_threshold is not None:
-            keep, gated = self._gate(S, innovation, visible)
+            keep, gated = self._gate(dZ, innovation, visible)
             if keep is not None:
-                S, sensitivity, innovation = S[np.ix_(keep, keep)], sensitivity[:, keep], innovation[keep]
-        correction, cov, nis, log_det = kalman(P, sensitivity, innovation, S)
+                dZ, innovation, precision = dZ[:, keep], innovation[keep], precision[keep]
+        correction, cov, nis, log_det = sigma_point_update(P, chol, dZ, innovation, precision)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis, rows, log_likelihood, gated
 
-    def _gate(self, S: np.ndarray, innovation: np.ndarray, visible: np.ndarray
+    def _gate(self, deviations: np.ndarray, innovation: np.ndarray, visible: np.ndarray
               ) -> tuple[np.ndarray | None, list[tuple[int, float, float]]]:
         """Innovation gate per marker of the ``visible`` (m,) ones: χ² of its 3-D innovation ν_i
-        against its block S_ii of the predicted innovation covariance. Returns the measurement rows
-        to keep (None to keep all: none above K², or more than ``max_gated`` markers above it, when
-        the frame as a whole is implausible and the restart test decides) and the markers kept out."""
+        against its block S_ii = w ΔZ_iᵀ ΔZ_i + σ_i² I of the predicted innovation covariance
+        (``deviations`` ΔZ (2d, rows) of the sigma points, rows coordinate-major). Returns the
+        measurement rows to keep (None to keep all: none above K², or more than ``max_gated``
+        markers above it, when the frame as a whole is implausible and the restart test decides)
+        and the markers kept out."""
         variance = self._variance[visible]
         m = len(variance)  # the marker rows come first; coordinate-task rows are never gated
-        nu = innovation[: 3 * m].reshape(m, 3)
+        nu = innovation[: 3 * m].reshape(3, m)
         # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
-        if (np.einsum("ij,ij->i", nu, nu) / variance).max() <= self.gate_threshold:
+        if (np.einsum("ij,ij->j", nu, nu) / variance).max() <= self.gate_threshold:
             return None, []
         markers = np.flatnonzero(visible)
-        blocks = S[: 3 * m, : 3 * m].reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :]
-        t = np.einsum("ij,ij->i", nu, np.linalg.solve(blocks, nu[:, :, None])[:, :, 0])
+        D = deviations[:, : 3 * m].reshape(-1, 3, m)
+        blocks = POINT_WEIGHT * np.einsum("pai,pbi->iab", D, D)
+        blocks[:, np.arange(3), np.arange(3)] += variance[:, None]
+        t = np.einsum("ji,ij->i", nu, np.linalg.solve(blocks, nu.T[:, :, None])[:, :, 0])
         out = t > self.gate_threshold
         if not out.any() or out.sum() > self.max_gated:
             return None, []
-        gated = [(int(markers[i]), float(np.linalg.norm(nu[i])), float(np.sqrt(t[i])))
+        gated = [(int(markers[i]), float(np.linalg.norm(nu[:, i])), float(np.sqrt(t[i])))
                  for i in np.flatnonzero(out)]
-        return np.r_[np.repeat(~out, 3), np.ones(len(innovation) - 3 * m, dtype=bool)], gated
+        return np.r_[np.tile(~out, 3), np.ones(len(innovation) - 3 * m, dtype=bool)], gated
 
     def gn_update(self, pred: Estimate, gn: GNFrame) -> tuple[Estimate, float, int, float]:
         """Update with a frame's Gauss–Newton solution as a measurement of q with covariance

@@ -81,32 +81,56 @@ def kalman(
             2.0 * float(np.log(chol.diagonal()).sum()))
 
 
-def measurement_moments(Z: np.ndarray, chol: np.ndarray, variance: np.ndarray,
-                        deviations: np.ndarray | None = None
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Moments of a measurement h(x) from its values at the sigma points x̂, x̂ ± SPREAD·L_i.
+@functools.cache
+def _point_differences(k: int) -> np.ndarray:
+    """√w SPREAD [I; −I] (2k, k): the sigma points' steps per unit of the whitened coordinates."""
+    return math.sqrt(POINT_WEIGHT) * SPREAD * np.vstack([np.eye(k), -np.eye(k)])
+
+
+def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray,
+                       innovation: np.ndarray, precision: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Kalman correction of a state with covariance ``cov`` by a measurement h of its first k
+    coordinates, from h at the sigma points x̂, x̂ ± SPREAD·L_i (L = ``chol``, the lower Cholesky
+    factor of cov[:k, :k]).
 
     Args:
-        Z: h at the central point then at the + points then at the − points, (2k + 1, rows).
-        chol: the lower Cholesky factor L (k, k) of the covariance of the coordinates the points
-            moved along.
-        variance: measurement noise variance per row (rows,).
-        deviations: Z[1:] − Z[0] if already computed.
+        cov: state covariance (n, n).
+        chol: L (k, k).
+        deviations: h at the + points then at the − points minus h at x̂, ΔZ (2k, rows).
+        innovation: measurement minus the points' mean ν (rows,).
+        precision: inverse noise variance of each row (rows,); R = diag(1 / precision).
 
     Returns:
-        The predicted mean (rows,), the innovation covariance S (rows, rows) and the sensitivity
-        (k, rows) of ``kalman``: the statistical linearisation Hᵀ, with the state–measurement cross
-        covariance P[:, :k] Hᵀ.
+        The correction K·ν, the corrected covariance cov − K S Kᵀ, the normalised innovation
+        squared νᵀS⁻¹ν and log det S, for the innovation covariance S = w ΔZᵀΔZ + R and the
+        cross covariance cov[:, :k] L⁻ᵀ · w SPREAD (ΔZ₊ − ΔZ₋) of the points (w = POINT_WEIGHT).
+
+    S (rows, rows) is never formed: with Y = √w ΔZ R^-½ (2k, rows), S⁻¹ = R^-½ (I − Yᵀ C⁻¹ Y) R^-½
+    for C = I + Y Yᵀ (Woodbury) and log det S = log det R + log det C, so the factorisation is of
+    size 2k, whatever the number of rows.
     """
     k = len(chol)
-    dZ = Z[1:] - Z[0] if deviations is None else deviations
-    z_mean = Z[0] + POINT_WEIGHT * dZ.sum(axis=0)
-    S = dZ.T @ dZ
-    S *= POINT_WEIGHT
-    S.ravel()[:: len(S) + 1] += variance  # the diagonal (a matrix product is C-contiguous)
-    # Cov(x, z) = Σ w (±SPREAD P L⁻ᵀ e_i)(z_±i − z_0)ᵀ = P L⁻ᵀ · w SPREAD (dZ₊ − dZ₋)
-    sensitivity = solve_lower(chol, (POINT_WEIGHT * SPREAD) * (dZ[:k] - dZ[k:]), transpose=True)
-    return z_mean, S, sensitivity
+    root = np.sqrt(precision)
+    E = np.empty((2 * k + 1, len(innovation)))
+    np.multiply(deviations, root, out=E[:-1])
+    np.multiply(innovation, root, out=E[-1])
+    B = E @ E.T  # [[ΔZ̃ ΔZ̃ᵀ, ΔZ̃ ν̃], [·, ν̃ᵀ ν̃]], ΔZ̃ = ΔZ R^-½, ν̃ = R^-½ ν
+    C = POINT_WEIGHT * B[:-1, :-1]
+    C.ravel()[:: 2 * k + 1] += 1.0  # I + Y Yᵀ
+    chol_c = cholesky(C, clean=False)
+    rhs = np.empty((2 * k, k + 1))
+    rhs[:, :k] = _point_differences(k)
+    rhs[:, k] = math.sqrt(POINT_WEIGHT) * B[:-1, -1]  # Y ν̃
+    W = solve_lower(chol_c, rhs)
+    M = W.T @ W  # [[D C⁻¹ Dᵀ, D C⁻¹ Y ν̃], [·, ν̃ᵀ Yᵀ C⁻¹ Y ν̃]], D = _point_differences(k)ᵀ
+    # the measurement's information in the whitened coordinates: D Dᵀ − D C⁻¹ Dᵀ, D Dᵀ = 2w SPREAD² I
+    information = -M[:k, :k]
+    information.ravel()[:: k + 1] += 2.0 * POINT_WEIGHT * SPREAD**2
+    left = solve_lower(chol, cov[:k]).T  # cov[:, :k] L⁻ᵀ
+    log_det = 2.0 * float(np.log(chol_c.diagonal()).sum()) - float(np.log(precision).sum())
+    return (left @ M[:k, k], cov - (left @ information) @ left.T, float(B[-1, -1] - M[k, k]),
+            log_det)
 
 
 def manifold_mean(
