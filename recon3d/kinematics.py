@@ -32,6 +32,13 @@ VECTOR_JOINTS = frozenset({
 })
 
 
+def curved_coordinates(model: pin.Model) -> np.ndarray:
+    """Tangent indices of the joints that ``pin.integrate`` moves nonlinearly (free flyers, spherical
+    and unbounded joints, …): the only coordinates whose prediction needs sigma points."""
+    return np.array([i for joint in list(model.joints)[1:] if joint.shortname() not in VECTOR_JOINTS
+                     for i in range(joint.idx_v, joint.idx_v + joint.nv)], dtype=int)
+
+
 class Evaluation(NamedTuple):
     """Kinematics at one configuration.
 
@@ -109,11 +116,11 @@ class Kinematics:
         self._placement_columns = (None if self._placement_rows is None else np.lib.stride_tricks.
                                    as_strided(self._placement_rows[self._joint_index],
                                               (3, 4, n_slots), (8, 24, 96), writeable=False))
-        # tangent and configuration indices of the VECTOR_JOINTS, and the other tangent indices
+        # tangent indices of the curved joints; tangent and configuration indices of the others
+        self.curved_v = curved_coordinates(self.model)
         vector = [j for j in list(self.model.joints)[1:] if j.shortname() in VECTOR_JOINTS]
-        self._vector_v = np.array([j.idx_v + i for j in vector for i in range(j.nv)], dtype=int)
+        self._vector_v = np.setdiff1d(np.arange(self.model.nv), self.curved_v)
         self._vector_q = np.array([j.idx_q + i for j in vector for i in range(j.nq)], dtype=int)
-        self._curved_v = np.setdiff1d(np.arange(self.model.nv), self._vector_v)
         self._init_couplings_and_tasks(marker_map)
 
     def _init_couplings_and_tasks(self, marker_map: MarkerMap) -> None:
@@ -245,7 +252,7 @@ class Kinematics:
         Q = np.tile(q, (len(deltas) + 1, 1))
         Q[1:, self._vector_q] += deltas[:, self._vector_v]
         integrate, model = pin.integrate, self.model
-        for i in np.flatnonzero(deltas[:, self._curved_v].any(axis=1)):
+        for i in np.flatnonzero(deltas[:, self.curved_v].any(axis=1)):
             Q[i + 1] = integrate(model, q, deltas[i])
         return self.marker_positions_many(Q)
 

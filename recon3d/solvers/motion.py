@@ -14,9 +14,6 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-import pinocchio as pin
-
-from ..kinematics import VECTOR_JOINTS
 
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
@@ -78,10 +75,3 @@ def transition_rows(M: np.ndarray, rotation: np.ndarray | None = None) -> np.nda
         np.matmul(rotation, nu + alpha, out=out[..., d : 2 * d, :])
         np.matmul(rotation, alpha, out=out[..., 2 * d :, :])
     return out
-
-
-def curved_coordinates(model: pin.Model) -> np.ndarray:
-    """Tangent indices of the joints that ``pin.integrate`` moves nonlinearly (free flyers, spherical
-    and unbounded joints, …): the only coordinates whose prediction needs sigma points."""
-    return np.array([i for joint in list(model.joints)[1:] if joint.shortname() not in VECTOR_JOINTS
-                     for i in range(joint.idx_v, joint.idx_v + joint.nv)], dtype=int)

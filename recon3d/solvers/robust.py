@@ -280,7 +280,7 @@ class RobustGate:
         self._own: tuple[FrameSolution, np.ndarray] | None = None
         # σ² of the screen: given, or pooled over SCREEN_DOF (MIN_DOF: then also the statistics'),
         # else None.
-        self._settled_sigma2 = None if settings.marker_noise is None else self._sigma2()
+        self._screen_sigma2 = None if settings.marker_noise is None else self._sigma2()
 
     def _sigma2(self, stat: np.ndarray | None = None, used: np.ndarray | None = None) -> float:
         """σ² [m²] for the frame: given, pooled, or (``stat`` in m²) the frame's median statistic."""
@@ -349,7 +349,7 @@ class RobustGate:
         """Whether a converged frame without left-out markers has every t below K²: with the kept
         matrices of the same markers (at most ``REFRESH`` frames old), else, or when those do not
         pass it, with its own."""
-        sigma2 = self._settled_sigma2
+        sigma2 = self._screen_sigma2
         if sigma2 is None:
             return False
         entry = self._screen.get(used.tobytes())
@@ -594,8 +594,7 @@ class RobustGate:
         self._sum += float(np.nansum(squares[counted] * self.weights))
         self._dof += int(dof[counted].sum())
         if self._dof >= SCREEN_DOF:
-            self._settled_sigma2 = self._sigma2() if self._dof >= MIN_DOF else max(
-                self._sum / self._dof, MIN_SIGMA**2)
+            self._screen_sigma2 = self._sigma2()  # (the pooled σ², with no frame's statistics)
 
     def _record_swaps(self, k: int, labels: np.ndarray) -> None:
         """Open a swap for every exchanged pair of ``labels``, close the ones that ended."""

@@ -306,14 +306,23 @@ class CovarianceChain:
         R = None if track.basis is None else track.basis_next[p].T @ track.basis[p]
         if not self.dense:
             return R, None
-        d, r = self.d, track.steps[p]
-        F, T = self._matrices(r)
-        F = F.copy()
-        if R is not None:
-            F[d : 2 * d, d : 2 * d], F[d : 2 * d, 2 * d :], F[2 * d :, 2 * d :] = R, R * r, R
-        if self.c:
-            F[self._q] = track.curved_gain[p] @ T
+        F = np.empty((3 * self.d, 3 * self.d))
+        self._fill(F, track.steps[p], R, track.curved_gain[p] if self.c else None)
         return R, F
+
+    def _fill(self, F: np.ndarray, steps: float, R: np.ndarray | None,
+              curved_gain: np.ndarray | None) -> None:
+        """Write into ``F`` (…, 3d, 3d) the transitions of links of ``steps`` frames: the motion,
+        the rotation ``R`` (…, d, d) of the rates into the next local basis (loops), and the
+        curved rows A_k T_k from ``curved_gain`` A_k (…, c, 2c)."""
+        d = self.d
+        block, T = self._matrices(steps)
+        F[...] = block
+        if R is not None:
+            F[..., d : 2 * d, d : 2 * d] = F[..., 2 * d :, 2 * d :] = R
+            F[..., d : 2 * d, 2 * d :] = R * steps
+        if curved_gain is not None:
+            F[..., self._q, :] = curved_gain @ T
 
     def rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link,
              out: np.ndarray | None = None) -> np.ndarray:
@@ -518,18 +527,13 @@ class CovarianceChain:
         F = np.empty((len(rows), 3 * d, 3 * d))
         values = np.unique(steps)
         for value in values:
-            same = np.flatnonzero(steps == value)
-            group = F if len(values) == 1 else np.empty_like(F[same])
-            block, T = self._matrices(float(value))
-            group[:] = block
-            if track.basis is not None:
-                R = track.basis_next[rows[same]].transpose(0, 2, 1) @ track.basis[rows[same]]
-                group[:, d : 2 * d, d : 2 * d] = group[:, 2 * d :, 2 * d :] = R
-                group[:, d : 2 * d, 2 * d :] = R * value
-            if self.c:
-                group[:, self._q] = track.curved_gain[rows[same]] @ T
+            same = rows[steps == value]
+            group = F if len(values) == 1 else np.empty((len(same), 3 * d, 3 * d))
+            R = (None if track.basis is None
+                 else track.basis_next[same].transpose(0, 2, 1) @ track.basis[same])
+            self._fill(group, float(value), R, track.curved_gain[same] if self.c else None)
             if group is not F:
-                F[same] = group
+                F[steps == value] = group
         return F
 
     def _moved(self, track: ForwardTrack, space: Retraction, r: int, correction: np.ndarray

@@ -47,7 +47,6 @@ from ..uncertainty import frame_covariance
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
 from .motion import (
-    curved_coordinates,
     parabola,
     plus_minus,
     process_covariance,
@@ -131,7 +130,7 @@ class ManifoldUKF:
         self.max_gated = max(2, kin.n_markers // 4)
         # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
         # the prediction's 4c + 1 sigma points.
-        self.curved = np.arange(dimension) if self.space.loops else curved_coordinates(self.model)
+        self.curved = np.arange(dimension) if self.space.loops else self.kin.curved_v
         c, curved = len(self.curved), self.curved
         # as a slice when contiguous (the free flyer's first six): views instead of copies
         contiguous = c > 0 and np.array_equal(curved, np.arange(curved[0], curved[0] + c))
