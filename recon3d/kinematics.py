@@ -32,6 +32,15 @@ VECTOR_JOINTS = frozenset({
 })
 
 
+def span(index: np.ndarray, offset: int = 0) -> slice | np.ndarray:
+    """``index`` + ``offset`` as a slice when the indices are consecutive (views instead of
+    copies), else as an index array."""
+    index = np.asarray(index, dtype=int)
+    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
+        return slice(int(index[0]) + offset, int(index[0]) + offset + len(index))
+    return index + offset
+
+
 def curved_coordinates(model: pin.Model) -> np.ndarray:
     """Tangent indices of the joints that ``pin.integrate`` moves nonlinearly (free flyers, spherical
     and unbounded joints, …): the only coordinates whose prediction needs sigma points."""
@@ -119,8 +128,9 @@ class Kinematics:
         # tangent indices of the curved joints; tangent and configuration indices of the others
         self.curved_v = curved_coordinates(self.model)
         vector = [j for j in list(self.model.joints)[1:] if j.shortname() in VECTOR_JOINTS]
-        self._vector_v = np.setdiff1d(np.arange(self.model.nv), self.curved_v)
-        self._vector_q = np.array([j.idx_q + i for j in vector for i in range(j.nq)], dtype=int)
+        self._curved_v = span(self.curved_v)
+        self._vector_v = span(np.setdiff1d(np.arange(self.model.nv), self.curved_v))
+        self._vector_q = span([j.idx_q + i for j in vector for i in range(j.nq)])
         self._init_couplings_and_tasks(marker_map)
 
     def _init_couplings_and_tasks(self, marker_map: MarkerMap) -> None:
@@ -244,15 +254,20 @@ class Kinematics:
             phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
 
-    def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray,
+                                curved_rows: list[int] | None = None) -> np.ndarray:
         """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
         ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration
         (``marker_positions_many``); ``pin.integrate`` only for the δ that move a joint other than
-        the ``VECTOR_JOINTS`` (q + δ for the others)."""
-        Q = np.tile(q, (len(deltas) + 1, 1))
+        the ``VECTOR_JOINTS`` (q + δ for the others): the rows ``curved_rows`` (any superset of
+        them; None: found from ``deltas``)."""
+        Q = np.empty((len(deltas) + 1, len(q)))
+        Q[:] = q
         Q[1:, self._vector_q] += deltas[:, self._vector_v]
         integrate, model = pin.integrate, self.model
-        for i in np.flatnonzero(deltas[:, self.curved_v].any(axis=1)):
+        if curved_rows is None:
+            curved_rows = np.flatnonzero(deltas[:, self._curved_v].any(axis=1)).tolist()
+        for i in curved_rows:
             Q[i + 1] = integrate(model, q, deltas[i])
         return self.marker_positions_many(Q)
 

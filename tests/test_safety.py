@@ -415,7 +415,7 @@ def test_filter_prediction_spans_the_real_time_step(leg, walk) -> None:
     est = Estimate(gn.q[49], np.array([nu, np.zeros(kin.nv)]), np.eye(kin.nv), 1e-20 * np.eye(3 * kin.nv))
     process = 1.0 * filt.dt**5 * np.kron(JERK_COVARIANCE, np.eye(kin.nv))
     for r in (1.0, 3.0, 10.0):
-        pred, _ = filt.predict(est, process, r)
+        pred, *_ = filt.predict(est, process, r)
         moved = pin.difference(kin.model, est.q, pred.q)
         assert moved[0] == pytest.approx(r * 1e-3, rel=1e-6)
         assert np.allclose(pred.rates[0], nu, atol=1e-12)

@@ -20,7 +20,7 @@ from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
 from .motion import process_covariance
 from .robust import OUTLIER_SIGMA, Outlier
-from .smoother import CovarianceChain, ForwardTrack, extend_backwards, tangent_std
+from .smoother import CovarianceChain, ForwardTrack, extend_backwards, tangent_variance
 from .tuning import (
     first_estimate,
     first_estimate_frames,
@@ -174,23 +174,23 @@ class TrialFilter:
         """Filter ``frames`` from the state of ``forward``; the estimates and diagnostics into
         ``out`` (if given), the smoother's record into the rows of the track of ``record`` (if
         given) that cover its frames."""
-        ukf = self.ukf
+        ukf, d = self.ukf, self.ukf.d
         loops = ukf.space.loops
         for k in frames:
             step = forward.step(self.positions[k], self.visible[k], self.frames[k], self.steps[k], k)
             est = step.estimate
-            if out is not None:
+            if out is not None:  # (out.std holds variances until after the loop)
                 if est is None:
                     gn = self.frames[k]
                     if gn is not None:
                         ukf.frame_covariance(gn, ukf.space.identity)
-                        out.q[k], out.std[k] = gn.q, np.sqrt(np.maximum(np.diag(gn.cov), 0.0))
+                        out.q[k], out.std[k] = gn.q, np.diag(gn.cov)
                 else:
                     if step.restarted:
                         out.restarts.append(k)
                     out.outliers.extend(step.outliers)
                     out.q[k] = est.q
-                    out.std[k] = tangent_std(est.basis if loops else None, est.cov[: ukf.d, : ukf.d])
+                    out.std[k] = tangent_variance(est.basis if loops else None, est.cov[:d, :d])
                     out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
             if record is None or est is None:
                 continue
@@ -198,6 +198,8 @@ class TrialFilter:
             chain.record(track, k - track.start, est, step.link, self.steps[k], step.nis_dof > 0,
                          loops)
         if out is not None:
+            std = out.std[frames.start : frames.stop]
+            np.sqrt(np.maximum(std, 0.0, out=std), out=std)
             out.log_likelihood = forward.log_likelihood
 
     @functools.cached_property

@@ -49,8 +49,9 @@ from typing import Protocol
 import numpy as np
 import pinocchio as pin
 
+from ..kinematics import span
 from .motion import DENSE_TRANSITION
-from .unscented import cho_inverse, cho_solve, cholesky
+from .unscented import cho_inverse, cho_solve, cholesky, solve_lower
 
 
 class Retraction(Protocol):
@@ -163,13 +164,17 @@ class ForwardTrack:
         self.priors = {}
 
 
-def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
-    """Standard deviations (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad or m], or of each
-    of a stack ((n, nv, d) bases, (n, d, d) covariances); ``basis`` None is the identity (no
-    loops)."""
+def tangent_variance(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
+    """Variances (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad² or m²], or of each of a
+    stack ((n, nv, d) bases, (n, d, d) covariances); ``basis`` None is the identity (no loops)."""
     if basis is None:
-        return np.sqrt(np.maximum(np.diagonal(cov, axis1=-2, axis2=-1), 0.0))
-    return np.sqrt(np.maximum(np.einsum("...ij,...jk,...ik->...i", basis, cov, basis), 0.0))
+        return np.diagonal(cov, axis1=-2, axis2=-1)
+    return np.einsum("...ij,...jk,...ik->...i", basis, cov, basis)
+
+
+def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
+    """Standard deviations [rad or m] of ``tangent_variance`` (negative rounding read as 0)."""
+    return np.sqrt(np.maximum(tangent_variance(basis, cov), 0.0))
 
 
 def _entries(P: np.ndarray, positions: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -188,13 +193,6 @@ def _symmetric_index(n: int, triangle: tuple[np.ndarray, np.ndarray]) -> np.ndar
     return index
 
 
-def _span(index: np.ndarray, offset: int) -> slice | np.ndarray:
-    """``index`` + ``offset`` as a slice when contiguous (views instead of copies)."""
-    if len(index) and np.array_equal(index, np.arange(index[0], index[0] + len(index))):
-        return slice(int(index[0]) + offset, int(index[0]) + offset + len(index))
-    return index + offset
-
-
 class CovarianceChain:
     """The covariance algebra of a ``ForwardTrack``: what to record from a forward step, the
     prediction and update again from the record, and the backward pass.
@@ -211,7 +209,7 @@ class CovarianceChain:
         self.c = len(curved)
         self._curved = np.asarray(curved)
         self.process = process
-        self._q, self._nu, self._alpha = (_span(np.asarray(curved), o) for o in (0, d, 2 * d))
+        self._q, self._nu, self._alpha = (span(curved, o) for o in (0, d, 2 * d))
         # flat positions in a (3d, 3d) matrix (``take`` is faster than a pair of index arrays):
         # its lower triangle row by row, its q block's upper triangle, its curved q block (c, c)
         # and the same positions in its transpose (a Fortran-ordered matrix is read through its
@@ -256,7 +254,8 @@ class CovarianceChain:
         track.q_next[p], track.rates_next[p] = link.prediction.q, link.prediction.rates
         if loops:
             track.basis_next[p] = link.prediction.basis
-        track.curved_gain[p] = self.curved_gain(link.previous.cov, link.cross, steps)
+        if self.c:
+            track.curved_gain[p] = self.curved_gain(*link.curved)
         track.curved_cov[p] = _entries(prior, self._curved_q)
 
     @staticmethod
@@ -275,13 +274,12 @@ class CovarianceChain:
         drift = X[self._nu] * steps + X[self._alpha] * (0.5 * steps * steps)
         return np.concatenate([X[self._q], drift])
 
-    def curved_gain(self, cov: np.ndarray, cross: np.ndarray, steps: float) -> np.ndarray:
-        """A (c, 2c) with cross[:, curved] = P Tᵀ Aᵀ: Aᵀ = (T P Tᵀ)⁻¹ T cross[:, curved]."""
-        if not self.c:
-            return np.zeros((0, 0))
-        TP = self._y(cov, steps)
-        factor = cholesky(self._y(TP.T, steps), clean=False)
-        return cho_solve(factor, self._y(cross[:, self._q], steps)).T
+    @staticmethod
+    def curved_gain(chol: np.ndarray, weighted: np.ndarray) -> np.ndarray:
+        """A (c, 2c) with cross[:, curved] = P Tᵀ Aᵀ, from the prediction's factors
+        (``ukf.CurvedFactors``): Aᵀ = (T P Tᵀ)⁻¹ T cross[:, curved] = L⁻ᵀ ``weighted``, since
+        T P Tᵀ = L Lᵀ and T cross[:, curved] = L ``weighted``."""
+        return solve_lower(chol, weighted, transpose=True).T
 
     def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
         return track.posterior_q[r].take(self._from_upper)

@@ -40,7 +40,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..exceptions import Recon3dError
-from ..kinematics import Kinematics
+from ..kinematics import Kinematics, span
 from ..manifold import LoopManifold, loop_dimension
 from ..status import FrameStatus
 from ..uncertainty import frame_covariance
@@ -116,6 +116,7 @@ class ManifoldUKF:
                  dimension: int, outlier_sigma: float | None = OUTLIER_SIGMA) -> None:
         self.kin = kin
         self.model = kin.model
+        self._nv = kin.nv
         self.space = LoopManifold(kin, dimension, GNSettings().constraint_tolerance)
         self.d = dimension
         self.dt = 1.0 / rate
@@ -132,9 +133,7 @@ class ManifoldUKF:
         # the prediction's 4c + 1 sigma points.
         self.curved = np.arange(dimension) if self.space.loops else self.kin.curved_v
         c, curved = len(self.curved), self.curved
-        # as a slice when contiguous (the free flyer's first six): views instead of copies
-        contiguous = c > 0 and np.array_equal(curved, np.arange(curved[0], curved[0] + c))
-        self._curved_index = slice(int(curved[0]), int(curved[0]) + c) if contiguous else curved
+        self._curved_index = span(curved)  # (a slice for the free flyer's first six: views)
         # T (2c, 3d): local coordinates → y = (η_c, η_ν,c + ½η_α,c), what the curved rows depend on
         self._curved_rows = np.zeros((2 * c, 3 * dimension))
         self._curved_rows[np.arange(c), curved] = 1.0
@@ -145,6 +144,10 @@ class ManifoldUKF:
         self._along = None if self.space.loops else self._spread_along(self.space.identity)
         self._moves_q = [bool(i % (2 * c) < c) for i in range(4 * c)]
         self._mean_weights = np.r_[1.0 - 2.0 * c / 3.0, np.full(4 * c, POINT_WEIGHT)]
+        # The update's points that move a curved joint: row i of SPREAD Lᵀ (L lower triangular)
+        # moves coordinates i … d − 1, so the points of rows up to the last curved coordinate.
+        last = int(curved[-1]) if c else -1
+        self._curved_points = [i for i in range(2 * dimension) if i % dimension <= last]
 
     def _spread_along(self, basis: np.ndarray) -> np.ndarray:
         """[[A, 0], [0, A]] (2c, 2 nv), A = SPREAD × the curved columns of ``basis``, transposed: the
@@ -175,19 +178,23 @@ class ManifoldUKF:
         return Estimate(q0, rates, basis, cov)
 
     def predict(self, est: Estimate, process: np.ndarray, steps: float = 1.0
-                ) -> tuple[Estimate, np.ndarray]:
-        """Unscented prediction ``steps`` frames ahead; returns it and the cross-covariance (3d, 3d)
-        of this frame's and the next frame's local coordinates. ``process``: one frame's Cov(w)."""
+                ) -> tuple[Estimate, np.ndarray, CurvedFactors | None]:
+        """Unscented prediction ``steps`` frames ahead; returns it, the cross-covariance (3d, 3d)
+        of this frame's and the next frame's local coordinates, and the factors of the curved
+        rows' linearisation (None without curved coordinates). ``process``: one frame's Cov(w)."""
         if abs(steps - 1.0) < UNIFORM_STEP:
             return self._predict_frame(est, process)
         r, scale = rate_scale(steps, self.d)
         outer = np.outer(scale, scale)
-        pred, cross = self._predict_frame(
+        pred, cross, factors = self._predict_frame(
             Estimate(est.q, est.rates * r, est.basis, est.cov * outer), process * steps**5
         )
-        return Estimate(pred.q, pred.rates / r, pred.basis, pred.cov / outer), cross / outer
+        # (the factors hold for any step: T_r = T S and the curved columns are unscaled)
+        return (Estimate(pred.q, pred.rates / r, pred.basis, pred.cov / outer), cross / outer,
+                factors)
 
-    def _predict_frame(self, est: Estimate, process: np.ndarray) -> tuple[Estimate, np.ndarray]:
+    def _predict_frame(self, est: Estimate, process: np.ndarray
+                       ) -> tuple[Estimate, np.ndarray, CurvedFactors | None]:
         """One frame of prediction.
 
         The motion is linear in the local coordinates x = (η, η_ν, η_α) except where ``pin.integrate``
@@ -210,7 +217,7 @@ class ManifoldUKF:
             # columns of L move q)
             along = self._along if self._along is not None else self._spread_along(est.basis)
             steps = plus_minus(chol.T @ along)  # (4c, 2 nv)
-            nv = self.kin.nv
+            nv = self._nv
             moves, drifts = steps[:, :nv], steps[:, nv:]
             drifts += drift
             # One projection per point (after both steps) keeps it on the loops.
@@ -245,7 +252,7 @@ class ManifoldUKF:
             cov[:, curved] = block.T
             cross[:, curved] = with_previous.T
         cov += process
-        return Estimate(mean, rates, basis, cov), cross
+        return Estimate(mean, rates, basis, cov), cross, CurvedFactors(chol, Dw) if c else None
 
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
         """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
@@ -273,12 +280,12 @@ class ManifoldUKF:
         chol = cholesky(P[:d, :d])
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
         # measurement rows coordinate-major: x of every visible marker, then y, then z
-        Z = space.markers_around(pred.q, plus_minus(dq)).transpose(0, 2, 1)
+        Z = space.markers_around(pred.q, plus_minus(dq), self._curved_points).transpose(0, 2, 1)
         if visible.all():  # the common case: no copies
             Z, measured, precision = Z.reshape(2 * d + 1, -1), z.T.ravel(), self._precision_rows
         else:
             Z, measured = Z[:, :, visible].reshape(2 * d + 1, -1), z.T[:, visible].ravel()
-            precision = 1.0 / np.tile(self._variance[visible], 3)
+            precision = self._precision_rows.reshape(3, -1)[:, visible].ravel()
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
             q_index, values, weights = self.kin.task_targets
             steps = np.vstack([np.zeros(len(values)), dq[:, self.kin.task_v], -dq[:, self.kin.task_v]])
@@ -294,7 +301,7 @@ class ManifoldUKF:
         innovation = measured - (Z[0] + POINT_WEIGHT * dZ.sum(axis=0))
         gated: list[tuple[int, float, float]] = []
         if self.gate_threshold is not None:
-            keep, gated = self._gate(dZ, innovation, visible)
+            keep, gated = self._gate(dZ, innovation, precision, visible)
             if keep is not None:
                 dZ, innovation, precision = dZ[:, keep], innovation[keep], precision[keep]
         correction, cov, nis, log_det = sigma_point_update(P, chol, dZ, innovation, precision)
@@ -302,20 +309,23 @@ class ManifoldUKF:
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis, rows, log_likelihood, gated
 
-    def _gate(self, deviations: np.ndarray, innovation: np.ndarray, visible: np.ndarray
-              ) -> tuple[np.ndarray | None, list[tuple[int, float, float]]]:
+    def _gate(self, deviations: np.ndarray, innovation: np.ndarray, precision: np.ndarray,
+              visible: np.ndarray) -> tuple[np.ndarray | None, list[tuple[int, float, float]]]:
         """Innovation gate per marker of the ``visible`` (m,) ones: χ² of its 3-D innovation ν_i
         against its block S_ii = w ΔZ_iᵀ ΔZ_i + σ_i² I of the predicted innovation covariance
-        (``deviations`` ΔZ (2d, rows) of the sigma points, rows coordinate-major). Returns the
+        (``deviations`` ΔZ (2d, rows) of the sigma points, rows coordinate-major, ``precision``
+        1/σ² of each row). Returns the
         measurement rows to keep (None to keep all: none above K², or more than ``max_gated``
         markers above it, when the frame as a whole is implausible and the restart test decides)
         and the markers kept out."""
-        variance = self._variance[visible]
-        m = len(variance)  # the marker rows come first; coordinate-task rows are never gated
+        m = int(np.count_nonzero(visible))  # the marker rows come first; task rows are never gated
         nu = innovation[: 3 * m].reshape(3, m)
         # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
-        if (np.einsum("ij,ij->j", nu, nu) / variance).max() <= self.gate_threshold:
+        bound = nu * nu
+        bound *= precision[: 3 * m].reshape(3, m)
+        if bound.sum(axis=0).max() <= self.gate_threshold:
             return None, []
+        variance = self._variance[visible]
         markers = np.flatnonzero(visible)
         D = deviations[:, : 3 * m].reshape(-1, 3, m)
         blocks = POINT_WEIGHT * np.einsum("pai,pbi->iab", D, D)
@@ -353,13 +363,28 @@ class ManifoldUKF:
         return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
 
+class CurvedFactors(NamedTuple):
+    """The prediction's statistical linearisation of its curved rows, η⁺_c ≈ A y + const, in
+    factors: A = ``weighted``ᵀ L⁻¹ (``CovarianceChain.curved_gain``).
+
+    Attributes:
+        chol: L (2c, 2c), the lower Cholesky factor of Cov(y), y = (η_c, r η_ν,c + ½r² η_α,c).
+        weighted: w SPREAD (Dq₊ − Dq₋) (2c, c), the curved deviations of the + points less those
+            of the − points, weighted.
+    """
+
+    chol: np.ndarray
+    weighted: np.ndarray
+
+
 class Link(NamedTuple):
-    """What a prediction step leaves for the smoother: the previous estimate, the prediction and the
-    cross-covariance of their local coordinates."""
+    """What a prediction step leaves for the smoother: the previous estimate, the prediction, the
+    cross-covariance of their local coordinates and the curved rows' factors (None without)."""
 
     previous: Estimate
     prediction: Estimate
     cross: np.ndarray
+    curved: CurvedFactors | None = None
 
 
 class Step(NamedTuple):
@@ -418,7 +443,7 @@ class ForwardFilter:
             status = FrameStatus.NOT_STARTED if self.estimate is None else FrameStatus.CONVERGED
             return Step(self.estimate, status, nan, 0, None, False)
         previous = self.estimate
-        pred, cross = ukf.predict(previous, self.process, steps)
+        pred, cross, curved = ukf.predict(previous, self.process, steps)
         new, nis, rows, outliers = pred, nan, 0, ()
         if visible.any():
             new, nis, rows, log_likelihood, gated = ukf.update(pred, z, visible, gn)
@@ -431,7 +456,7 @@ class ForwardFilter:
         else:
             self.gap += steps
         self.estimate = new
-        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross), False,
+        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross, curved), False,
                     outliers)
 
 
