@@ -82,11 +82,12 @@ def test_no_jumps_and_unit_quaternions(walk) -> None:
     assert np.abs(np.linalg.norm(walk.result.q[:, 3:7], axis=1) - 1).max() <= 1e-9
 
 
-def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None:
+@pytest.mark.parametrize("small", [True, False], ids=["rts", "bryson-frazier"])
+def test_segments_filtered_again_give_the_same_result(small, walk, monkeypatch) -> None:
     """With room for only 70 frames at a time, the smoother filters each earlier part again
-    from its checkpoint and computes the covariances again from priors kept every 6 frames (instead
-    of keeping every frame's): the same smoothed values as with the whole trial kept, to the
-    rounding of the record
+    from its checkpoint (with every P_k kept, the RTS form; or, as for a large model, the
+    covariances computed again from priors kept every 6 frames, the Bryson–Frazier form): the same
+    smoothed values as with the whole trial kept, to the rounding of the record
     (1e-9 in q, 1e-7 relative in the standard deviations; the filter's covariances are
     ill-conditioned: rates per frame² beside configurations), and the frames it keeps are bounded
     by the buffer, not the trial."""
@@ -94,9 +95,10 @@ def test_segments_filtered_again_give_the_same_result(walk, monkeypatch) -> None
     from recon3d.solvers.smoother import ForwardTrack
 
     kin = walk.kin
-    per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, 6, False)
+    per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, 6, False, small)
     monkeypatch.setattr(filtering, "SMOOTHER_BUFFER_BYTES", 70 * per_frame)
-    monkeypatch.setattr(smoother, "KEEP_EVERY_PRIOR_BYTES", 0)
+    if not small:
+        monkeypatch.setattr(smoother, "DENSE_TRANSITION", 0)
     made = []
     empty = ForwardTrack.empty
     monkeypatch.setattr(ForwardTrack, "empty", lambda n, *a: made.append(n) or empty(n, *a))
@@ -114,7 +116,6 @@ def _bryson_frazier_equals_rts(kin, positions, gn, rts: FilterResult, monkeypatc
     from recon3d.solvers import smoother
 
     monkeypatch.setattr(smoother, "DENSE_TRANSITION", 0)
-    monkeypatch.setattr(smoother, "KEEP_EVERY_PRIOR_BYTES", 0)
     bf = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True,
                     marker_noise=rts.marker_noise_m, process_noise=rts.process_noise)
     np.testing.assert_allclose(bf.q, rts.q, rtol=0, atol=1e-9)
@@ -227,7 +228,7 @@ def _recorded_chain(kin, positions, gn, sample_times=None):
     d = loop_dimension(kin, gn.q[0])
     filt = TrialFilter(kin, positions, kin.marker_map.weights, RATE, gn, 0.01, d, sample_times)
     ukf, n = filt.ukf, len(positions)
-    track = ForwardTrack.empty(n, kin.nq, kin.nv, d, len(ukf.curved), ukf.space.loops)
+    track = ForwardTrack.empty(n, kin.nq, kin.nv, d, len(ukf.curved), ukf.space.loops, False)
     track.reset(0, n)
     track.stride = n
     chain = CovarianceChain(d, ukf.curved, process_covariance(1e4, ukf.dt, d))

@@ -13,6 +13,7 @@ from recon3d.solvers.motion import JERK_COVARIANCE, parabola, process_covariance
 from recon3d.solvers.unscented import (
     POINT_WEIGHT,
     SPREAD,
+    RowNoise,
     chi2_quantile,
     cholesky,
     kalman,
@@ -36,7 +37,7 @@ def test_unscented_update_of_a_linear_measurement_is_the_kalman_update():
     Z = points @ H[:, :k].T
     z_mean = Z[0] + POINT_WEIGHT * (Z[1:] - Z[0]).sum(axis=0)
     correction, cov, nis, log_det = sigma_point_update(P, L, Z[1:] - Z[0], z - z_mean,
-                                                       1.0 / np.diag(R))
+                                                       RowNoise.of(1.0 / np.diag(R)))
     # closed form
     S_ref = H @ P @ H.T + R
     K = P @ H.T @ np.linalg.inv(S_ref)
@@ -69,7 +70,8 @@ def test_sigma_point_update_with_more_rows_than_points_and_curvature():
     dZ = Z[1:] - Z[0]
     variance = rng.uniform(0.1, 0.5, rows)
     innovation = rng.standard_normal(rows)
-    correction, cov, nis, log_det = sigma_point_update(P, L, dZ, innovation, 1.0 / variance)
+    correction, cov, nis, log_det = sigma_point_update(P, L, dZ, innovation,
+                                                       RowNoise.of(1.0 / variance))
     S = POINT_WEIGHT * dZ.T @ dZ + np.diag(variance)
     cross = P[:, :k] @ np.linalg.solve(L.T, POINT_WEIGHT * SPREAD * (dZ[:k] - dZ[k:]))
     K = cross @ np.linalg.inv(S)

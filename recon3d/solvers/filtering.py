@@ -139,11 +139,11 @@ class TrialFilter:
         when the backward pass reaches it (the same arithmetic, so the same values)."""
         kin, ukf = self.kin, self.ukf
         n, loops = len(self.positions), ukf.space.loops
-        per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, ukf.d, len(ukf.curved), loops)
-        length = int(min(n, max(SMOOTHER_BUFFER_BYTES // per_frame, 1)))
-        starts = list(range(0, n, length))
-        track = ForwardTrack.empty(length + 1, kin.nq, kin.nv, ukf.d, len(ukf.curved), loops)
         chain = CovarianceChain(ukf.d, ukf.curved, process_covariance(jerk_density, ukf.dt, ukf.d))
+        shape = (kin.nq, kin.nv, ukf.d, len(ukf.curved), loops, chain.dense)
+        length = int(min(n, max(SMOOTHER_BUFFER_BYTES // ForwardTrack.frame_bytes(*shape), 1)))
+        starts = list(range(0, n, length))
+        track = ForwardTrack.empty(length + 1, *shape)
         out = self._new_pass()
         forward = ForwardFilter(ukf, jerk_density)
         checkpoints = []

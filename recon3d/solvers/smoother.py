@@ -17,24 +17,26 @@ of r frames and A_k (c, 2c) the sigma points' statistical linearisation; Cov(w_k
 noise with the curved block of P⁻_{k+1} the points' own. The update measures q alone, so
 P_k = P⁻_k − B_k M_k B_kᵀ with B_k = P⁻_k[:, :d] and M_k = B_q⁻¹ (B_q − P_qq) B_q⁻¹ (d, d) from the
 q blocks of P⁻_k and P_k. Per frame the record (``ForwardTrack``) keeps the filtered and predicted
-means, P_k's q block (its upper triangle), A_k, the curved block of P⁻_{k+1} and r (with loops also
-the local bases): 10 kB for the full body (d = 42, c = 6) in place of the covariances' 2 × 127 kB;
-all in double precision.
+means, A_k, the curved block of P⁻_{k+1} and r (with loops also the local bases), and
 
-The covariances are computed again from it (``CovarianceChain``), forward over segments of about
-√(n/2) frames from the prior covariances P⁻ kept (lower triangles) at each segment's first frame and
-at each start of the filter; M_k from the kept q block keeps the chain's rounding from accumulating
-(1e-12 of the standard deviations after 400 frames); where a prior takes at most
-``KEEP_EVERY_PRIOR_BYTES`` (the leg's 5 kB) every frame's is kept. Small models
-(d ≤ ``motion.DENSE_TRANSITION``) run the backward pass in the RTS form above (few operations on
-small matrices); larger ones run the covariance recursion in the Bryson–Frazier form,
+- for small models (d ≤ ``motion.DENSE_TRANSITION``, the leg: 5 kB), P_k itself (its lower
+  triangle); the backward pass runs in the RTS form above (few operations on small matrices), with
+  P⁻_{k+1} = F_k P_k F_kᵀ + Cov(w_k) computed again from it;
+- for larger ones, P_k's q block (its upper triangle): 10 kB for the full body (d = 42, c = 6) in
+  place of the covariances' 2 × 127 kB. The covariances are computed again from it
+  (``CovarianceChain``), forward over segments of about √(n/2) frames from the prior covariances
+  P⁻ kept (lower triangles) at each segment's first frame and at each start of the filter; M_k
+  from the kept q block keeps the chain's rounding from accumulating (1e-12 of the standard
+  deviations after 400 frames). The covariance recursion runs in the Bryson–Frazier form,
 
     Λ̂_k = F_kᵀ Λ_{k+1} F_k,   Λ_k = E M_k Eᵀ + J_kᵀ Λ̂_k J_k,   J_k = I − B_k M_k Eᵀ,
     P^s_k = P_k − P_k Λ̂_k P_k
 
-(E the first d columns of I; the RTS covariance exactly, without the (3d)³ products of the gain;
-only the q block of P^s_k is formed), and the mean's correction is G_k v = P_k F_kᵀ (P⁻_{k+1})⁻¹ v
-with one Cholesky factor of P⁻_{k+1}.
+  (E the first d columns of I; the RTS covariance exactly, without the (3d)³ products of the
+  gain; only the q block of P^s_k is formed), and the mean's correction is
+  G_k v = P_k F_kᵀ (P⁻_{k+1})⁻¹ v with one Cholesky factor of P⁻_{k+1}.
+
+All in double precision.
 
 Trials whose record exceeds the driver's buffer (``filtering.TrialFilter.smooth``) are filtered again
 from checkpoints of the forward filter, one part at a time.
@@ -63,10 +65,7 @@ class Retraction(Protocol):
         """Configuration reached from ``q`` along the tangent vector ``delta``."""
 
 
-# Priors (lower triangles) of at most this many bytes are kept for every frame (the leg's 5 kB):
-# no covariance is computed again, for less memory than the record of the full body.
-KEEP_EVERY_PRIOR_BYTES = 8 * 2**10
-# Frames of a segment of the backward pass where every prior is kept.
+# Frames of a segment of the backward pass of a small model (every P_k kept).
 SEGMENT_FRAMES = 32
 
 # smoothed (q, rates, Λ) of the next frame, P^s in place of Λ in the RTS form
@@ -85,7 +84,7 @@ class ForwardTrack:
         q: filtered configurations (n, nq); NaN rows where the filter had not started.
         rates: filtered rates (n, 2, nv) [rad or m per frame, per frame²].
         posterior_q: the filtered covariance of q, P_k[:d, :d], upper triangle row by row
-            (n, d(d+1)/2); 0 without an update.
+            (n, d(d+1)/2); 0 without an update (large models; (n, 0) for small ones).
         measured: (n,) the frame had an update.
         q_next: configuration of frame k + 1 predicted from frame k (n, nq).
         rates_next: rates predicted for frame k + 1 (n, 2, nv).
@@ -95,8 +94,11 @@ class ForwardTrack:
         linked: (n,) frame k + 1 was predicted from frame k.
         basis: local bases of the estimates (n, nv, d); None means the identity (no loops).
         basis_next: local bases of the predictions of frame k + 1 (n, nv, d), or None.
-        priors: P⁻_k by frame, its lower triangle row by row (3d(3d+1)/2,), every ``stride``
-            frames from ``start`` and where the filter started (there P_k itself, without an update).
+        posteriors: small models: P_k, its lower triangle row by row (n, 3d(3d+1)/2); None for
+            large ones.
+        priors: large models: P⁻_k by frame, its lower triangle row by row (3d(3d+1)/2,), every
+            ``stride`` frames from ``start`` and where the filter started (there P_k itself,
+            without an update).
         stride: the frames between kept priors (a segment of the backward pass, unless 1).
     """
 
@@ -113,19 +115,21 @@ class ForwardTrack:
     linked: np.ndarray
     basis: np.ndarray | None
     basis_next: np.ndarray | None
+    posteriors: np.ndarray | None = None
     priors: dict[int, np.ndarray] = field(default_factory=dict)
     stride: int = 1
 
     @classmethod
-    def empty(cls, n: int, nq: int, nv: int, dimension: int, curved: int, loops: bool
-              ) -> ForwardTrack:
-        """Storage for ``n`` frames; bases are kept only with ``loops``."""
-        d, c = dimension, curved
+    def empty(cls, n: int, nq: int, nv: int, dimension: int, curved: int, loops: bool,
+              small: bool) -> ForwardTrack:
+        """Storage for ``n`` frames; bases are kept only with ``loops``, every P_k for ``small``
+        models (``CovarianceChain.dense``), P_k's q block for the others."""
+        d, c, s = dimension, curved, 3 * dimension
         return cls(
             0,
             np.full((n, nq), np.nan),
             np.zeros((n, 2, nv)),
-            np.zeros((n, d * (d + 1) // 2)),
+            np.zeros((n, 0 if small else d * (d + 1) // 2)),
             np.zeros(n, bool),
             np.full((n, nq), np.nan),
             np.zeros((n, 2, nv)),
@@ -135,13 +139,16 @@ class ForwardTrack:
             np.zeros(n, bool),
             np.zeros((n, nv, d)) if loops else None,
             np.zeros((n, nv, d)) if loops else None,
+            np.zeros((n, s * (s + 1) // 2)) if small else None,
         )
 
     @staticmethod
-    def frame_bytes(nq: int, nv: int, dimension: int, curved: int, loops: bool) -> int:
-        """Bytes stored per frame (the record, not the priors)."""
-        d, c = dimension, curved
-        return 8 * (2 * nq + 4 * nv + d * (d + 1) // 2 + 3 * c * c + 1
+    def frame_bytes(nq: int, nv: int, dimension: int, curved: int, loops: bool, small: bool
+                    ) -> int:
+        """Bytes stored per frame (the record, not the kept priors of a large model)."""
+        d, c, s = dimension, curved, 3 * dimension
+        covariance = s * (s + 1) // 2 if small else d * (d + 1) // 2
+        return 8 * (2 * nq + 4 * nv + covariance + 3 * c * c + 1
                     + (2 * nv * d if loops else 0)) + 2
 
     @property
@@ -150,14 +157,11 @@ class ForwardTrack:
         return len(self.q)
 
     def reset(self, start: int, frames: int) -> None:
-        """Reuse the storage for ``frames`` frames from ``start`` on: priors every √(frames / 2)
-        frames, which minimises their memory and the segment's (a kept prior, its lower triangle,
-        is half a covariance of the segment); every frame's where a prior is at most
-        ``KEEP_EVERY_PRIOR_BYTES``."""
+        """Reuse the storage for ``frames`` frames from ``start`` on; a large model's priors every
+        √(frames / 2) frames, which minimises their memory and the segment's (a kept prior, its
+        lower triangle, is half a covariance of the segment)."""
         self.start = start
-        d = (math.isqrt(8 * self.posterior_q.shape[1] + 1) - 1) // 2
-        small = 8 * 3 * d * (3 * d + 1) // 2 <= KEEP_EVERY_PRIOR_BYTES
-        self.stride = 1 if small else math.isqrt(max(frames, 1) // 2) + 1
+        self.stride = math.isqrt(max(frames, 1) // 2) + 1
         self.q[:] = np.nan
         self.linked[:] = False
         self.measured[:] = False
@@ -238,15 +242,19 @@ class CovarianceChain:
         if loops:
             track.basis[r] = estimate.basis
         frame = track.start + r
+        if track.posteriors is not None:
+            track.posteriors[r] = _entries(estimate.cov, self._packed)
         if link is None:
-            track.priors[frame] = _entries(estimate.cov, self._packed)
-            track.posterior_q[r] = 0.0
+            if track.posteriors is None:
+                track.priors[frame] = _entries(estimate.cov, self._packed)
+                track.posterior_q[r] = 0.0
             return
         prior = link.prediction.cov
-        if r % track.stride == 0:
-            track.priors[frame] = _entries(prior, self._packed)
         track.measured[r] = measured
-        track.posterior_q[r] = _entries(estimate.cov, self._upper) if measured else 0.0
+        if track.posteriors is None:
+            if r % track.stride == 0:
+                track.priors[frame] = _entries(prior, self._packed)
+            track.posterior_q[r] = _entries(estimate.cov, self._upper) if measured else 0.0
         if r == 0:
             return
         p = r - 1
@@ -394,10 +402,22 @@ class CovarianceChain:
         (C-contiguous)."""
         link = self.link(track, p)
         self.rows(self.rows(cov, track, p, link).T, track, p, link, out=out)
-        values, where = self._process(track.steps[p])
-        flat = out.reshape(-1)
-        flat[where] += values
-        flat[self._curved_q[0]] = track.curved_cov[p]
+        self._add_noise(out[None], track, np.array([p]))
+
+    def _add_noise(self, moved: np.ndarray, track: ForwardTrack, rows: np.ndarray) -> None:
+        """F P Fᵀ → P⁻ in place for the links from ``rows`` (``moved`` (len(rows), 3d, 3d),
+        C-contiguous): + Cov(w) of each step, the curved block the sigma points' own."""
+        flat = moved.reshape(len(rows), -1)
+        steps = track.steps[rows]
+        for value in np.unique(steps):
+            same = steps == value
+            values, where = self._process(float(value))
+            if same.all():
+                flat[:, where] += values
+            else:
+                flat[np.ix_(same, where)] += values
+        if self.c:
+            flat[:, self._curved_q[0].ravel()] = track.curved_cov[rows].reshape(len(rows), -1)
 
     def update(self, prior: np.ndarray, M: np.ndarray) -> np.ndarray:
         """P = P⁻ − B M Bᵀ, B = P⁻[:, :d]."""
@@ -445,17 +465,19 @@ class CovarianceChain:
         (rows, nq) and the tangent standard deviations into ``std`` (rows, nv); ``later`` is the
         smoothed frame after the last row (None: none). Returns the smoothed first row, the
         ``later`` of the rows before."""
-        d = self.d
-        length, s = track.stride if track.stride > 1 else SEGMENT_FRAMES, 3 * d
+        d, s = self.d, 3 * self.d
+        if self.dense:  # every P_k kept
+            length = SEGMENT_FRAMES
+            for first in range((rows - 1) // length * length, -1, -length):
+                count = min(first + length, rows) - first
+                later = self._gains_backward(track, space, first, count, later, q, std)
+            return later
+        length = track.stride
         priors, infos = np.zeros((length + 1, s, s)), np.zeros((length + 1, d, d))
         for first in range((rows - 1) // length * length, -1, -length):
             stop = min(first + length, rows)
             self._segment(track, first, stop, priors, infos)
             count = stop - first
-            if self.dense:
-                later = self._gains_backward(track, space, first, count, priors, infos, later,
-                                             q, std)
-                continue
             BqM = priors[:count, :d, :d] @ infos[:count]  # B_q M_k of every row
             # the filtered variances of q: diag(B_q − B_q M B_q)
             filtered = (np.diagonal(priors[:count, :d, :d], axis1=1, axis2=2)
@@ -471,27 +493,32 @@ class CovarianceChain:
         return later
 
     def _gains_backward(self, track: ForwardTrack, space: Retraction, first: int, count: int,
-                        priors: np.ndarray, infos: np.ndarray, later: Later, q: np.ndarray,
-                        std: np.ndarray) -> Later:
+                        later: Later, q: np.ndarray, std: np.ndarray) -> Later:
         """The backward pass over a segment of a small model in the RTS form (few operations on
-        small matrices). For all its frames at once: the filtered covariances P_k, the gains
-        G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and P_k − G_k P⁻_{k+1} G_kᵀ; then frame by frame the means and
+        small matrices). For all its frames at once: the filtered covariances P_k from the record,
+        P⁻_{k+1} = F P_k Fᵀ + Cov(w), the gains G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and
+        P_k − G_k P⁻_{k+1} G_kᵀ; then frame by frame the means and
         P^s_k = P_k − G_k P⁻_{k+1} G_kᵀ + G_k P^s_{k+1} G_kᵀ; ``later`` holds P^s."""
         d = self.d
         rows = np.arange(first, first + count)
-        B = priors[:count, :, :d]
-        cov = priors[:count] - (B @ infos[:count]) @ B.transpose(0, 2, 1)  # P_k of every row
         held = np.isfinite(track.q[rows, 0])
+        kept = np.flatnonzero(held)
+        s = 3 * d
+        cov = np.zeros((count, s, s))  # (new per segment: ``later`` holds a view of a row)
+        cov[kept] = track.posteriors[rows[kept]][:, self._from_packed]
         linked = np.flatnonzero(held & track.linked[rows])  # (the next row is held)
         slot = np.full(count, -1)
         slot[linked] = np.arange(len(linked))
         if len(linked):
-            cross = cov[linked] @ self.transitions(track, rows[linked]).transpose(0, 2, 1)
+            F = self.transitions(track, rows[linked])
+            cross = cov[linked] @ F.transpose(0, 2, 1)  # P_k Fᵀ
+            priors = F @ cross
+            self._add_noise(priors, track, rows[linked])  # P⁻_{k+1}
             gains = np.empty_like(cross)
-            for j, i in enumerate(linked):
-                np.matmul(cross[j], cho_inverse(cholesky(priors[i + 1])), out=gains[j])
+            for j in range(len(linked)):
+                np.matmul(cross[j], cho_inverse(cholesky(priors[j])), out=gains[j])
             reduced = cov[linked] - gains @ cross.transpose(0, 2, 1)  # P_k − G_k P⁻_{k+1} G_kᵀ
-            del cross
+            del cross, priors
         smoothed = cov  # P^s_k in place of P_k, row by row
         loops = track.basis is not None
         correction = np.empty(3 * d)

@@ -57,6 +57,7 @@ from .robust import OUTLIER_SIGMA, Outlier, RobustSettings
 from .unscented import (
     POINT_WEIGHT,
     SPREAD,
+    RowNoise,
     chi2_quantile,
     cholesky,
     kalman,
@@ -127,6 +128,7 @@ class ManifoldUKF:
         self._identity = np.eye(dimension)
         # per measurement row, coordinate-major (x of every marker, then y, then z)
         self._precision_rows = 1.0 / np.tile(self._variance, 3)
+        self._complete_noise = RowNoise.of(self._precision_rows)  # a frame with every marker
         self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
         self.max_gated = max(2, kin.n_markers // 4)
         # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
@@ -281,8 +283,10 @@ class ManifoldUKF:
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
         # measurement rows coordinate-major: x of every visible marker, then y, then z
         Z = space.markers_around(pred.q, plus_minus(dq), self._curved_points).transpose(0, 2, 1)
+        noise = None
         if visible.all():  # the common case: no copies
             Z, measured, precision = Z.reshape(2 * d + 1, -1), z.T.ravel(), self._precision_rows
+            noise = self._complete_noise
         else:
             Z, measured = Z[:, :, visible].reshape(2 * d + 1, -1), z.T[:, visible].ravel()
             precision = self._precision_rows.reshape(3, -1)[:, visible].ravel()
@@ -292,6 +296,7 @@ class ManifoldUKF:
             Z = np.hstack([Z, pred.q[q_index] + steps])
             precision = np.r_[precision, weights / self.sigma**2]
             measured = np.r_[measured, values]
+            noise = None
         dZ = Z[1:] - Z[0]
         if gn is not None:
             second = dZ[:d] + dZ[d:]  # twice the second-order term along each sigma axis
@@ -304,7 +309,10 @@ class ManifoldUKF:
             keep, gated = self._gate(dZ, innovation, precision, visible)
             if keep is not None:
                 dZ, innovation, precision = dZ[:, keep], innovation[keep], precision[keep]
-        correction, cov, nis, log_det = sigma_point_update(P, chol, dZ, innovation, precision)
+                noise = None
+        if noise is None:
+            noise = RowNoise.of(precision)
+        correction, cov, nis, log_det = sigma_point_update(P, chol, dZ, innovation, noise)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
         return self._corrected(pred, correction, cov), nis, rows, log_likelihood, gated

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -87,8 +88,23 @@ def _point_differences(k: int) -> np.ndarray:
     return math.sqrt(POINT_WEIGHT) * SPREAD * np.vstack([np.eye(k), -np.eye(k)])
 
 
+class RowNoise(NamedTuple):
+    """Independent noise of measurement rows: ``precision`` 1/σ² (rows,), ``root`` 1/σ (rows,)
+    and ``log_precision`` Σ log(1/σ²) (``of`` makes one; a filter keeps the one of a complete
+    frame)."""
+
+    precision: np.ndarray
+    root: np.ndarray
+    log_precision: float
+
+    @classmethod
+    def of(cls, precision: np.ndarray) -> RowNoise:
+        """The noise of rows with inverse variances ``precision``."""
+        return cls(precision, np.sqrt(precision), float(np.log(precision).sum()))
+
+
 def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray,
-                       innovation: np.ndarray, precision: np.ndarray
+                       innovation: np.ndarray, noise: RowNoise
                        ) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Kalman correction of a state with covariance ``cov`` by a measurement h of its first k
     coordinates, from h at the sigma points x̂, x̂ ± SPREAD·L_i (L = ``chol``, the lower Cholesky
@@ -99,7 +115,7 @@ def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray
         chol: L (k, k).
         deviations: h at the + points then at the − points minus h at x̂, ΔZ (2k, rows).
         innovation: measurement minus the points' mean ν (rows,).
-        precision: inverse noise variance of each row (rows,); R = diag(1 / precision).
+        noise: the rows' noise; R = diag(1 / ``noise.precision``).
 
     Returns:
         The correction K·ν, the corrected covariance cov − K S Kᵀ, the normalised innovation
@@ -111,7 +127,7 @@ def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray
     size 2k, whatever the number of rows.
     """
     k = len(chol)
-    root = np.sqrt(precision)
+    root = noise.root
     E = np.empty((2 * k + 1, len(innovation)))
     np.multiply(deviations, root, out=E[:-1])
     np.multiply(innovation, root, out=E[-1])
@@ -128,7 +144,7 @@ def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray
     information = -M[:k, :k]
     information.ravel()[:: k + 1] += 2.0 * POINT_WEIGHT * SPREAD**2
     left = solve_lower(chol, cov[:k]).T  # cov[:, :k] L⁻ᵀ
-    log_det = 2.0 * float(np.log(chol_c.diagonal()).sum()) - float(np.log(precision).sum())
+    log_det = 2.0 * float(np.log(chol_c.diagonal()).sum()) - noise.log_precision
     return (left @ M[:k, k], cov - (left @ information) @ left.T, float(B[-1, -1] - M[k, k]),
             log_det)
 
