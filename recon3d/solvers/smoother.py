@@ -409,13 +409,13 @@ class CovarianceChain:
         C-contiguous): + Cov(w) of each step, the curved block the sigma points' own."""
         flat = moved.reshape(len(rows), -1)
         steps = track.steps[rows]
-        for value in np.unique(steps):
-            same = steps == value
-            values, where = self._process(float(value))
-            if same.all():
-                flat[:, where] += values
-            else:
-                flat[np.ix_(same, where)] += values
+        if (steps == steps[0]).all():  # (uniform sampling: one step)
+            values, where = self._process(float(steps[0]))
+            flat[:, where] += values
+        else:
+            for value in np.unique(steps):
+                values, where = self._process(float(value))
+                flat[np.ix_(steps == value, where)] += values
         if self.c:
             flat[:, self._curved_q[0].ravel()] = track.curved_cov[rows].reshape(len(rows), -1)
 
