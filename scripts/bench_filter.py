@@ -86,20 +86,22 @@ def accuracy(kin: Kinematics, truth: np.ndarray, result: FilterResult, bound: np
 
 
 def filter_rates(kin: Kinematics, positions: np.ndarray, gn, runs: int) -> dict:
-    """Frames/s (CPU) of ``ukf`` and ``smooth`` with the noise estimated, and the estimation's share."""
-    n, out = len(positions), {}
-    for method in ("ukf", "smooth"):
-        seconds, tuning = [], []
-        for _ in range(runs):
+    """Frames/s (CPU) of ``ukf`` and ``smooth`` with the noise estimated, and the estimation's share:
+    the median of ``runs``, the two methods alternating (a slow spell of the machine then touches
+    one run of each rather than every run of one)."""
+    n, methods = len(positions), ("ukf", "smooth")
+    seconds, tuning, results = ({m: [] for m in methods} for _ in range(3))
+    for _ in range(runs):
+        for method in methods:
             cpu = time.process_time()
             result = run_filter(kin, positions, kin.marker_map.weights, RATE, gn,
                                 smooth=method == "smooth")
-            seconds.append(time.process_time() - cpu)
-            tuning.append(result.tuning_seconds / result.solve_seconds)  # both wall time
-        out[method] = {"frames_per_second": n / float(np.median(seconds)),
-                       "noise_estimation_share": float(np.median(tuning)),
-                       "result": result}
-    return out
+            seconds[method].append(time.process_time() - cpu)
+            tuning[method].append(result.tuning_seconds / result.solve_seconds)  # both wall time
+            results[method] = result
+    return {m: {"frames_per_second": n / float(np.median(seconds[m])),
+                "noise_estimation_share": float(np.median(tuning[m])),
+                "result": results[m]} for m in methods}
 
 
 def smoother_memory(kin: Kinematics, positions: np.ndarray, gn, given: FilterResult) -> float:
@@ -295,7 +297,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--leg-seconds", type=float, default=60.0)
     parser.add_argument("--human-seconds", type=float, default=20.0)
-    parser.add_argument("--runs", type=int, default=3, help="timed runs per filter (median)")
+    parser.add_argument("--runs", type=int, default=5, help="timed runs per filter (median)")
     parser.add_argument("--busy", choices=("both", "no", "only"), default="both")
     parser.add_argument("--biorbd-python", type=Path, default=PEERS,
                         help="an interpreter with biorbd for its EKF (skipped if missing)")

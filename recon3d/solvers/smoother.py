@@ -496,9 +496,8 @@ class CovarianceChain:
                         later: Later, q: np.ndarray, std: np.ndarray) -> Later:
         """The backward pass over a segment of a small model in the RTS form (few operations on
         small matrices). For all its frames at once: the filtered covariances P_k from the record,
-        P⁻_{k+1} = F P_k Fᵀ + Cov(w), the gains G_k = P_k Fᵀ (P⁻_{k+1})⁻¹ and
-        P_k − G_k P⁻_{k+1} G_kᵀ; then frame by frame the means and
-        P^s_k = P_k − G_k P⁻_{k+1} G_kᵀ + G_k P^s_{k+1} G_kᵀ; ``later`` holds P^s."""
+        P⁻_{k+1} = F P_k Fᵀ + Cov(w) and the gains G_k = P_k Fᵀ (P⁻_{k+1})⁻¹; then frame by frame
+        the means and P^s_k = P_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ; ``later`` holds P^s."""
         d = self.d
         rows = np.arange(first, first + count)
         held = np.isfinite(track.q[rows, 0])
@@ -517,8 +516,7 @@ class CovarianceChain:
             gains = np.empty_like(cross)
             for j in range(len(linked)):
                 np.matmul(cross[j], cho_inverse(cholesky(priors[j])), out=gains[j])
-            reduced = cov[linked] - gains @ cross.transpose(0, 2, 1)  # P_k − G_k P⁻_{k+1} G_kᵀ
-            del cross, priors
+            del cross
         smoothed = cov  # P^s_k in place of P_k, row by row
         loops = track.basis is not None
         correction = np.empty(3 * d)
@@ -537,7 +535,7 @@ class CovarianceChain:
                 correction[:d], correction[d:] = step, rate_step.ravel()
                 gain = gains[j]
                 q[r], rates = self._moved(track, space, r, gain @ correction)
-                np.add(reduced[j], gain @ cov_next @ gain.T, out=smoothed[i])
+                smoothed[i] += gain @ (cov_next - priors[j]) @ gain.T
             else:
                 q[r], rates = track.q[r], track.rates[r]
             later = (q[r], rates, smoothed[i])
