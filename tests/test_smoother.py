@@ -111,13 +111,15 @@ def test_segments_filtered_again_give_the_same_result(small, walk, monkeypatch) 
     np.testing.assert_array_equal(result.filtered, walk.result.filtered)
 
 
-def _bryson_frazier_equals_rts(kin, positions, gn, rts: FilterResult, monkeypatch) -> None:
+def _bryson_frazier_equals_rts(kin, positions, gn, rts: FilterResult, monkeypatch,
+                               times: np.ndarray | None = None) -> None:
     """The smoother with the Bryson–Frazier form and priors computed again equals ``rts``."""
     from recon3d.solvers import smoother
 
     monkeypatch.setattr(smoother, "DENSE_TRANSITION", 0)
     bf = run_filter(kin, positions, kin.marker_map.weights, RATE, gn, smooth=True,
-                    marker_noise=rts.marker_noise_m, process_noise=rts.process_noise)
+                    marker_noise=rts.marker_noise_m, process_noise=rts.process_noise,
+                    sample_times=times)
     np.testing.assert_allclose(bf.q, rts.q, rtol=0, atol=1e-9)
     np.testing.assert_allclose(bf.std, rts.std, rtol=1e-7, atol=0)
     assert np.abs(rts.q - rts.filtered).max() > 1e3 * 1e-9  # smoothing moved the estimates
@@ -129,6 +131,17 @@ def test_bryson_frazier_form_equals_the_rts_form(walk, monkeypatch) -> None:
     small models' RTS form (gains from every frame's kept prior): 1e-9 in q, 1e-7 relative in
     the standard deviations."""
     _bryson_frazier_equals_rts(walk.kin, walk.positions, walk.gn, walk.result, monkeypatch)
+
+
+def test_the_two_forms_agree_across_time_gaps(walk, monkeypatch) -> None:
+    """The same across dropped frames (steps of 3, 7 and 2 frames, so a segment of the RTS form
+    holds links of different lengths, each with its own process noise)."""
+    keep = np.r_[0:100, 103:200, 207:300, 302 : len(walk.positions)]
+    positions, times = walk.positions[keep], keep / RATE
+    gn = fit_trajectory(walk.kin, positions, walk.kin.marker_map.weights)
+    rts = run_filter(walk.kin, positions, walk.kin.marker_map.weights, RATE, gn, smooth=True,
+                     sample_times=times)
+    _bryson_frazier_equals_rts(walk.kin, positions, gn, rts, monkeypatch, times)
 
 
 def test_bryson_frazier_form_on_loops(crank_slider_trial, monkeypatch) -> None:  # noqa: F811
