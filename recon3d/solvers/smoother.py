@@ -70,7 +70,6 @@ SEGMENT_FRAMES = 32
 
 # smoothed (q, rates, Λ) of the next frame, P^s in place of Λ in the RTS form
 Later = tuple[np.ndarray, np.ndarray, np.ndarray] | None
-Link = tuple[np.ndarray | None, np.ndarray | None]  # (R, F as a matrix) of ``CovarianceChain.link``
 
 
 @dataclass
@@ -277,8 +276,6 @@ class CovarianceChain:
 
     def _y(self, X: np.ndarray, steps: float) -> np.ndarray:
         """T X: the rows (η_c, r η_ν,c + ½r² η_α,c) of X (3d, …)."""
-        if self.dense:
-            return self._matrices(steps)[1] @ X
         drift = X[self._nu] * steps + X[self._alpha] * (0.5 * steps * steps)
         return np.concatenate([X[self._q], drift])
 
@@ -306,15 +303,11 @@ class CovarianceChain:
             self._dense[steps] = F, T
         return self._dense[steps]
 
-    def link(self, track: ForwardTrack, p: int) -> Link:
-        """The linear model of the link from row ``p``: the rotation R of its rates (None without
-        loops) and, for small d, F as a matrix."""
-        R = None if track.basis is None else track.basis_next[p].T @ track.basis[p]
-        if not self.dense:
-            return R, None
-        F = np.empty((3 * self.d, 3 * self.d))
-        self._fill(F, track.steps[p], R, track.curved_gain[p] if self.c else None)
-        return R, F
+    @staticmethod
+    def rotation(track: ForwardTrack, p: int) -> np.ndarray | None:
+        """The rotation R = B_{k+1}ᵀ B_k of the rates of the link from row ``p`` into the next
+        local basis (None without loops)."""
+        return None if track.basis is None else track.basis_next[p].T @ track.basis[p]
 
     def _fill(self, F: np.ndarray, steps: float, R: np.ndarray | None,
               curved_gain: np.ndarray | None) -> None:
@@ -330,12 +323,10 @@ class CovarianceChain:
         if curved_gain is not None:
             F[..., self._q, :] = curved_gain @ T
 
-    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link,
+    def rows(self, X: np.ndarray, track: ForwardTrack, p: int, R: np.ndarray | None,
              out: np.ndarray | None = None) -> np.ndarray:
-        """F X for the link from row ``p`` (X (3d, …)), into ``out`` if given."""
-        R, F = link
-        if F is not None:
-            return np.matmul(F, X, out=out)
+        """F X for the link from row ``p`` with rotation ``R`` (X (3d, …)), into ``out`` if
+        given."""
         d, r = self.d, track.steps[p]
         q, nu, alpha = X[:d], X[d : 2 * d], X[2 * d :]
         out = np.empty_like(X) if out is None else out
@@ -358,12 +349,9 @@ class CovarianceChain:
             out[self._q] = track.curved_gain[p] @ self._y(X, r)
         return out
 
-    def transposed_rows(self, X: np.ndarray, track: ForwardTrack, p: int, link: Link
+    def transposed_rows(self, X: np.ndarray, track: ForwardTrack, p: int, R: np.ndarray | None
                         ) -> np.ndarray:
-        """Fᵀ X for the link from row ``p`` (X (3d, …))."""
-        R, F = link
-        if F is not None:
-            return F.T @ X
+        """Fᵀ X for the link from row ``p`` with rotation ``R`` (X (3d, …))."""
         d, r, c = self.d, track.steps[p], self.c
         out = np.empty_like(X)
         top, middle, bottom = out[:d], out[d : 2 * d], out[2 * d :]
@@ -400,8 +388,8 @@ class CovarianceChain:
     def predict(self, cov: np.ndarray, track: ForwardTrack, p: int, out: np.ndarray) -> None:
         """P⁻ of the frame after row ``p`` from its filtered covariance ``cov``, into ``out``
         (C-contiguous)."""
-        link = self.link(track, p)
-        self.rows(self.rows(cov, track, p, link).T, track, p, link, out=out)
+        R = self.rotation(track, p)
+        self.rows(self.rows(cov, track, p, R).T, track, p, R, out=out)
         self._add_noise(out[None], track, np.array([p]))
 
     def _add_noise(self, moved: np.ndarray, track: ForwardTrack, rows: np.ndarray) -> None:
@@ -436,15 +424,6 @@ class CovarianceChain:
         rows = np.arange(first, last + 1)
         held = np.isfinite(track.q[rows, 0])
         kept = [track.priors.get(track.start + r) for r in rows]
-        if all(k is not None for k, h in zip(kept, held, strict=True) if h):  # every prior kept
-            held = np.flatnonzero(held)
-            if len(held):
-                priors[held] = np.take(np.stack([kept[i] for i in held]), self._from_packed,
-                                       axis=1)
-            infos[: len(rows)] = 0.0
-            for i in held[track.measured[rows[held]]]:
-                infos[i] = self.gain(priors[i, :d, :d], self._unpack(track, rows[i]))
-            return
         for i, r in enumerate(rows):
             if not held[i]:
                 continue
@@ -587,15 +566,15 @@ class CovarianceChain:
             reduction = None
         else:
             q_next, rates_next, lam_next = later
-            link = self.link(track, r)
-            H = self.transposed_rows(lam_next, track, r, link)
-            lam = self.transposed_rows(H.T, track, r, link)  # Λ̂_k = Fᵀ Λ_{k+1} F
+            R = self.rotation(track, r)
+            H = self.transposed_rows(lam_next, track, r, R)
+            lam = self.transposed_rows(H.T, track, r, R)  # Λ̂_k = Fᵀ Λ_{k+1} F
             step = pin.difference(space.model, track.q_next[r], q_next)
             rate_step = rates_next - track.rates_next[r]
             if loops:  # in the prediction's local basis
                 step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
             v = np.concatenate([step, rate_step.ravel()])
-            w = self.transposed_rows(cho_solve(cholesky(following, clean=False), v), track, r, link)
+            w = self.transposed_rows(cho_solve(cholesky(following, clean=False), v), track, r, R)
             correction = prior @ w - B @ (M @ (B.T @ w))  # P_k Fᵀ (P⁻_{k+1})⁻¹ v
             q[r], rates = self._moved(track, space, r, correction)
             Y = lam @ B

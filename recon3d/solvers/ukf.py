@@ -283,10 +283,8 @@ class ManifoldUKF:
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
         # measurement rows coordinate-major: x of every visible marker, then y, then z
         Z = space.markers_around(pred.q, plus_minus(dq), self._curved_points).transpose(0, 2, 1)
-        noise = None
         if visible.all():  # the common case: no copies
             Z, measured, precision = Z.reshape(2 * d + 1, -1), z.T.ravel(), self._precision_rows
-            noise = self._complete_noise
         else:
             Z, measured = Z[:, :, visible].reshape(2 * d + 1, -1), z.T[:, visible].ravel()
             precision = self._precision_rows.reshape(3, -1)[:, visible].ravel()
@@ -296,7 +294,6 @@ class ManifoldUKF:
             Z = np.hstack([Z, pred.q[q_index] + steps])
             precision = np.r_[precision, weights / self.sigma**2]
             measured = np.r_[measured, values]
-            noise = None
         dZ = Z[1:] - Z[0]
         if gn is not None:
             second = dZ[:d] + dZ[d:]  # twice the second-order term along each sigma axis
@@ -309,9 +306,8 @@ class ManifoldUKF:
             keep, gated = self._gate(dZ, innovation, precision, visible)
             if keep is not None:
                 dZ, innovation, precision = dZ[:, keep], innovation[keep], precision[keep]
-                noise = None
-        if noise is None:
-            noise = RowNoise.of(precision)
+        # (a complete frame's rows, none added or gated: the noise kept for them)
+        noise = self._complete_noise if precision is self._precision_rows else RowNoise.of(precision)
         correction, cov, nis, log_det = sigma_point_update(P, chol, dZ, innovation, noise)
         rows = len(innovation)
         log_likelihood = -0.5 * (nis + log_det + rows * math.log(2 * math.pi))
@@ -322,10 +318,9 @@ class ManifoldUKF:
         """Innovation gate per marker of the ``visible`` (m,) ones: χ² of its 3-D innovation ν_i
         against its block S_ii = w ΔZ_iᵀ ΔZ_i + σ_i² I of the predicted innovation covariance
         (``deviations`` ΔZ (2d, rows) of the sigma points, rows coordinate-major, ``precision``
-        1/σ² of each row). Returns the
-        measurement rows to keep (None to keep all: none above K², or more than ``max_gated``
-        markers above it, when the frame as a whole is implausible and the restart test decides)
-        and the markers kept out."""
+        1/σ² of each row). Returns the measurement rows to keep (None to keep all: none above K²,
+        or more than ``max_gated`` markers above it, when the frame as a whole is implausible and
+        the restart test decides) and the markers kept out."""
         m = int(np.count_nonzero(visible))  # the marker rows come first; task rows are never gated
         nu = innovation[: 3 * m].reshape(3, m)
         # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
