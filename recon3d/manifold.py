@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -37,22 +38,69 @@ def null_space(phi_jacobian: np.ndarray, dimension: int) -> np.ndarray:
     return np.linalg.svd(phi_jacobian)[2][nv - dimension :].T
 
 
+class WeightedJacobian(NamedTuple):
+    """The weighted Jacobian A of a frame's least squares (``weighted_jacobian``).
+
+    Attributes:
+        markers: model markers (m, 3) [m], world frame.
+        J: weighted marker Jacobian W^½ J N (m, 3, d).
+        tasks: coordinate-task rows √s J_t N (t, d).
+        basis: N (nv, d), the directions the constraints allow; None without constraints (the
+            identity).
+    """
+
+    markers: np.ndarray
+    J: np.ndarray
+    tasks: np.ndarray
+    basis: np.ndarray | None
+
+    def normal(self) -> np.ndarray:
+        """AᵀA (d, d): the marker rows and the task rows (tasks fix their coordinates too)."""
+        A = np.vstack([self.J.reshape(-1, self.J.shape[2]), self.tasks])
+        return A.T @ A
+
+
 def weighted_jacobian(
-    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray, weight_scale: float = 1.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Model markers (m, 3) [m], the weighted marker Jacobian W^½ J N (m, 3, d) and the
-    coordinate-task rows √s J_t N (t, d) at ``q`` (N: the directions the constraints allow; the
-    identity without them), ``sqrt_w`` the √ of the marker weights (0 for markers left out). With
-    the Gauss–Newton solver's ``sqrt_w`` and ``weight_scale`` s (markers and tasks both scaled by
-    s), AᵀA is its normal matrix H without the damping. The one construction of A, used by the
-    observability check, the robust gate's statistics and the covariances."""
+    kin: Kinematics, q: np.ndarray, sqrt_w: np.ndarray, weight_scale: float = 1.0,
+    dimension: int | None = None,
+) -> WeightedJacobian:
+    """The weighted Jacobian A at ``q``: the model markers, W^½ J N and the coordinate-task rows
+    √s J_t N, ``sqrt_w`` the √ of the marker weights (0 for markers left out), N the directions the
+    constraints allow (``null_space``; ``dimension`` d = nv − rank Φ_q, found at ``q`` when None).
+    With the Gauss–Newton solver's ``sqrt_w`` and ``weight_scale`` s (markers and tasks both scaled
+    by s), AᵀA is its normal matrix H without the damping; with s = 1 and √w, σ²(AᵀA)⁻¹ is the
+    frame's covariance. The one construction of A, used by the observability check, the robust
+    gate's statistics and the covariances (``uncertainty.frame_covariance``)."""
     ev = kin.evaluate(q)
     J = ev.marker_jacobian * sqrt_w[:, None, None]
     tasks = math.sqrt(weight_scale) * kin.task_rows(q)[1] if kin.n_tasks else np.zeros((0, kin.nv))
+    N = None
     if len(ev.phi):
-        N = null_space(ev.phi_jacobian, kin.nv - constraint_rank(ev.phi_jacobian))
+        if dimension is None:
+            dimension = kin.nv - constraint_rank(ev.phi_jacobian)
+        N = null_space(ev.phi_jacobian, dimension)
         J, tasks = J @ N, tasks @ N
-    return ev.markers, J, tasks
+    return WeightedJacobian(ev.markers, J, tasks, N)
+
+
+def tangent_covariance(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
+    """Covariance (nv, nv) [rad² or m²] of the tangent increment δq = B η for η ~ N(0, ``cov``)
+    (d, d); ``basis`` B (nv, d), None for the identity (no loops). ``tangent_variance`` is its
+    diagonal."""
+    return cov.copy() if basis is None else basis @ cov @ basis.T
+
+
+def tangent_variance(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
+    """Variances (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad² or m²], or of each of a
+    stack ((n, nv, d) bases, (n, d, d) covariances); ``basis`` None is the identity (no loops)."""
+    if basis is None:
+        return np.diagonal(cov, axis1=-2, axis2=-1)
+    return np.einsum("...ij,...jk,...ik->...i", basis, cov, basis)
+
+
+def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
+    """Standard deviations [rad or m] of ``tangent_variance`` (negative rounding read as 0)."""
+    return np.sqrt(np.maximum(tangent_variance(basis, cov), 0.0))
 
 
 def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .exceptions import Recon3dError
 from .kinematics import Kinematics
-from .manifold import constraint_rank, loop_dimension, null_space
+from .manifold import loop_dimension, weighted_jacobian
 
 
 def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weights: np.ndarray,
@@ -32,18 +32,10 @@ def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weight
     Raises:
         numpy.linalg.LinAlgError: the visible markers do not determine the configuration.
     """
-    ev = kin.evaluate(q)
-    scale = np.sqrt(np.asarray(weights, dtype=float)) * visible
-    J = (ev.marker_jacobian * scale[:, None, None]).reshape(-1, kin.nv)
-    if kin.n_tasks:  # coordinate tasks: rows √w (q − value) in the same units as the markers
-        J = np.vstack([J, kin.task_rows(q)[1]])
-    if kin.n_phi == 0:
-        return sigma**2 * np.linalg.inv(J.T @ J)
-    if dimension is None:
-        dimension = kin.nv - constraint_rank(ev.phi_jacobian)
-    N = null_space(ev.phi_jacobian, dimension)
-    JN = J @ N
-    return sigma**2 * N @ np.linalg.inv(JN.T @ JN) @ N.T
+    A = weighted_jacobian(kin, q, np.sqrt(np.asarray(weights, dtype=float)) * visible,
+                          dimension=dimension)
+    cov = sigma**2 * np.linalg.inv(A.normal())
+    return cov if A.basis is None else A.basis @ cov @ A.basis.T
 
 
 def estimate_marker_noise(residuals: np.ndarray, weights: np.ndarray, nv: int,

@@ -317,7 +317,7 @@ def test_gate_hat_matrix_is_the_solvers_normal_matrix(leg) -> None:
     used[3] = False
     sol = solver.solve(truth[20], z, used)
     assert sol.status == CONVERGED
-    _, J, tasks = weighted_jacobian(kin, sol.q, solver.sqrt_w, solver.weight_scale)
+    _, J, tasks, _ = weighted_jacobian(kin, sol.q, solver.sqrt_w, solver.weight_scale)
     A = np.vstack([J[used].reshape(-1, kin.nv), tasks])
     H = solver._normal_equations(sol.q, kin.evaluate(sol.q), solver._visibility(used), z)[0].H
     np.testing.assert_allclose(A.T @ A + 1e-12 * np.eye(kin.nv), H, rtol=0, atol=1e-9)

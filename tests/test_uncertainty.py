@@ -10,17 +10,12 @@ import pytest
 
 from recon3d.exceptions import Recon3dError
 from recon3d.kinematics import Kinematics
+from recon3d.manifold import constraint_rank, loop_dimension
 from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
 from recon3d.solvers.gauss_newton import CONVERGED, fit_trajectory
 from recon3d.synthetic import crank_slider_motion, walking_motion
-from recon3d.uncertainty import (
-    constraint_rank,
-    estimate_marker_noise,
-    frame_covariance,
-    gn_std,
-    loop_dimension,
-)
+from recon3d.uncertainty import estimate_marker_noise, frame_covariance, gn_std
 
 FRAMES = 400  # independent noisy copies of one pose: a standard deviation to ±1/√(2·400) = 3.5 %
 

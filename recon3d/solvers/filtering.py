@@ -14,13 +14,13 @@ import numpy as np
 
 from ..exceptions import Recon3dError
 from ..kinematics import Kinematics
-from ..manifold import loop_dimension
+from ..manifold import loop_dimension, tangent_variance
 from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
 from .motion import process_covariance
 from .robust import OUTLIER_SIGMA, Outlier
-from .smoother import CovarianceChain, ForwardTrack, extend_backwards, tangent_variance
+from .smoother import CovarianceChain, ForwardTrack, extend_backwards
 from .tuning import (
     first_estimate,
     first_estimate_frames,

@@ -285,9 +285,7 @@ class FrameSolver:
             if lin is not None and not self.n_eq and lin.visibility is self._visibility(visible):
                 A = lin.H - lin.damping * self._eye  # (coordinate tasks included)
             else:
-                _, J, tasks = weighted_jacobian(self.kin, q, self.sqrt_w * visible, self.weight_scale)
-                A = np.vstack([J.reshape(-1, J.shape[2]), tasks])  # tasks fix their coordinates too
-                A = A.T @ A
+                A = weighted_jacobian(self.kin, q, self.sqrt_w * visible, self.weight_scale).normal()
             eigenvalues = np.linalg.eigvalsh(A)  # the squared singular values of the weighted Jacobian
             known = bool(eigenvalues.size and eigenvalues[0] > 1e-12 * max(eigenvalues[-1], 1e-24))
             self._observable[key] = known

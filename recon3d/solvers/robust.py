@@ -193,7 +193,7 @@ def marker_statistics(
         sqrt_w: √ of the marker weights (m,), as the solver scales them.
         weight_scale: the solver's scale of the coordinate-task weights (``FrameSolver.weight_scale``).
     """
-    markers, J, tasks = weighted_jacobian(kin, q, sqrt_w, weight_scale)
+    markers, J, tasks, _ = weighted_jacobian(kin, q, sqrt_w, weight_scale)
     leverage = Leverage(J, tasks, used)
     M = statistic_matrices(leverage.hat, used, tested)
     e = (z - markers) * sqrt_w[:, None]

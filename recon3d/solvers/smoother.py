@@ -52,6 +52,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..kinematics import span
+from ..manifold import tangent_std
 from .motion import DENSE_TRANSITION
 from .unscented import cho_inverse, cho_solve, cholesky, solve_lower
 
@@ -165,19 +166,6 @@ class ForwardTrack:
         self.linked[:] = False
         self.measured[:] = False
         self.priors = {}
-
-
-def tangent_variance(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
-    """Variances (nv,) of δq = B η for η ~ N(0, ``cov``) (d, d) [rad² or m²], or of each of a
-    stack ((n, nv, d) bases, (n, d, d) covariances); ``basis`` None is the identity (no loops)."""
-    if basis is None:
-        return np.diagonal(cov, axis1=-2, axis2=-1)
-    return np.einsum("...ij,...jk,...ik->...i", basis, cov, basis)
-
-
-def tangent_std(basis: np.ndarray | None, cov: np.ndarray) -> np.ndarray:
-    """Standard deviations [rad or m] of ``tangent_variance`` (negative rounding read as 0)."""
-    return np.sqrt(np.maximum(tangent_variance(basis, cov), 0.0))
 
 
 def _entries(P: np.ndarray, positions: tuple[np.ndarray, np.ndarray]) -> np.ndarray:

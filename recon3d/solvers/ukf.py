@@ -41,7 +41,7 @@ import pinocchio as pin
 
 from ..exceptions import Recon3dError
 from ..kinematics import Kinematics, span
-from ..manifold import LoopManifold, loop_dimension
+from ..manifold import LoopManifold, loop_dimension, tangent_covariance
 from ..status import FrameStatus
 from ..uncertainty import frame_covariance
 from .blas import one_blas_thread
@@ -463,14 +463,6 @@ class ForwardFilter:
                     outliers)
 
 
-def tangent_covariance(est: Estimate) -> np.ndarray:
-    """Covariance (nv, nv) [rad² or m²] of the configuration's tangent increment B η."""
-    nv, d = est.basis.shape
-    if d == nv:  # no loops: the basis is the identity
-        return est.cov[:d, :d].copy()
-    return est.basis @ est.cov[:d, :d] @ est.basis.T
-
-
 class Belief(NamedTuple):
     """The online filter's answer for one frame.
 
@@ -588,9 +580,10 @@ class OnlineFilter:
         result = forward.step(z, visible, gn, steps, k)
         if result.estimate is None:
             return _gn_belief(self.kin, gn, self.marker_noise, self.weights, forward.ukf)
-        est = result.estimate
-        return Belief(est.q, tangent_covariance(est), result.nis, result.nis_dof,
-                      result.status, result.restarted, result.outliers)
+        est, ukf = result.estimate, forward.ukf
+        cov = tangent_covariance(est.basis if ukf.space.loops else None, est.cov[: ukf.d, : ukf.d])
+        return Belief(est.q, cov, result.nis, result.nis_dof, result.status, result.restarted,
+                      result.outliers)
 
 
 def _gn_belief(kin: Kinematics, gn: GNFrame | None, sigma: float, weights: np.ndarray,
