@@ -5,6 +5,7 @@
                             [--biorbd-python /work/venv-peers/bin/python]
                             [--runs 5] [--seconds 60] [--models leg crank_slider human]
                             [--methods gn ukf smooth] [--scaling 10 60 600] [--long-runs 1]
+                            [--gate-runs 7]
                             [--long-cases leg:gn leg:smooth …] [--out BENCHMARKS.md]
 
 The first part (``--part speed``, see ``scripts/bench_speed.py``) is Gauss–Newton end to end on
@@ -30,7 +31,13 @@ whole fit. Per model and method, in the same run:
   (on the loop's null space for the crank-slider); the median and the max over coordinates. The
   frames compared are those the method estimated and Gauss–Newton solved (where the bound exists).
 
-A second table repeats the fits at the ``--scaling`` trial lengths: every model and method up to
+A second table is the robust gate's cost (``--gate-runs`` pairs, 0 for none): Gauss–Newton on each
+model's same clean trial with the gate on (the default) and off (``--robust off``), alternating which
+comes first; the median frames/s of each, the median over the pairs of their solve-time ratio (the
+pair shares the machine's speed of the moment) against the target of ≤ 1.2×, and the samples the
+gate left out of the fault-free trial.
+
+A third table repeats the fits at the ``--scaling`` trial lengths: every model and method up to
 ``--seconds``, and the ``--long-cases`` (default: Gauss–Newton and the leg's filters) at the longer
 ones, with ``--long-runs`` timed runs. Linear cost shows as constant µs/frame, flat memory as
 constant kB/frame. Gauss–Newton runs first for everything; ukf/smooth are included when
@@ -68,6 +75,7 @@ from recon3d.markers import MarkerMap  # noqa: E402
 from recon3d.model import Skeleton  # noqa: E402
 from recon3d.pipeline import METHODS, FitResult  # noqa: E402
 from recon3d.solvers.gauss_newton import CONVERGED  # noqa: E402
+from recon3d.solvers.robust import RobustSettings  # noqa: E402
 from recon3d.synthetic import (  # noqa: E402
     SyntheticTrial,
     crank_slider_motion,
@@ -84,6 +92,7 @@ DROPOUT = 0.005  # probability that a marker is missing in a frame (trials with 
 SPEED_TARGETS = {("leg", "gn"): 5000, ("leg", "ukf"): 4000, ("leg", "smooth"): 3000,
                  ("human", "gn"): 2000, ("human", "smooth"): 500}
 BOUND_TARGETS = {("human", "gn"): 1.05}
+GATE_TARGET = 1.2  # robust Gauss–Newton's solve time on a clean trial, at most this × plain's
 # Run at the trial lengths above --seconds by default: Gauss–Newton everywhere and the leg's filters
 # (the other filters take tens of minutes per 600 s trial).
 LONG_CASES = ("leg:gn", "leg:ukf", "leg:smooth", "crank_slider:gn", "human:gn")
@@ -199,11 +208,54 @@ def bound_ratio(model: Model, reference: Reference, result: FitResult) -> np.nda
     return np.sqrt(np.mean(errors**2, axis=0) / np.mean(variance[frames], axis=0))
 
 
-def fit(model: Model, reference: Reference, method: str) -> FitResult:
-    """One fit through the product path, after a garbage collection."""
+def fit(model: Model, reference: Reference, method: str,
+        robust: RobustSettings | None = None) -> FitResult:
+    """One fit through the product path (robust by default), after a garbage collection."""
     gc.collect()
     loaded = recon3d.Model(model.skeleton, model.marker_map, model.kin)
-    return recon3d.fit(loaded, reference.sim.trial, method=method).result
+    return recon3d.fit(loaded, reference.sim.trial, method=method, robust=robust).result
+
+
+@dataclass(frozen=True)
+class GateRow:
+    """Gauss–Newton on a clean trial with the robust gate on (the default) and off."""
+
+    model: Model
+    frames: int
+    runs: int
+    plain: float  # frames/s, median
+    robust: float  # frames/s, median
+    ratio: float  # median over adjacent (robust, plain) pairs of their solve-time ratio
+    flagged: int  # samples the gate left out (the trial has no fault)
+    samples: int  # visible samples
+
+
+def measure_gate(model: Model, reference: Reference, runs: int) -> GateRow:
+    """``runs`` pairs of Gauss–Newton fits with the gate off and on, alternating which comes first
+    (a pair shares the machine's speed of the moment)."""
+    frames = reference.sim.trial.n_frames
+    seconds: dict[bool, list[float]] = {True: [], False: []}
+    flagged = 0
+    for run in range(runs):
+        for enabled in (True, False) if run % 2 else (False, True):
+            result = fit(model, reference, "gn", RobustSettings(enabled))
+            seconds[enabled].append(result.solve_seconds)
+            flagged = len(result.outliers) if enabled else flagged
+    ratio = statistics.median(a / b for a, b in zip(seconds[True], seconds[False], strict=True))
+    samples = int(np.isfinite(reference.sim.trial.positions).all(axis=2).sum())
+    return GateRow(model, frames, runs, frames / statistics.median(seconds[False]),
+                   frames / statistics.median(seconds[True]), ratio, flagged, samples)
+
+
+def gate_table(rows: list[GateRow]) -> str:
+    """The robust gate's cost per model, against ``GATE_TARGET``."""
+    header = ["model", "frames", f"plain GN frames/s (median of {rows[0].runs})",
+              "robust GN frames/s", "cost (median of the pairs' ratios)", "samples left out",
+              "target"]
+    lines = [[model_cell(r.model), f"{r.frames:,}", f"{r.plain:,.0f}", f"{r.robust:,.0f}",
+              f"{r.ratio:.3f}×", f"{r.flagged} of {r.samples:,} ({100 * r.flagged / r.samples:.3f} %)",
+              f"≤ {GATE_TARGET}×: {'met' if r.ratio <= GATE_TARGET else 'not met'}"] for r in rows]
+    return markdown(header, lines)
 
 
 def measure(model: Model, reference: Reference, method: str, runs: int) -> Row:
@@ -296,6 +348,8 @@ def parse_args() -> argparse.Namespace:
                         help="model:method pairs run at the scaling lengths above --seconds")
     parser.add_argument("--long-runs", type=int, default=1,
                         help="timed runs for scaling trials longer than --seconds")
+    parser.add_argument("--gate-runs", type=int, default=7,
+                        help="pairs of Gauss–Newton fits with the robust gate on and off (0: none)")
     parser.add_argument("--quick", action="store_true", help="smoke run")
     parser.add_argument("--part", choices=("all", "speed", "methods"), default="all")
     parser.add_argument("--jobs", type=int, default=2, help="workers of the process run (speed)")
@@ -311,6 +365,7 @@ def parse_args() -> argparse.Namespace:
     if args.quick:
         args.speed_seconds, args.speed_runs = 10.0, 1
         args.seconds, args.runs, args.scaling, args.long_runs = 3.0, 1, [1.0, 3.0, 6.0], 1
+        args.gate_runs = 1
     else:
         args.speed_runs = 3
         args.long_cases = [f"{name}:gn" for name in args.models]
@@ -356,12 +411,22 @@ def main() -> None:
               f"{row.frames_per_second:,.0f} frames/s, RMS/CRB max {row.ratio_max:.3f}",
               file=sys.stderr, flush=True)
 
+    gate_rows = []
+    if "gn" in methods and args.gate_runs:
+        for name in models:
+            gate_rows.append(measure_gate(models[name], references[(name, args.seconds)],
+                                          args.gate_runs))
+            print(f"[{time.perf_counter() - start:7.1f} s] {name} gate: {gate_rows[-1].ratio:.3f}×",
+                  file=sys.stderr, flush=True)
     main_rows = [rows[(name, method, args.seconds)] for name, method in pairs]
     scaling_rows = [rows[key] for key in scaling]
     text += [f"recon3d benchmarks, {datetime.date.today().isoformat()}: {machine()}, one core "
             f"(single-threaded solve); load average {load_start:.2f} at the start, "
             f"{os.getloadavg()[0]:.2f} at the end; {RATE:g} Hz synthetic trials of "
             f"{args.seconds:g} s.", "", main_table(main_rows)]
+    if gate_rows:
+        text += ["", "The robust gate's cost: Gauss–Newton on the same clean trials with the gate on "
+                 "and off (--robust off), alternating:", "", gate_table(gate_rows)]
     if scaling_rows:
         text += ["", "Trial-length scaling (runs: timed runs of the row):", "",
                  scaling_table(scaling_rows)]
