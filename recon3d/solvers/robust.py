@@ -212,19 +212,21 @@ class Screen:
         frame: the frame they were computed at.
         used: (m,) the markers of the set.
         matrices: w_i M_i / K² (m, 3, 3) (zero for markers outside the set).
-        bound: the largest eigenvalue of each (m,): eᵀ (w_i M_i / K²) e ≤ bound_i |e|².
+        bound: each one's largest absolute row sum (m,), Gershgorin's bound on its largest
+            eigenvalue (within 4–8 % of it at the median on walking): eᵀ (w_i M_i / K²) e ≤
+            bound_i |e|².
     """
 
     __slots__ = ("frame", "used", "matrices", "bound", "_sigma2", "_limit")
 
     def __init__(self, frame: int, used: np.ndarray, matrices: np.ndarray) -> None:
         self.frame, self.used, self.matrices = frame, used, matrices
-        self.bound = np.linalg.eigvalsh(matrices)[:, -1]
+        self.bound = np.maximum.reduce(np.add.reduce(np.abs(matrices), axis=2), axis=1)
         self._sigma2, self._limit = math.nan, self.bound
 
     def passes(self, sol: FrameSolution, sigma2: float) -> bool:
         """Whether every marker the converged ``sol`` used has eᵀ (w_i M_i / K²) e ≤ ``sigma2``
-        [m²]: first by the eigenvalue bound, as a limit √(σ²/bound_i) on its residual norm (NaN for
+        [m²]: first by the bound on the eigenvalues, as a limit √(σ²/bound_i) on its residual norm (NaN for
         markers it did not use), then the exact form for the few markers beyond their limit."""
         if sigma2 != self._sigma2:
             with np.errstate(divide="ignore"):
@@ -264,6 +266,7 @@ class RobustGate:
         self._sum = 0.0  # pooled Σ w|e|² [m²]
         self._dof = 0  # pooled degrees of freedom
         self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
+        self._clean: FrameSolution | None = None  # this frame's solution that passed the screen
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, Screen] = {}  # per marker set
@@ -380,7 +383,8 @@ class RobustGate:
             self._visible = visible
             sol = solver.solve(q0, z, visible)
             if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
-                return self._decided(sol, None)  # the cheap path: one solve, no Jacobian
+                self._clean = sol  # the cheap path: one solve, no Jacobian, nothing decided
+                return sol
             return self._robust(q0, z, self.labels.copy(), visible.copy(), sol)
         labels = self.labels.copy()
         self._visible = visible[labels]
@@ -552,8 +556,10 @@ class RobustGate:
     def accept(self, k: int, sol: FrameSolution) -> None:
         """Frame k keeps ``sol`` (one of this frame's ``solve`` results): record its left-out markers
         and exchanges, carry them to the next frame, pool its residuals into σ."""
-        kept = self._decisions.get(id(sol))
-        self._decisions.clear()
+        clean, self._clean = sol is self._clean, None
+        kept = (sol, None) if clean else self._decisions.get(id(sol))
+        if self._decisions:
+            self._decisions.clear()
         self._own = None
         self._frame = k + 1
         self._previous = sol.q if sol.status == CONVERGED else None
