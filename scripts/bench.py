@@ -368,7 +368,6 @@ def parse_args() -> argparse.Namespace:
         args.gate_runs = 1
     else:
         args.speed_runs = 3
-        args.long_cases = [f"{name}:gn" for name in args.models]
     known = {f"{name}:{method}" for name in CASES for method in METHODS}
     if not set(args.long_cases) <= known:
         parser.error(f"unknown --long-cases {sorted(set(args.long_cases) - known)} "
