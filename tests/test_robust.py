@@ -280,6 +280,36 @@ def test_leverage_of_markers_that_do_not_fix_every_coordinate() -> None:
     np.testing.assert_allclose(hat, blocks, atol=1e-10)
 
 
+def test_screen_passes_exactly_the_residuals_its_matrices_pass(leg) -> None:
+    """The screen's cheap test is only a shortcut: for residuals spread around the threshold, a
+    frame passes the screen exactly when every used marker has eᵀ (w_i M_i / K²) e ≤ σ² with the
+    kept matrices (1,000 draws, about half of them passing), and its per-marker bound is at least
+    the largest eigenvalue (Gershgorin), so the limit on |e| never lets a marker through untested."""
+    from recon3d.solvers.gauss_newton import FrameSolution
+    from recon3d.solvers.robust import OUTLIER_SIGMA, Screen
+
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 0.5, RATE, seed=21)
+    z = simulate(kin, truth, RATE, noise_m=SIGMA, seed=22).trial.positions[10]
+    used = np.ones(kin.n_markers, bool)
+    used[4] = False
+    w = np.asarray(marker_map.weights, dtype=float)
+    M = marker_statistics(kin, truth[10], z, used, np.zeros_like(used), np.sqrt(w))[2]
+    matrices = M * (w / OUTLIER_SIGMA**2)[:, None, None]
+    screen = Screen(0, used, matrices)
+    assert np.all(screen.bound[used] >= np.linalg.eigvalsh(matrices[used])[:, -1] * (1 - 1e-12))
+    rng = np.random.default_rng(23)
+    sigma2, passed = SIGMA**2, []
+    for _ in range(1000):
+        e = rng.normal(size=(kin.n_markers, 3)) * SIGMA * rng.uniform(0.5, 2.5)
+        residuals = np.where(used, np.linalg.norm(e, axis=1), np.nan)
+        sol = FrameSolution(truth[10], 1, CONVERGED, residuals, 0.0, None, e)
+        exact = bool(np.all(np.einsum("ij,ijk,ik->i", e, matrices, e)[used] <= sigma2))
+        assert screen.passes(sol, sigma2) == exact
+        passed.append(exact)
+    assert 0.2 < np.mean(passed) < 0.8
+
+
 def _leg_with_tasks(leg) -> tuple[Kinematics, np.ndarray]:
     """The leg with two coordinate tasks (ankle, subtalar) and marker weights averaging 4 (the
     solver's weight_scale is 1/4: markers and tasks must then both be scaled by it)."""
