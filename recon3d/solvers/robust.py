@@ -35,7 +35,8 @@ its statistics with the matrices M_i kept for the same visible markers, or, when
 missing, for the widest kept set that holds the ones visible (at most ``REFRESH`` frames old); a
 frame they do not pass is tested with its own, and only a frame with a t above K² by its own
 matrices is gated. The screen compares each residual norm with √(σ²/λ_i), λ_i the largest
-eigenvalue of the kept w_i M_i / K², and evaluates the exact form only for the markers beyond it.
+absolute row sum of the kept w_i M_i / K² (Gershgorin: at least its largest eigenvalue), and
+evaluates the exact form only for the markers beyond it.
 (Kept matrices drift with the posture, and a missing marker raises its
 neighbours' leverage, which the wider set's M_i do not show: on clean walking a stale t is within
 0.65–1.5× the exact one for 98 % of the samples, so a sample up to a few times beyond K² can pass
