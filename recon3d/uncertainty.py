@@ -14,7 +14,7 @@ import numpy as np
 
 from .exceptions import Recon3dError
 from .kinematics import Kinematics
-from .manifold import loop_dimension, weighted_jacobian
+from .manifold import loop_dimension, tangent_covariance, weighted_jacobian
 
 
 def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weights: np.ndarray,
@@ -34,8 +34,7 @@ def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weight
     """
     A = weighted_jacobian(kin, q, np.sqrt(np.asarray(weights, dtype=float)) * visible,
                           dimension=dimension)
-    cov = sigma**2 * np.linalg.inv(A.normal())
-    return cov if A.basis is None else A.basis @ cov @ A.basis.T
+    return tangent_covariance(A.basis, sigma**2 * np.linalg.inv(A.normal()))
 
 
 def estimate_marker_noise(residuals: np.ndarray, weights: np.ndarray, nv: int,

@@ -267,7 +267,6 @@ class RobustGate:
         self._sum = 0.0  # pooled Σ w|e|² [m²]
         self._dof = 0  # pooled degrees of freedom
         self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
-        self._clean: FrameSolution | None = None  # this frame's solution that passed the screen
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, Screen] = {}  # per marker set
@@ -384,8 +383,7 @@ class RobustGate:
             self._visible = visible
             sol = solver.solve(q0, z, visible)
             if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
-                self._clean = sol  # the cheap path: one solve, no Jacobian, nothing decided
-                return sol
+                return self._decided(sol, None)  # the cheap path: one solve, no Jacobian
             return self._robust(q0, z, self.labels.copy(), visible.copy(), sol)
         labels = self.labels.copy()
         self._visible = visible[labels]
@@ -557,10 +555,8 @@ class RobustGate:
     def accept(self, k: int, sol: FrameSolution) -> None:
         """Frame k keeps ``sol`` (one of this frame's ``solve`` results): record its left-out markers
         and exchanges, carry them to the next frame, pool its residuals into σ."""
-        clean, self._clean = sol is self._clean, None
-        kept = (sol, None) if clean else self._decisions.get(id(sol))
-        if self._decisions:
-            self._decisions.clear()
+        kept = self._decisions.get(id(sol))
+        self._decisions.clear()
         self._own = None
         self._frame = k + 1
         self._previous = sol.q if sol.status == CONVERGED else None

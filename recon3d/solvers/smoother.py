@@ -486,7 +486,6 @@ class CovarianceChain:
             del cross
         smoothed = cov  # P^s_k in place of P_k, row by row
         loops = track.basis is not None
-        correction = np.empty(3 * d)
         for i in range(count - 1, -1, -1):
             r = first + i
             if not held[i]:
@@ -494,14 +493,10 @@ class CovarianceChain:
                 continue
             j = slot[i]
             if j >= 0 and later is not None:
-                q_next, rates_next, cov_next = later
-                step = pin.difference(space.model, track.q_next[r], q_next)
-                rate_step = rates_next - track.rates_next[r]
-                if loops:  # in the prediction's local basis
-                    step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
-                correction[:d], correction[d:] = step, rate_step.ravel()
+                cov_next = later[2]
                 gain = gains[j]
-                q[r], rates = self._moved(track, space, r, gain @ correction)
+                q[r], rates = self._moved(track, space, r,
+                                          gain @ self._from_prediction(track, space, r, later))
                 smoothed[i] += gain @ (cov_next - priors[j]) @ gain.T
             else:
                 q[r], rates = track.q[r], track.rates[r]
@@ -525,6 +520,18 @@ class CovarianceChain:
             if group is not F:
                 F[steps == value] = group
         return F
+
+    @staticmethod
+    def _from_prediction(track: ForwardTrack, space: Retraction, r: int, later: Later
+                         ) -> np.ndarray:
+        """x^s_{k+1} ⊖ x̂⁻_{k+1} (3d,): the smoothed next frame (``later``) less row ``r``'s
+        prediction of it, in the prediction's local basis."""
+        q_next, rates_next = later[0], later[1]
+        step = pin.difference(space.model, track.q_next[r], q_next)
+        rate_step = rates_next - track.rates_next[r]
+        if track.basis is not None:
+            step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
+        return np.concatenate([step, rate_step.ravel()])
 
     def _moved(self, track: ForwardTrack, space: Retraction, r: int, correction: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -553,15 +560,11 @@ class CovarianceChain:
             lam[:d, :d] = M
             reduction = None
         else:
-            q_next, rates_next, lam_next = later
+            lam_next = later[2]
             R = self.rotation(track, r)
             H = self.transposed_rows(lam_next, track, r, R)
             lam = self.transposed_rows(H.T, track, r, R)  # Λ̂_k = Fᵀ Λ_{k+1} F
-            step = pin.difference(space.model, track.q_next[r], q_next)
-            rate_step = rates_next - track.rates_next[r]
-            if loops:  # in the prediction's local basis
-                step, rate_step = step @ track.basis_next[r], rate_step @ track.basis_next[r]
-            v = np.concatenate([step, rate_step.ravel()])
+            v = self._from_prediction(track, space, r, later)
             w = self.transposed_rows(cho_solve(cholesky(following, clean=False), v), track, r, R)
             correction = prior @ w - B @ (M @ (B.T @ w))  # P_k Fᵀ (P⁻_{k+1})⁻¹ v
             q[r], rates = self._moved(track, space, r, correction)
