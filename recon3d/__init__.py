@@ -25,6 +25,7 @@ _EXPORTS = {
     "MarkerMap": "markers",
     "FrameStatus": "status",
     "GNSettings": "solvers.gauss_newton",
+    "RobustSettings": "solvers.robust",
     "OnlineFilter": "solvers.ukf",
     "Belief": "solvers.ukf",
     "Recon3dError": "exceptions",
@@ -53,6 +54,7 @@ __all__ = [
     "OnlineFilter",
     "OutputError",
     "Recon3dError",
+    "RobustSettings",
     "Trial",
     "TrialError",
     "UnitError",
@@ -81,6 +83,7 @@ if TYPE_CHECKING:
     from .io import read_trial
     from .markers import MarkerMap
     from .solvers.gauss_newton import GNSettings
+    from .solvers.robust import RobustSettings
     from .solvers.ukf import Belief, OnlineFilter
     from .status import FrameStatus
     from .trial import Trial

@@ -198,3 +198,34 @@ def test_checks_run_once_and_the_model_kinematics_is_reused(leg_model, walk):
     other = recon3d.load_model("leg")
     with pytest.raises(recon3d.Recon3dError, match="kinematics of another"):
         run_fit(leg_model.skeleton, other.marker_map, trial, kinematics=leg_model.kinematics)
+
+
+def test_a_model_of_one_coordinate_fits_with_every_method():
+    """A pendulum (one revolute joint, three markers): one coordinate must not break the solver's
+    linear algebra (a 1 × 1 normal matrix). Each method's error is of the order of the Cramér–Rao
+    bound σ(JᵀJ)^-½ at the truth, and the filters beat it (they average over frames)."""
+    from recon3d.uncertainty import configuration_std
+
+    model = pin.Model()
+    joint = model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "swing")
+    model.lowerPositionLimit[:], model.upperPositionLimit[:] = -3.0, 3.0
+    model.appendBodyToJoint(joint, pin.Inertia.Random(), pin.SE3.Identity())
+    model.addBodyFrame("arm", joint, pin.SE3.Identity(), 0)
+    pendulum = recon3d.load_model(model, map={"markers": {
+        "A": {"frame": "arm", "position": [0.2, 0.0, 0.0]},
+        "B": {"frame": "arm", "position": [0.4, 0.05, 0.0]},
+        "C": {"frame": "arm", "position": [0.3, -0.05, 0.05]}}})
+    assert pendulum.kinematics.nv == 1
+    truth = 0.8 * np.sin(np.linspace(0.0, 6.0, 400))[:, None]
+    sigma = 0.001
+    rng = np.random.default_rng(4)
+    positions = pendulum.kinematics.marker_trajectory(truth) + sigma * rng.standard_normal((400, 3, 3))
+    visible = np.ones((400, 3), dtype=bool)
+    bound = np.sqrt(np.mean(configuration_std(pendulum.kinematics, truth, visible, np.ones(3), sigma)**2))
+    for method, low, high in (("gn", 0.8, 1.2), ("ukf", 0.2, 0.8), ("smooth", 0.1, 0.6)):
+        fit = recon3d.fit(pendulum, positions, rate=100.0, method=method)
+        assert np.sum(fit.status == recon3d.FrameStatus.CONVERGED) >= 397, method
+        error = np.sqrt(np.nanmean((fit.q - truth) ** 2))
+        assert low < error / bound < high, (method, error / bound)
+    online = recon3d.OnlineFilter(pendulum, 100.0, marker_noise=sigma, process_noise=10.0)
+    assert all(np.isfinite(online.step(z).q).all() for z in positions[:5])

@@ -58,6 +58,27 @@ def test_online_equals_offline_ukf(leg_model, offline):
     assert np.linalg.eigvalsh(cov).min() > 0
 
 
+def test_online_equals_offline_ukf_with_faulty_samples(leg_model):
+    """With spikes in the trial, both of Gauss–Newton's gate (its σ pooled over the frames before,
+    online as offline) and the filter's innovation gate leave samples out: the same ones, and the
+    same poses."""
+    truth = walking_motion(leg_model.skeleton, 3.0, RATE, seed=5)
+    positions = simulate(leg_model.kinematics, truth, RATE, noise_m=0.003, seed=5).trial.positions
+    rng = np.random.default_rng(5)
+    frames, markers = rng.choice(len(truth), 8, replace=False), rng.integers(0, 15, 8)
+    positions[frames, markers] += rng.uniform(0.05, 0.2, (8, 1)) * rng.choice([-1, 1], (8, 3))
+    result = recon3d.fit(leg_model, positions, rate=RATE, method="ukf")
+    flagged = {(o["frame"], o["marker"]) for o in result.report["outliers"]}
+    assert {(int(k), leg_model.marker_names[j]) for k, j in zip(frames, markers, strict=True)} <= flagged
+    online = recon3d.OnlineFilter(leg_model, RATE, marker_noise=result.report["marker_noise_m"],
+                                  process_noise=result.report["process_noise"])
+    beliefs = [online.step(z) for z in positions]
+    np.testing.assert_allclose(np.array([b.q for b in beliefs]), result.q, rtol=0, atol=1e-9)
+    gated = {(o.frame, leg_model.marker_names[o.marker]) for b in beliefs for o in b.outliers}
+    assert gated == {(o["frame"], o["marker"]) for o in result.report["outliers"]
+                     if o["stage"] == "filter"}
+
+
 def test_online_with_times_equals_offline(leg_model, offline):
     """Dropped frames: the step spans the real time; same as the offline ukf with the trial's times."""
     _, trial, _ = offline

@@ -320,7 +320,9 @@ class FrameSolver:
                 H += self._task_normal
             finite = math.isfinite(trace)
             factor = None
-            if finite and not self.n_eq:  # with constraints always the QP
+            # with constraints always the QP; also with one coordinate (eigenpy's LLT.solve then
+            # returns a (1, 1) matrix, not a vector)
+            if finite and not self.n_eq and self.nv > 1:
                 factor = eigenpy.LLT(H)
                 if factor.info() != eigenpy.ComputationInfo.Success:
                     factor = None

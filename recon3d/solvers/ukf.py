@@ -510,7 +510,9 @@ class OnlineFilter:
         settings: Gauss–Newton options.
         robust: outliers and label swaps (``robust.RobustSettings``; on by default): Gauss–Newton
             leaves samples out and undoes swaps, the filter measures what it kept and gates each
-            marker's innovation.
+            marker's innovation. Gauss–Newton's gate pools its σ over the frames solved so far,
+            as in an offline fit that estimates the noise (``RobustSettings(marker_noise=σ)`` fixes
+            it, as an offline fit given ``marker_noise`` does).
 
     ``step(z)`` takes the frame's markers (m, 3) [m] in the map's order, NaN = missing. The filter
     starts by itself once three consecutive frames are solved, restarts after an implausible
@@ -526,8 +528,6 @@ class OnlineFilter:
         self.process_noise = _positive("process noise", process_noise)
         self.weights = self.kin.marker_map.weights
         robust = robust or RobustSettings()
-        if robust.marker_noise is None:
-            robust = RobustSettings(robust.enabled, robust.outlier_sigma, self.marker_noise)
         self.tracker = FrameTracker(self.kin, self.weights, settings, robust)
         self.outlier_sigma = robust.outlier_sigma if robust.enabled else None
         self.frames = 0
