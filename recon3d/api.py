@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .exceptions import ModelError, Recon3dError, TrialError
+from .exceptions import InputError, MapError, ModelError, Recon3dError, TrialError, number
 from .kinematics import Kinematics
 from .markers import MarkerMap, load_marker_map, marker_map_from_dict
 from .model import ROOT_JOINT, Skeleton, default_map_path, load_skeleton, resolve_urdf
@@ -63,7 +63,7 @@ def map_path(source: str | os.PathLike, map: str | os.PathLike | None = None) ->
 
 
 def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
-               root: str = "free", *, positions_required: bool = True) -> Model:
+               root: str | None = None, *, positions_required: bool = True) -> Model:
     """Load a model and its marker map.
 
     Args:
@@ -71,7 +71,7 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
             (then its root is whatever it was built with, and ``map`` is required).
         map: a YAML path, a dict with the YAML's structure (validated the same way), a ``MarkerMap``,
             or None for the model's default map.
-        root: ``"free"`` (a free-flyer root joint) or ``"fixed"``; for a URDF only.
+        root: ``"free"`` (a free-flyer root joint, the default) or ``"fixed"``; for a URDF only.
         positions_required: False lets markers leave ``position`` out (NaN; calibration only).
 
     Raises:
@@ -81,17 +81,28 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
     if isinstance(source, pin.Model):
         if map is None:
             raise ModelError("an in-memory model needs a marker map (map=…)")
+        if root is not None:
+            raise ModelError(f"root={root!r} is for a URDF: an in-memory model keeps the root it was "
+                             "built with", "root")
+        if source.nv == 0:
+            raise ModelError("the in-memory model has no degree of freedom to fit")
         first = source.joints[1].shortname() if source.njoints > 1 else ""
         free = first == "JointModelFreeFlyer" and source.names[1] == ROOT_JOINT
         skeleton = Skeleton(model=source, urdf=None, root="free" if free else "fixed")
+    elif isinstance(source, str | os.PathLike):
+        skeleton = load_skeleton(source, root=root or "free")
     else:
-        skeleton = load_skeleton(source, root=root)
+        raise ModelError("a model is a bundled name, a URDF path or a pin.Model, got "
+                         f"{type(source).__name__}")
     if isinstance(map, MarkerMap):
         marker_map = map
     elif isinstance(map, Mapping):
         marker_map = marker_map_from_dict(dict(map), "marker map (dict)", positions_required)
-    else:
+    elif map is None or isinstance(map, str | os.PathLike):
         marker_map = load_marker_map(map_path(source, map), positions_required)
+    else:
+        raise MapError("a marker map is a YAML path, a dict or a MarkerMap, got "
+                       f"{type(map).__name__}")
     marker_map.validate(skeleton.model)
     return Model(skeleton, marker_map, Kinematics(skeleton, marker_map))
 
@@ -105,8 +116,17 @@ def as_trial(data: Trial | np.ndarray, rate: float | None = None,
         TrialError: bad shape, rate or labels.
     """
     if isinstance(data, Trial):
+        if labels is not None:
+            raise TrialError("labels=… names an array's columns: a Trial has its own labels", "labels")
+        if rate is not None and abs(number("rate", rate, positive=True) - data.rate) > 1e-6 * data.rate:
+            raise TrialError(f"rate={rate:g} Hz given for a trial sampled at {data.rate:g} Hz (a "
+                             "Trial has its own times; leave rate out)", "rate")
         return data
-    positions = np.asarray(data, dtype=float)
+    try:
+        positions = np.asarray(data, dtype=float)
+    except (TypeError, ValueError):
+        raise TrialError("marker positions must be numbers (an (n, m, 3) array in metres), got "
+                         f"{type(data).__name__}") from None
     if positions.ndim != 3 or positions.shape[2] != 3:
         raise TrialError(f"marker array of shape {positions.shape}: expected (frames, markers, 3)")
     labels = list(names or []) if labels is None else [str(x) for x in labels]
@@ -116,9 +136,9 @@ def as_trial(data: Trial | np.ndarray, rate: float | None = None,
     if len(set(labels)) != len(labels):
         duplicated = sorted({x for x in labels if labels.count(x) > 1})
         raise TrialError(f"duplicate marker labels {', '.join(duplicated)}", *duplicated)
-    if rate is None or not (np.isfinite(rate) and rate > 0):
-        raise TrialError(f"a marker array needs a positive sampling rate (rate=… Hz), got {rate}")
-    time = np.arange(len(positions)) / float(rate)
+    if rate is None:
+        raise TrialError("a marker array needs its sampling rate (rate=… Hz)", "rate")
+    time = np.arange(len(positions)) / number("rate", rate, positive=True)
     return Trial(tuple(labels), time, positions, source="marker array")
 
 
@@ -289,11 +309,20 @@ def fit(
     Raises:
         Recon3dError and its subclasses: bad input (TrialError, UnitError, …), NoSolution.
     """
+    if not isinstance(model, Model):
+        raise InputError(f"model: expected a recon3d.Model (from recon3d.load_model), got "
+                         f"{type(model).__name__}", "model")
     if method not in METHODS:
-        raise Recon3dError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
+        raise InputError(f"unknown method {method!r} (use one of {', '.join(METHODS)})", str(method))
+    for name, value, kind in (("settings", settings, GNSettings), ("robust", robust, RobustSettings),
+                              ("match", match, MarkerMatch)):
+        if value is not None and not isinstance(value, kind):
+            raise InputError(f"{name}: expected a {kind.__name__}, got {type(value).__name__}", name)
+    if isinstance(jobs, bool) or not isinstance(jobs, int | np.integer) or jobs < 1:
+        raise InputError(f"jobs must be a whole number of worker processes ≥ 1, got {jobs!r}", "jobs")
     from .plausibility import check_noise_options
 
-    check_noise_options(marker_noise, process_noise)
+    check_noise_options(marker_noise, process_noise, ("marker_noise", "process_noise"))
     trial = as_trial(data, rate, labels, model.marker_names)
     return Fit(run_fit(model.skeleton, model.marker_map, trial, method=method,
                        marker_noise=marker_noise, process_noise=process_noise, settings=settings,

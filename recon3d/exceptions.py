@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import difflib
+import math
+import numbers
 from collections.abc import Iterable
 
 
@@ -69,3 +71,15 @@ class NoSolution(Recon3dError):
     def __init__(self, message: str, reasons: tuple[str, ...] = ()) -> None:
         super().__init__(message)
         self.reasons = reasons
+
+
+def number(name: str, value: object, *, positive: bool = False) -> float:
+    """``value`` as a float: a finite real number (Python's or NumPy's; not a bool or a string),
+    positive if asked; else an ``InputError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InputError(f"{name} must be a number, got {value!r}", name)
+    result = float(value)
+    if not math.isfinite(result) or (positive and not result > 0):
+        raise InputError(f"{name} must be a {'positive' if positive else 'finite'} number, got "
+                         f"{result:g}", name)
+    return result

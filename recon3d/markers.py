@@ -152,13 +152,13 @@ def _require_1dof(model: pin.Model, joint: str, where: str) -> None:
         raise UnknownJoint(f"{where}: joint {joint!r} is not a 1-dof joint", joint)
 
 
-def _vector3(value: object, where: str) -> np.ndarray:
+def _vector3(value: object, where: str, *names: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
         arr = np.empty(0)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise MapError(f"{where} must be three numbers [x, y, z] in metres, got {value!r}")
+        raise MapError(f"{where} must be three numbers [x, y, z] in metres, got {value!r}", *names)
     return arr
 
 
@@ -168,27 +168,26 @@ _MARKER_KEYS = ("frame", "position", "weight", "fixed")
 def _marker(source: str, name: object, entry: object, positions_required: bool) -> MarkerSpec:
     where = f"{source}: marker {name}"
     if not isinstance(entry, dict):
-        raise MapError(f"{where}: expected a mapping with frame and position, got {entry!r}")
+        raise MapError(f"{where}: expected a mapping with frame and position, got {entry!r}", str(name))
     unknown = set(entry) - set(_MARKER_KEYS)
     if unknown:
         key = sorted(unknown)[0]
-        raise MapError(f"{where}: unknown key {key!r}{suggest(key, _MARKER_KEYS)}")
+        raise MapError(f"{where}: unknown key {key!r}{suggest(key, _MARKER_KEYS)}", str(name))
     for key in ("frame", "position") if positions_required else ("frame",):
         if key not in entry:
-            raise MapError(f"{where}: missing {key!r}")
+            raise MapError(f"{where}: missing {key!r}", str(name))
     fixed = entry.get("fixed", False)
     if not isinstance(fixed, bool):
-        raise MapError(f"{where}: fixed must be true or false, got {fixed!r}")
+        raise MapError(f"{where}: fixed must be true or false, got {fixed!r}", str(name))
     if fixed and "position" not in entry:
-        raise MapError(f"{where}: a fixed marker needs a position")
+        raise MapError(f"{where}: a fixed marker needs a position", str(name))
     weight = entry.get("weight", 1.0)
     if isinstance(weight, bool) or not isinstance(weight, int | float) or not np.isfinite(weight):
-        raise MapError(f"{where}: weight must be a number, got {weight!r}")
+        raise MapError(f"{where}: weight must be a number, got {weight!r}", str(name))
     if weight < 0:
-        raise MapError(f"{where}: negative weight {weight}")
-    position = (
-        _vector3(entry["position"], f"{where}: position") if "position" in entry else np.full(3, np.nan)
-    )
+        raise MapError(f"{where}: negative weight {weight}", str(name))
+    position = (_vector3(entry["position"], f"{where}: position", str(name)) if "position" in entry
+                else np.full(3, np.nan))
     return MarkerSpec(str(name), str(entry["frame"]), position, float(weight), fixed)
 
 
@@ -206,15 +205,15 @@ def _coupling(where: str, entry: dict) -> CouplingConstraint:
 def _coordinate_task(source: str, name: object, entry: object) -> CoordinateTask:
     where = f"{source}: coordinates: {name}"
     if not isinstance(entry, dict) or set(entry) - {"value", "weight"} or "weight" not in entry:
-        raise MapError(f"{where}: expected {{value: number, weight: number}}, got {entry!r}")
+        raise MapError(f"{where}: expected {{value: number, weight: number}}, got {entry!r}", str(name))
     numbers = []
     for key, default in (("value", 0.0), ("weight", None)):
         v = entry.get(key, default)
         if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
-            raise MapError(f"{where}: {key} must be a number, got {v!r}")
+            raise MapError(f"{where}: {key} must be a number, got {v!r}", str(name))
         numbers.append(float(v))
     if numbers[1] < 0:
-        raise MapError(f"{where}: negative weight {numbers[1]}")
+        raise MapError(f"{where}: negative weight {numbers[1]}", str(name))
     return CoordinateTask(str(name), numbers[0], numbers[1])
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .exceptions import ModelError
+from .exceptions import ModelError, suggest
 
 ROOT_JOINT = "root_joint"
 BUNDLED_URDFS = {"human": "human_description/robots/human.urdf"}
@@ -79,7 +79,9 @@ def resolve_urdf(name: str | Path) -> Path:
     if not path.exists() and not path.suffix and (models_dir() / f"{text}.urdf").is_file():
         return models_dir() / f"{text}.urdf"
     if not path.is_file():
-        raise ModelError(f"URDF file {path} not found")
+        bundled = sorted({*BUNDLED_URDFS, *(p.stem for p in models_dir().glob("*.urdf"))})
+        hint = "" if path.suffix else f"; bundled models: {', '.join(bundled)}{suggest(text, bundled)}"
+        raise ModelError(f"URDF file {path} not found{hint}", text)
     return path
 
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .exceptions import NoSolution, Recon3dError
+from .exceptions import InputError, NoSolution, Recon3dError, TrialError
 from .kinematics import Kinematics
 from .markers import MarkerMap
 from .model import Skeleton
@@ -75,8 +75,9 @@ class FitResult:
 
     @property
     def failed(self) -> np.ndarray:
-        """Indices of the frames without a solution."""
-        return np.array([k for k, s in enumerate(self.status) if s != CONVERGED], dtype=int)
+        """Indices of the frames without a solution (neither converged nor predicted)."""
+        return np.array([k for k, s in enumerate(self.status)
+                         if s != CONVERGED and s != FrameStatus.PREDICTED], dtype=int)
 
 
 def measured_in_map_order(trial: Trial, match: MarkerMatch) -> np.ndarray:
@@ -171,9 +172,9 @@ def run_fit(
         UnitError: the markers do not fit the model's size in the trial's unit.
     """
     if method not in METHODS:
-        raise Recon3dError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
+        raise InputError(f"unknown method {method!r} (use one of {', '.join(METHODS)})", str(method))
     if trial.n_frames == 0:
-        raise Recon3dError(f"{trial.source}: the trial has no frames")
+        raise TrialError(f"{trial.source}: the trial has no frames", trial.source)
     if kinematics is None:
         kinematics = Kinematics(skeleton, marker_map)
     elif kinematics.skeleton is not skeleton or kinematics.marker_map is not marker_map:
@@ -204,7 +205,7 @@ def run_fit(
 
     rate = trial.rate
     if rate <= 0:
-        raise Recon3dError(f"{trial.source}: the filters need at least two frames")
+        raise TrialError(f"{trial.source}: the filters need at least two frames", trial.source)
     # The filter measures what Gauss–Newton kept (swaps undone, left-out samples removed).
     used = clean_positions(measured, gn.swaps, gn.outliers, trial.unlabelled)
     fr = run_filter(
@@ -220,7 +221,9 @@ def run_fit(
         outlier_sigma=robust.outlier_sigma if robust.enabled else None,
     )
     # Frames before the filter could start (no three solved Gauss–Newton frames yet) are NaN rows.
-    status = [CONVERGED if np.isfinite(row).all() else FrameStatus.NOT_STARTED for row in fr.q]
+    status = [FrameStatus.NOT_STARTED if not np.isfinite(row).all() else
+              FrameStatus.PREDICTED if predicted else CONVERGED
+              for row, predicted in zip(fr.q, fr.predicted, strict=True)]
     model_markers = kin.marker_trajectory(fr.q)
     return FitResult(
         method,

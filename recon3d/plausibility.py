@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .exceptions import Recon3dError, UnitError
+from .exceptions import InputError, Recon3dError, UnitError, number
 from .io.common import UNIT_SCALE
 from .kinematics import Kinematics
 from .trial import Trial
@@ -149,23 +149,26 @@ def _in_range(value: float, bounds: tuple[float, float]) -> bool:
     return math.isfinite(value) and bounds[0] <= value <= bounds[1]
 
 
-def check_noise_options(marker_noise: float | None, process_noise: float | None) -> None:
-    """``--marker-noise`` σ [m] in ``MARKER_NOISE_RANGE``, ``--process-noise`` s in
-    ``PROCESS_NOISE_RANGE``; otherwise a ``Recon3dError`` that states the unit."""
-    if marker_noise is not None and not _in_range(marker_noise, MARKER_NOISE_RANGE):
-        lo, hi = MARKER_NOISE_RANGE
-        mm = ""
-        if 1e-2 <= marker_noise <= 100:
-            mm = f" (for {marker_noise:g} mm write {marker_noise / 1000:g})"
-        raise Recon3dError(
-            f"--marker-noise {marker_noise:g}: σ is in metres and must lie in {lo:g} … {hi:g} m{mm}"
-        )
-    if process_noise is not None and not _in_range(process_noise, PROCESS_NOISE_RANGE):
-        lo, hi = PROCESS_NOISE_RANGE
-        raise Recon3dError(
-            f"--process-noise {process_noise:g}: the white-jerk density is in (rad or m)²/s⁵ and "
-            f"must lie in {lo:g} … {hi:g}"
-        )
+def check_noise_options(marker_noise: float | None, process_noise: float | None,
+                        names: tuple[str, str] = ("--marker-noise", "--process-noise")) -> None:
+    """σ [m] in ``MARKER_NOISE_RANGE`` and s in ``PROCESS_NOISE_RANGE`` (None: not given), under
+    the ``names`` of the caller (the options, or the Python keywords); otherwise an ``InputError``
+    that names it and states the unit."""
+    if marker_noise is not None:
+        marker_noise = number(names[0], marker_noise)
+        if not _in_range(marker_noise, MARKER_NOISE_RANGE):
+            lo, hi = MARKER_NOISE_RANGE
+            mm = ""
+            if 1e-2 <= marker_noise <= 100:
+                mm = f" (for {marker_noise:g} mm write {marker_noise / 1000:g})"
+            raise InputError(f"{names[0]} {marker_noise:g}: σ is in metres and must lie in "
+                             f"{lo:g} … {hi:g} m{mm}", names[0])
+    if process_noise is not None:
+        process_noise = number(names[1], process_noise)
+        if not _in_range(process_noise, PROCESS_NOISE_RANGE):
+            lo, hi = PROCESS_NOISE_RANGE
+            raise InputError(f"{names[1]} {process_noise:g}: the white-jerk density is in "
+                             f"(rad or m)²/s⁵ and must lie in {lo:g} … {hi:g}", names[1])
 
 
 def _memory_bytes() -> float:

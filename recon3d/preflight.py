@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .exceptions import Recon3dError, suggest
+from .exceptions import TrialError, suggest
 from .trial import Trial
 
 _LIST_MAX = 12
@@ -117,15 +117,17 @@ def match_markers(map_names: Sequence[str], trial: Trial) -> MarkerMatch:
 
 
 def require_markers(match: MarkerMatch, map_source: str) -> MarkerMatch:
-    """Return ``match``; raise ``Recon3dError`` if the trial gives no usable marker of the map."""
+    """Return ``match``; raise ``TrialError`` if the trial gives no usable marker of the map."""
     if not match.matched:
         hint = next(iter(match.suggestions.values()), "")
-        raise Recon3dError(
-            f"no marker in common between map {map_source} and trial {match.trial_source}{hint}"
+        raise TrialError(
+            f"no marker in common between map {map_source} and trial {match.trial_source}{hint}",
+            str(match.trial_source)
         )
     if not any(match.visible_counts):
-        raise Recon3dError(
+        raise TrialError(
             f"{match.trial_source}: contains no visible marker of map {map_source} "
-            f"({len(match.matched)} matched markers are missing in every frame)"
+            f"({len(match.matched)} matched markers are missing in every frame)",
+            str(match.trial_source)
         )
     return match

@@ -81,7 +81,7 @@ def build_report(result: FitResult) -> dict:
     time = result.trial.time
     v_names = result.skeleton.v_names
     failures = [
-        {"frame": int(k), "time": float(time[k]), "reason": result.status[k]} for k in result.failed
+        {"frame": int(k), "time": float(time[k]), "reason": str(result.status[k])} for k in result.failed
     ]
     report = {
         "method": result.method,
@@ -129,8 +129,8 @@ def build_report(result: FitResult) -> dict:
         ok = np.isfinite(nis)
         report.update(
             {
-                "marker_noise_m": fr.marker_noise_m,
-                "process_noise": fr.process_noise,
+                "marker_noise_m": float(fr.marker_noise_m),
+                "process_noise": float(fr.process_noise),
                 "noise_estimated": fr.noise_estimated,
                 "nis_mean": float(np.mean(nis[ok])) if ok.any() else None,
                 "nis_expected": float(np.mean(dof[ok])) if ok.any() else None,

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .exceptions import Recon3dError
+from .exceptions import TrialError
 
 
 @dataclass(frozen=True)
@@ -32,23 +32,23 @@ class Trial:
     unlabelled: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        n = len(self.time)
+        n, name = len(self.time), self.source or "trial"
         if self.positions.shape != (n, len(self.labels), 3):
-            raise Recon3dError(
-                f"{self.source or 'trial'}: positions shape {self.positions.shape} does not match "
-                f"{n} frames and {len(self.labels)} labels"
+            raise TrialError(
+                f"{name}: positions shape {self.positions.shape} does not match "
+                f"{n} frames and {len(self.labels)} labels", name
             )
         if self.unlabelled is not None and (self.unlabelled.ndim != 3
                                             or self.unlabelled.shape[::2] != (n, 3)):
-            raise Recon3dError(f"{self.source or 'trial'}: unlabelled points of shape "
-                               f"{self.unlabelled.shape} do not match {n} frames")
+            raise TrialError(f"{name}: unlabelled points of shape {self.unlabelled.shape} do not "
+                             f"match {n} frames", name)
         step = np.diff(self.time)
         if not np.isfinite(self.time).all() or (step <= 0).any():
             bad = np.flatnonzero(~np.isfinite(self.time))
             k = int(bad[0]) if len(bad) else int(np.flatnonzero(step <= 0)[0]) + 1
-            raise Recon3dError(
-                f"{self.source or 'trial'}: sample times must increase: frame {k + 1} has time "
-                f"{self.time[k]:g} s after {self.time[k - 1] if k else float('nan'):g} s"
+            raise TrialError(
+                f"{name}: sample times must increase: frame {k + 1} has time "
+                f"{self.time[k]:g} s after {self.time[k - 1] if k else float('nan'):g} s", name
             )
 
     @property

@@ -128,10 +128,53 @@ def test_fit_array_errors(leg_model):
         recon3d.fit(leg_model, np.zeros((5, n + 1, 3)), rate=100.0)
     with pytest.raises(recon3d.TrialError, match="frames, markers, 3"):
         recon3d.fit(leg_model, np.zeros((5, n)), rate=100.0)
-    with pytest.raises(recon3d.Recon3dError, match="unknown method"):
+    with pytest.raises(recon3d.InputError, match="unknown method") as err:
         recon3d.fit(leg_model, np.zeros((5, n, 3)), rate=100.0, method="ekf")
-    with pytest.raises(recon3d.Recon3dError, match="no visible marker"):
+    assert err.value.names == ("ekf",)
+    with pytest.raises(recon3d.TrialError, match="no visible marker"):
         recon3d.fit(leg_model, np.full((5, n, 3), np.nan), rate=100.0)
+    # arguments of the wrong type: typed errors naming the argument, not errors from deep inside
+    zeros = np.zeros((5, n, 3))
+    for kwargs, name in (({"rate": "100"}, "rate"), ({"rate": 100.0, "marker_noise": "0.002"},
+                         "marker_noise"), ({"rate": 100.0, "jobs": 0}, "jobs"),
+                         ({"rate": 100.0, "jobs": 2.5}, "jobs"), ({"rate": 100.0, "settings": {}},
+                         "settings"), ({"rate": 100.0, "robust": False}, "robust")):
+        with pytest.raises(recon3d.InputError) as err:
+            recon3d.fit(leg_model, zeros, **kwargs)
+        assert err.value.names == (name,), kwargs
+    with pytest.raises(recon3d.InputError, match="marker_noise 5: σ is in metres"):
+        recon3d.fit(leg_model, zeros, rate=100.0, marker_noise=5)
+    with pytest.raises(recon3d.InputError, match="expected a recon3d.Model"):
+        recon3d.fit("leg", zeros, rate=100.0)
+    with pytest.raises(recon3d.TrialError, match="must be numbers"):
+        recon3d.fit(leg_model, np.full((5, n, 3), "x"), rate=100.0)
+
+
+def test_trial_arguments_are_not_ignored(leg_model, walk):
+    """A Trial has its own rate and labels: giving others is an error, not silently dropped."""
+    trial = walk[1]
+    assert recon3d.fit(leg_model, trial, rate=trial.rate).report["frames"] == trial.n_frames
+    with pytest.raises(recon3d.TrialError, match="sampled at 100 Hz") as err:
+        recon3d.fit(leg_model, trial, rate=50.0)
+    assert err.value.names == ("rate",)
+    with pytest.raises(recon3d.TrialError, match="a Trial has its own labels"):
+        recon3d.fit(leg_model, trial, labels=list(trial.labels))
+
+
+def test_load_model_errors_name_what_they_complain_about(leg_model):
+    with pytest.raises(recon3d.ModelError, match="bundled models: crank_slider, human, leg "
+                                                 r"\(did you mean leg\?\)") as err:
+        recon3d.load_model("legg")
+    assert err.value.names == ("legg",)
+    with pytest.raises(recon3d.ModelError, match="in-memory model keeps the root"):
+        recon3d.load_model(leg_model.skeleton.model, map=leg_model.marker_map, root="fixed")
+    with pytest.raises(recon3d.ModelError, match="no degree of freedom"):
+        recon3d.load_model(pin.Model(), map={"markers": {"P": {"frame": "universe",
+                                                                "position": [0, 0, 0]}}})
+    with pytest.raises(recon3d.ModelError, match="got int"):
+        recon3d.load_model(5)
+    with pytest.raises(recon3d.MapError, match="got list"):
+        recon3d.load_model("leg", map=[1, 2])
 
 
 def test_no_frame_solved_is_no_solution(leg_model, walk):
@@ -229,3 +272,13 @@ def test_a_model_of_one_coordinate_fits_with_every_method():
         assert low < error / bound < high, (method, error / bound)
     online = recon3d.OnlineFilter(pendulum, 100.0, marker_noise=sigma, process_noise=10.0)
     assert all(np.isfinite(online.step(z).q).all() for z in positions[:5])
+
+
+def test_map_errors_name_the_marker():
+    for entry, message in (({"frame": "pelvis", "position": [0, 0, 0], "weight": -1}, "negative weight"),
+                           ({"frame": "pelvis", "position": [0, 0]}, "three numbers"),
+                           ({"frame": "pelvis", "position": [0, 0, 0], "wieght": 1}, "did you mean weight"),
+                           ({"position": [0, 0, 0]}, "missing 'frame'")):
+        with pytest.raises(recon3d.MapError, match=message) as err:
+            recon3d.load_model("leg", map={"markers": {"RKNE": entry}})
+        assert err.value.names == ("RKNE",)

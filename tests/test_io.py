@@ -12,7 +12,7 @@ import ezc3d
 import numpy as np
 import pytest
 
-from recon3d.exceptions import Recon3dError
+from recon3d.exceptions import InputError, Recon3dError, TrialError
 from recon3d.io import (
     atomic_path,
     read_c3d,
@@ -415,8 +415,9 @@ def valid_c3d(path: Path) -> Path:
 
 
 def test_missing_file(tmp_path: Path) -> None:
-    with pytest.raises(Recon3dError, match=r"gone\.c3d: not found"):
+    with pytest.raises(InputError, match=r"gone\.c3d: not found") as err:
         read_trial(tmp_path / "gone.c3d")
+    assert err.value.names == (str(tmp_path / "gone.c3d"),)
     with pytest.raises(Recon3dError, match=r"gone\.trc: not found"):
         read_trc(tmp_path / "gone.trc")
 
@@ -437,8 +438,9 @@ def test_unknown_extension(tmp_path: Path) -> None:
 def test_not_a_c3d(tmp_path: Path, content: bytes, message: str) -> None:
     path = tmp_path / "bad.c3d"
     path.write_bytes(content)
-    with pytest.raises(Recon3dError, match=f"bad.c3d: {message}"):
+    with pytest.raises(TrialError, match=f"bad.c3d: {message}") as err:
         read_trial(path)
+    assert err.value.names == (str(path),)  # a trial error names its file
 
 
 @pytest.mark.parametrize("keep", [100, 600, 1200, -500])
@@ -446,7 +448,7 @@ def test_truncated_c3d(tmp_path: Path, keep: int) -> None:
     data = valid_c3d(tmp_path / "t.c3d").read_bytes()
     path = tmp_path / "cut.c3d"
     path.write_bytes(data[:keep])
-    with pytest.raises(Recon3dError, match=r"cut\.c3d: (truncated|not a C3D|cannot read)"):
+    with pytest.raises(TrialError, match=r"cut\.c3d: (truncated|not a C3D|cannot read)"):
         read_c3d(path)
 
 

@@ -45,8 +45,8 @@ def test_online_equals_offline_ukf(leg_model, offline):
     nis = np.array([b.nis for b in beliefs])
     np.testing.assert_allclose(nis, result.result.filter.nis, rtol=1e-9, equal_nan=True)
     # before the start (frames 0-1): Gauss–Newton alone; then the filter
-    assert [b.status for b in beliefs[:3]] == [recon3d.FrameStatus.NOT_STARTED] * 2 + [
-        recon3d.FrameStatus.CONVERGED]
+    assert [b.status for b in beliefs[:3]] == [recon3d.FrameStatus.CONVERGED] * 3
+    assert np.isnan(nis[:3]).all() and np.isfinite(nis[3])
     np.testing.assert_allclose(q[:2], result.result.gn.q[:2], rtol=0, atol=1e-12)
     # its innovations are consistent with its covariance (NIS / rows close to 1)
     used = np.isfinite(nis)
@@ -91,18 +91,29 @@ def test_online_with_times_equals_offline(leg_model, offline):
 
 
 def test_restart_after_a_long_gap(leg_model, offline):
-    """A 1 s gap without any marker: no estimate during it once it exceeds RESTART_GAP_SECONDS,
-    then Gauss–Newton alone for two frames and the filter again, accurate from the start."""
+    """A 1 s gap without any marker: predictions at its start, no estimate once it exceeds
+    RESTART_GAP_SECONDS, then Gauss–Newton alone for two frames and the filter again (a restart),
+    accurate from the start; the statuses are those of the offline fit."""
     truth, trial, result = offline
     positions = result.result.measured.copy()
     positions[100:200] = np.nan
     beliefs = run_online(leg_model, positions, result)
     status = [b.status for b in beliefs]
-    assert all(s is recon3d.FrameStatus.CONVERGED for s in status[2:100])
-    assert status[100] is recon3d.FrameStatus.CONVERGED  # predicted through the gap's start
-    assert all(s is recon3d.FrameStatus.FAILED for s in status[160:200])
-    assert status[200:202] == [recon3d.FrameStatus.NOT_STARTED] * 2
-    assert status[202] is recon3d.FrameStatus.CONVERGED and beliefs[202].restarted is False
+    Status = recon3d.FrameStatus
+    assert all(s is Status.CONVERGED for s in status[:100])
+    predicted = [k for k, s in enumerate(status) if s is Status.PREDICTED]
+    assert predicted == list(range(100, 150))  # 0.5 s of predictions, then nothing
+    assert all(s is Status.NOT_STARTED and np.isnan(b.q).all()
+               for s, b in zip(status[150:200], beliefs[150:200], strict=True))
+    assert status[200:] == [Status.CONVERGED] * (len(status) - 200)
+    assert [k for k, b in enumerate(beliefs) if b.restarted] == [202]
+    assert np.isnan([b.nis for b in beliefs[200:203]]).all()  # Gauss–Newton alone, then the start
+    offline_fit = recon3d.fit(leg_model, positions, rate=RATE, method="ukf",
+                              marker_noise=result.report["marker_noise_m"],
+                              process_noise=result.report["process_noise"])
+    assert list(offline_fit.status) == status
+    assert offline_fit.result.filter.restarts == (202,)
+    assert offline_fit.report["failed_frames"] == 50
     q = np.array([b.q for b in beliefs[202:]])
     err = np.array([pin.difference(leg_model.skeleton.model, a, b)
                     for a, b in zip(truth[202:], q, strict=True)])
@@ -110,15 +121,27 @@ def test_restart_after_a_long_gap(leg_model, offline):
 
 
 def test_bad_input(leg_model):
-    with pytest.raises(recon3d.Recon3dError, match="rate"):
+    """Bad arguments raise typed errors that name them; NumPy numbers are numbers."""
+    with pytest.raises(recon3d.InputError, match="rate") as err:
         recon3d.OnlineFilter(leg_model, 0.0, marker_noise=0.002, process_noise=1e3)
-    with pytest.raises(recon3d.Recon3dError, match="marker noise"):
+    assert err.value.names == ("rate",)
+    with pytest.raises(recon3d.InputError, match="marker_noise") as err:
         recon3d.OnlineFilter(leg_model, RATE, marker_noise=-1.0, process_noise=1e3)
-    online = recon3d.OnlineFilter(leg_model, RATE, marker_noise=0.002, process_noise=1e3)
-    with pytest.raises(recon3d.Recon3dError, match="frame must be"):
+    assert err.value.names == ("marker_noise",)
+    with pytest.raises(recon3d.InputError, match="process_noise must be a number"):
+        recon3d.OnlineFilter(leg_model, RATE, marker_noise=0.002, process_noise="1e3")
+    with pytest.raises(recon3d.InputError, match="expected a recon3d.Model"):
+        recon3d.OnlineFilter("leg", RATE, marker_noise=0.002, process_noise=1e3)
+    online = recon3d.OnlineFilter(leg_model, np.float32(RATE), marker_noise=np.float32(0.002),
+                                  process_noise=1e3)
+    with pytest.raises(recon3d.TrialError, match="frame must be"):
         online.step(np.zeros((3, 3)))
+    with pytest.raises(recon3d.TrialError, match="frame must be numbers"):
+        online.step("abc")
+    with pytest.raises(recon3d.InputError, match="time must be a number"):
+        online.step(np.zeros((len(leg_model.marker_names), 3)), "1.5")
     belief = online.step(np.full((len(leg_model.marker_names), 3), np.nan))
-    assert belief.status is recon3d.FrameStatus.FAILED and np.isnan(belief.q).all()
+    assert belief.status is recon3d.FrameStatus.NOT_STARTED and np.isnan(belief.q).all()
 
 
 def test_swaps_in_force_are_the_open_ones(leg_model):

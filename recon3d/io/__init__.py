@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..exceptions import Recon3dError
+from ..exceptions import TrialError
 from ..trial import Trial
 from .atomic import atomic_path
 from .c3d import read_c3d, write_c3d
@@ -33,8 +33,8 @@ def read_trial(path: str | os.PathLike) -> Trial:
     path = Path(path)
     reader = _READERS.get(path.suffix.lower())
     if reader is None:
-        raise Recon3dError(
+        raise TrialError(
             f"{path}: unsupported extension {path.suffix or '(none)'!r} "
-            f"(supported: {', '.join(_READERS)})"
+            f"(supported: {', '.join(_READERS)})", str(path)
         )
     return reader(require_file(path))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..exceptions import Recon3dError
+from ..exceptions import Recon3dError, TrialError
 from ..trial import Trial
 from .atomic import atomic_path
 from .common import base_name, clean_labels, require_file, unit_scale
@@ -208,41 +208,41 @@ def _read_structure(path: Path) -> _C3D:
     """
     size = path.stat().st_size
     if not size:
-        raise Recon3dError(f"{path}: empty file")
+        raise TrialError(f"{path}: empty file", str(path))
     with path.open("rb") as f:
         head = f.read(_BLOCK)
         if len(head) < _BLOCK or head[1] != 0x50 or head[0] < 2:
-            raise Recon3dError(f"{path}: not a C3D file (bad header)")
+            raise TrialError(f"{path}: not a C3D file (bad header)", str(path))
         words = struct.unpack_from("<12H", head)
         if words[8] <= head[0]:
-            raise Recon3dError(f"{path}: not a C3D file (bad data start block {words[8]})")
+            raise TrialError(f"{path}: not a C3D file (bad data start block {words[8]})", str(path))
         f.seek((head[0] - 1) * _BLOCK)
         section = f.read((words[8] - head[0]) * _BLOCK)
     if len(section) < 4 or section[3] not in (_INTEL, _DEC, _MIPS):
-        raise Recon3dError(f"{path}: not a C3D file (bad parameter section)")
+        raise TrialError(f"{path}: not a C3D file (bad parameter section)", str(path))
     processor = section[3]
     if processor == _MIPS:
-        raise Recon3dError(f"{path}: C3D files of the MIPS (big-endian) processor type are not "
-                           "supported (Intel and DEC are)")
+        raise TrialError(f"{path}: C3D files of the MIPS (big-endian) processor type are not "
+                         "supported (Intel and DEC are)", str(path))
     header_frames = words[4] - words[3] + 1
     header_scale = _header_float(head, 12, processor)
     offset = (words[8] - 1) * _BLOCK
     expected = offset + max(header_frames, 0) * (4 * words[1] + words[2]) * (
         4 if header_scale < 0 else 2)
     if size < expected:
-        raise Recon3dError(f"{path}: truncated C3D file ({size} bytes, expected {expected})")
+        raise TrialError(f"{path}: truncated C3D file ({size} bytes, expected {expected})", str(path))
     try:
         parameters = _Parameters(section, processor)
     except _Corrupt:
-        raise Recon3dError(f"{path}: corrupt C3D file (bad parameter section)") from None
+        raise TrialError(f"{path}: corrupt C3D file (bad parameter section)", str(path)) from None
     if header_frames <= 0:
-        raise Recon3dError(f"{path}: no frames")
+        raise TrialError(f"{path}: no frames", str(path))
     c3d = _layout(parameters, words, header_scale, _header_float(head, 20, processor), offset)
     if not (c3d.scale < 0 or math.isfinite(c3d.scale)):  # int16 values times a non-number
-        raise Recon3dError(f"{path}: corrupt C3D file (POINT:SCALE {c3d.scale})")
+        raise TrialError(f"{path}: corrupt C3D file (POINT:SCALE {c3d.scale})", str(path))
     if size < c3d.nbytes:
-        raise Recon3dError(f"{path}: truncated C3D file ({c3d.n_frames} frames announced, "
-                           f"{size} bytes, expected {c3d.nbytes})")
+        raise TrialError(f"{path}: truncated C3D file ({c3d.n_frames} frames announced, "
+                         f"{size} bytes, expected {c3d.nbytes})", str(path))
     return c3d
 
 
@@ -308,10 +308,10 @@ def read_c3d(path: str | os.PathLike) -> Trial:
     parameters, n_points = c3d.parameters, c3d.n_points
     units = parameters.strings("UNITS")
     if not units:
-        raise Recon3dError(f"{path}: no POINT:UNITS parameter")
+        raise TrialError(f"{path}: no POINT:UNITS parameter", str(path))
     scale = unit_scale(units[0], path)
     if not c3d.rate > 0:
-        raise Recon3dError(f"{path}: no point rate")
+        raise TrialError(f"{path}: no point rate", str(path))
     raw = parameters.strings("LABELS")[:n_points]
     raw += [f"*{i + 1}" for i in range(len(raw), n_points)]
     non_markers = {base_name(n) for group in NON_MARKER_GROUPS for n in parameters.strings(group)}

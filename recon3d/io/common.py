@@ -6,27 +6,27 @@ import os
 from collections import Counter
 from pathlib import Path
 
-from ..exceptions import Recon3dError
+from ..exceptions import InputError
 
 #: Length units of marker files and their size in metres.
 UNIT_SCALE = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
 
 def require_file(path: str | os.PathLike) -> Path:
-    """Return ``path`` as a Path, or raise ``Recon3dError`` if it is not an existing file."""
+    """Return ``path`` as a Path, or raise ``InputError`` (naming it) if it is not an existing file."""
     path = Path(path)
     if not path.exists():
-        raise Recon3dError(f"{path}: not found")
+        raise InputError(f"{path}: not found", str(path))
     if not path.is_file():
-        raise Recon3dError(f"{path}: not a file")
+        raise InputError(f"{path}: not a file", str(path))
     return path
 
 
 def unit_scale(unit: str, source: object, allowed: tuple[str, ...] = tuple(UNIT_SCALE)) -> float:
-    """Metres per ``unit`` (case-insensitive); an unknown unit raises ``Recon3dError``."""
+    """Metres per ``unit`` (case-insensitive); an unknown unit raises ``InputError`` naming it."""
     key = unit.strip().lower()
     if key not in allowed:
-        raise Recon3dError(f"{source}: unknown unit {unit!r} (supported: {', '.join(allowed)})")
+        raise InputError(f"{source}: unknown unit {unit!r} (supported: {', '.join(allowed)})", unit)
     return UNIT_SCALE[key]
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..exceptions import Recon3dError
+from ..exceptions import Recon3dError, TrialError
 from ..trial import Trial
 from .atomic import atomic_path
 from .common import clean_labels, require_file, unit_scale
@@ -24,7 +24,7 @@ def _number(text: str, path: Path, line: int) -> float:
     try:
         return float(text)
     except ValueError:
-        raise Recon3dError(f"{path}: line {line}: {text!r} is not a number") from None
+        raise TrialError(f"{path}: line {line}: {text!r} is not a number", str(path)) from None
 
 
 def _parse_rows(lines: list[str], n_markers: int, path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -36,18 +36,18 @@ def _parse_rows(lines: list[str], n_markers: int, path: Path) -> tuple[np.ndarra
             continue
         fields = line.rstrip("\r\n").split("\t")
         if len(fields) < 2 or not fields[1].strip():
-            raise Recon3dError(f"{path}: line {line_no}: no time value")
+            raise TrialError(f"{path}: line {line_no}: no time value", str(path))
         extra = [f for f in fields[2 + width :] if f.strip()]
         if extra:
-            raise Recon3dError(
-                f"{path}: line {line_no}: {len(fields) - 2} values for {n_markers} markers"
+            raise TrialError(
+                f"{path}: line {line_no}: {len(fields) - 2} values for {n_markers} markers", str(path)
             )
         values = [_number(f, path, line_no) for f in fields[2 : 2 + width]]
         values += [np.nan] * (width - len(values))
         times.append(_number(fields[1], path, line_no))
         rows.append(values)
     if not rows:
-        raise Recon3dError(f"{path}: no data rows")
+        raise TrialError(f"{path}: no data rows", str(path))
     return np.array(times), np.array(rows, dtype=float).reshape(len(rows), n_markers, 3)
 
 
@@ -61,17 +61,17 @@ def read_trc(path: str | os.PathLike) -> Trial:
     try:
         lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()
     except OSError as err:
-        raise Recon3dError(f"{path}: cannot read ({err.strerror or err})") from err
+        raise TrialError(f"{path}: cannot read ({err.strerror or err})", str(path)) from err
     if len(lines) < _HEADER_LINES - 1 or not lines[0].startswith("PathFileType"):
-        raise Recon3dError(f"{path}: not a TRC file (no PathFileType header)")
+        raise TrialError(f"{path}: not a TRC file (no PathFileType header)", str(path))
     keys = [k.strip() for k in lines[1].split("\t")]
     header = dict(zip(keys, (v.strip() for v in lines[2].split("\t")), strict=False))
     if "Units" not in header:
-        raise Recon3dError(f"{path}: line 3: no Units value")
+        raise TrialError(f"{path}: line 3: no Units value", str(path))
     scale = unit_scale(header["Units"], path)
     raw = [name for name in lines[3].split("\t")[2:] if name.strip()]
     if not raw:
-        raise Recon3dError(f"{path}: line 4: no marker names")
+        raise TrialError(f"{path}: line 4: no marker names", str(path))
     labels, prefixes, duplicates = clean_labels(raw)
     time, xyz = _parse_rows(lines, len(labels), path)
     xyz[np.isnan(xyz).any(axis=2)] = np.nan

@@ -12,9 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..exceptions import Recon3dError
+from ..exceptions import Recon3dError, TrialError
 from ..kinematics import Kinematics
 from ..manifold import loop_dimension, tangent_variance
+from ..status import FrameStatus
 from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
@@ -55,13 +56,14 @@ class FilterResult:
             backward passes) [s].
         marker_noise_estimated: σ was estimated from the Gauss–Newton residuals.
         process_noise_estimated: s was chosen by maximising the innovation likelihood.
-        restarts: frames where the filter restarted from the Gauss–Newton fit (inconsistent
-            innovation).
+        restarts: frames where the filter restarted from the Gauss–Newton fit (an inconsistent
+            innovation, or its first start after a gap of more than ``RESTART_GAP_SECONDS``).
         tuning_seconds: the part of ``solve_seconds`` spent choosing s [s].
         outliers: marker samples the innovation gate kept out of the update (``residual_m`` the
             innovation [m], ``residual_sigma`` its normalised size √(νᵀS⁻¹ν)).
         filtered: for ``smooth``, the forward pass's configurations (n, nq): the ``ukf`` estimate
             with the same noise values and gate decisions; None for ``ukf``.
+        predicted: (n,) the filter's estimate of the frame had no marker (its prediction).
     """
 
     q: np.ndarray
@@ -78,6 +80,7 @@ class FilterResult:
     tuning_seconds: float = 0.0
     outliers: tuple[Outlier, ...] = ()
     filtered: np.ndarray | None = None
+    predicted: np.ndarray | None = None
 
     @property
     def nis_ratio(self) -> float:
@@ -94,6 +97,7 @@ class ForwardPass:
     std: np.ndarray
     nis: np.ndarray
     nis_dof: np.ndarray
+    predicted: np.ndarray
     log_likelihood: float = 0.0
     restarts: list[int] = field(default_factory=list)
     outliers: list[Outlier] = field(default_factory=list)
@@ -167,7 +171,7 @@ class TrialFilter:
     def _new_pass(self) -> ForwardPass:
         n, nq, nv = len(self.positions), self.kin.nq, self.kin.nv
         return ForwardPass(np.full((n, nq), np.nan), np.full((n, nv), np.nan), np.full(n, np.nan),
-                           np.zeros(n, dtype=int))
+                           np.zeros(n, dtype=int), np.zeros(n, dtype=bool))
 
     def _steps(self, forward: ForwardFilter, frames: range, out: ForwardPass | None,
                record: tuple[ForwardTrack, CovarianceChain] | None = None) -> None:
@@ -192,6 +196,7 @@ class TrialFilter:
                     out.q[k] = est.q
                     out.std[k] = tangent_variance(est.basis if loops else None, est.cov[:d, :d])
                     out.nis[k], out.nis_dof[k] = step.nis, step.nis_dof
+                    out.predicted[k] = step.status is FrameStatus.PREDICTED
             if record is None or est is None:
                 continue
             track, chain = record
@@ -300,8 +305,9 @@ def run_filter(
     filt = TrialFilter(kin, positions, weights, rate, gn, sigma, dimension, sample_times,
                        outlier_sigma)
     if not filt.can_start:
-        raise Recon3dError(
-            "the filter needs three consecutive frames solved by Gauss–Newton to start; there are none"
+        raise TrialError(
+            "the filter needs three consecutive frames solved by Gauss–Newton to start: of the "
+            f"trial's {n} frames {len(solved)} are solved, no three of them in a row"
         )
     t_tune = time.perf_counter()
     jerk = process_noise if process_noise is not None else filt.choose_process_noise()
@@ -328,4 +334,5 @@ def run_filter(
         tuning_seconds,
         tuple(forward.outliers),
         forward.q if smooth else None,
+        forward.predicted,
     )

@@ -39,7 +39,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
-from ..exceptions import Recon3dError
+from ..exceptions import InputError, TrialError, number
 from ..kinematics import Kinematics, span
 from ..manifold import LoopManifold, loop_dimension, tangent_covariance
 from ..status import FrameStatus
@@ -414,6 +414,7 @@ class ForwardFilter:
         self.estimate: Estimate | None = None
         self.recent: deque[tuple[GNFrame | None, float]] = deque(maxlen=3)
         self.gap = 0.0  # frames since the last measurement
+        self.dropped = False  # the estimate was dropped after a gap: the next start is a restart
         self.log_likelihood = 0.0
 
     def checkpoint(self) -> ForwardFilter:
@@ -439,15 +440,17 @@ class ForwardFilter:
         self.recent.append((gn, steps))
         nan = math.nan
         if self.estimate is not None and (self.gap + steps) * ukf.dt > RESTART_GAP_SECONDS:
-            self.estimate = None  # too long without a measurement: start afresh
+            self.estimate, self.dropped = None, True  # too long without a measurement: start afresh
         if self.estimate is None:
             self.estimate = self._start()
             self.gap = 0.0
-            status = FrameStatus.NOT_STARTED if self.estimate is None else FrameStatus.CONVERGED
-            return Step(self.estimate, status, nan, 0, None, False)
+            if self.estimate is None:
+                return Step(None, FrameStatus.NOT_STARTED, nan, 0, None, False)
+            restarted, self.dropped = self.dropped, False
+            return Step(self.estimate, FrameStatus.CONVERGED, nan, 0, None, restarted)
         previous = self.estimate
         pred, cross, curved = ukf.predict(previous, self.process, steps)
-        new, nis, rows, outliers = pred, nan, 0, ()
+        new, nis, rows, outliers, status = pred, nan, 0, (), FrameStatus.PREDICTED
         if visible.any():
             new, nis, rows, log_likelihood, gated = ukf.update(pred, z, visible, gn)
             self.log_likelihood += log_likelihood
@@ -455,25 +458,27 @@ class ForwardFilter:
                 self.estimate, self.gap = restart, 0.0  # the restart replaces this update
                 return Step(restart, FrameStatus.CONVERGED, nan, 0, None, True)
             outliers = tuple(Outlier(frame, *g, "filter") for g in gated) if gated else ()
-            self.gap = 0.0
+            self.gap, status = 0.0, FrameStatus.CONVERGED
         else:
             self.gap += steps
         self.estimate = new
-        return Step(new, FrameStatus.CONVERGED, nis, rows, Link(previous, pred, cross, curved), False,
-                    outliers)
+        return Step(new, status, nis, rows, Link(previous, pred, cross, curved), False, outliers)
 
 
 class Belief(NamedTuple):
     """The online filter's answer for one frame.
 
     Attributes:
-        q: configuration (nq,); the frame's Gauss–Newton solution before the filter has started,
-            NaN when there is none.
-        covariance: covariance (nv, nv) of its tangent increment [rad² or m²] (NaN when q is NaN).
+        q: configuration (nq,) [rad, m; the root in the world frame]; the frame's Gauss–Newton
+            solution while the filter has no estimate, NaN when there is none either.
+        covariance: covariance (nv, nv) of its tangent increment [rad² or m²] (a free-flyer
+            root's in its own local frame, as ``pin.integrate`` applies it; NaN when q is NaN).
         nis: normalised innovation squared of the frame's markers (NaN without an update).
         nis_dof: its expected value: the number of measurement rows (0 without an update).
-        status: CONVERGED (a filter estimate), NOT_STARTED (before a start: Gauss–Newton alone), or
-            FAILED (no estimate at all).
+        status: CONVERGED (the filter's update with this frame's markers, or its Gauss–Newton
+            solution while the filter has no estimate: then ``nis`` is NaN), PREDICTED (the
+            filter's prediction: no marker in this frame), NOT_STARTED (no pose at all); the same
+            as an offline ``ukf`` fit's.
         restarted: the filter started again at this frame.
         outliers: the marker samples the innovation gate kept out of this update.
     """
@@ -490,12 +495,6 @@ class Belief(NamedTuple):
     def std(self) -> np.ndarray:
         """Standard deviations (nv,) [rad or m] of the tangent coordinates."""
         return np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
-
-
-def _positive(name: str, value: float) -> float:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise Recon3dError(f"the {name} must be a positive number, got {value!r}")
-    return float(value)
 
 
 class OnlineFilter:
@@ -523,9 +522,12 @@ class OnlineFilter:
     def __init__(self, model, rate: float, *, marker_noise: float, process_noise: float,
                  settings: GNSettings | None = None, robust: RobustSettings | None = None) -> None:
         self.kin = model.kinematics if hasattr(model, "kinematics") else model
-        self.rate = _positive("rate", rate)
-        self.marker_noise = _positive("marker noise", marker_noise)
-        self.process_noise = _positive("process noise", process_noise)
+        if not isinstance(self.kin, Kinematics):
+            raise InputError(f"model: expected a recon3d.Model (from recon3d.load_model), got "
+                             f"{type(model).__name__}", "model")
+        self.rate = number("rate", rate, positive=True)
+        self.marker_noise = number("marker_noise", marker_noise, positive=True)
+        self.process_noise = number("process_noise", process_noise, positive=True)
         self.weights = self.kin.marker_map.weights
         robust = robust or RobustSettings()
         self.tracker = FrameTracker(self.kin, self.weights, settings, robust)
@@ -546,16 +548,21 @@ class OnlineFilter:
     def step(self, z: np.ndarray, time: float | None = None) -> Belief:
         """Filter one frame ``z`` (m, 3) [m], world frame, NaN = missing; ``time`` [s] for a step
         that is not 1/rate (dropped frames)."""
-        z = np.asarray(z, dtype=float)
+        try:
+            z = np.asarray(z, dtype=float)
+        except (TypeError, ValueError):
+            raise TrialError(f"a frame must be numbers, ({self.kin.n_markers}, 3) marker positions "
+                             f"[m], got {type(z).__name__}") from None
         if z.shape != (self.kin.n_markers, 3):
-            raise Recon3dError(f"a frame must be ({self.kin.n_markers}, 3) marker positions, "
-                               f"got shape {z.shape}")
+            raise TrialError(f"a frame must be ({self.kin.n_markers}, 3) marker positions, "
+                             f"got shape {z.shape}")
         steps = 1.0
         if time is not None:
+            time = number("time", time)
             if self._time is not None:
                 steps = (time - self._time) * self.rate
                 if not steps > 0:
-                    raise Recon3dError(f"times must increase: {time} after {self._time}")
+                    raise TrialError(f"times must increase: {time:g} s after {self._time:g} s", "time")
             self._time = time
         return self._step(z, steps)
 
@@ -591,10 +598,10 @@ def _gn_belief(kin: Kinematics, gn: GNFrame | None, sigma: float, weights: np.nd
     """A frame before the filter has started: its Gauss–Newton solution and covariance, or NaN."""
     if gn is None:
         nan = np.full((kin.nv, kin.nv), np.nan)
-        return Belief(np.full(kin.nq, np.nan), nan, math.nan, 0, FrameStatus.FAILED)
+        return Belief(np.full(kin.nq, np.nan), nan, math.nan, 0, FrameStatus.NOT_STARTED)
     if ukf is not None:
         ukf.frame_covariance(gn, ukf.space.identity)
         cov = gn.cov
     else:
         cov = frame_covariance(kin, gn.q, gn.visible, weights, sigma)
-    return Belief(gn.q, cov, math.nan, 0, FrameStatus.NOT_STARTED)
+    return Belief(gn.q, cov, math.nan, 0, FrameStatus.CONVERGED)
