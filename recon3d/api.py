@@ -8,6 +8,7 @@ import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -22,6 +23,9 @@ from .solvers.gauss_newton import GNSettings
 from .solvers.robust import RobustSettings
 from .status import FrameStatus
 from .trial import Trial
+
+if TYPE_CHECKING:
+    import pandas
 
 MapSource = str | os.PathLike | Mapping | MarkerMap | None
 
@@ -192,8 +196,10 @@ class Fit:
 
     @functools.cached_property
     def std(self) -> np.ndarray:
-        """Standard deviations (n, nv) per tangent coordinate [rad or m]: the filter's covariance for
-        ukf/smooth, σ²(JᵀWJ)⁻¹ on the loops' null space for gn (``uncertainty.gn_std``)."""
+        """Standard deviations (n, nv) per tangent coordinate [rad or m] (``Model.tangent_columns``;
+        a free-flyer root's in its own local frame, as ``pin.integrate`` applies a step): the
+        filter's covariance for ukf/smooth, σ²(JᵀWJ)⁻¹ on the loops' null space for gn
+        (``uncertainty.gn_std``)."""
         if self.result.std is not None:
             return self.result.std
         from .uncertainty import gn_std
@@ -214,7 +220,7 @@ class Fit:
 
         return summary(self.result)
 
-    def to_dataframe(self):
+    def to_dataframe(self) -> pandas.DataFrame:
         """The configurations as a pandas DataFrame indexed by time [s], one column per q entry.
 
         Raises:

@@ -98,7 +98,16 @@ class CoordinateTask:
 
 @dataclass(frozen=True)
 class MarkerMap:
-    """The markers and loop constraints of one model, as read from a YAML map."""
+    """What a YAML map (or a dict of its structure) says about one model.
+
+    Attributes:
+        markers: each marker's name, frame, position [m] in that frame, weight and fixed flag, in
+            map order (the order of an array's marker axis).
+        constraints: loop closures: two points [m] in two frames that coincide.
+        source: where the map came from (a path or "marker map (dict)"), for messages.
+        couplings: joints whose coordinate is a function of another's.
+        coordinates: coordinate tasks: a 1-dof joint's value [rad or m] measured with a weight.
+    """
 
     markers: tuple[MarkerSpec, ...]
     constraints: tuple[PointConstraint, ...] = ()

@@ -116,11 +116,13 @@ def check_units(kin: Kinematics, measured: np.ndarray, trial: Trial, map_source:
     # The unit u with scale_u ≈ scale / ratio would bring the ratio to 1.
     best = min(UNIT_SCALE, key=lambda u: abs(math.log(UNIT_SCALE[u] * ratio / scale)))
     fitted = UNIT_SCALE[best] * ratio / scale
-    hint = (
-        f"its numbers fit '{best}', not '{declared}' (fix the file's unit)"
-        if best != declared and 1 / SIZE_TOLERANCE < fitted < SIZE_TOLERANCE
-        else "check the file's unit and the map's positions (metres)"
-    )
+    array = trial.source == "marker array"  # (``api.as_trial``: numbers given in metres)
+    if best != declared and 1 / SIZE_TOLERANCE < fitted < SIZE_TOLERANCE:
+        hint = (f"its numbers fit '{best}' (scale the array by {UNIT_SCALE[best]:g} to metres)" if array
+                else f"its numbers fit '{best}', not '{declared}' (fix the file's unit)")
+    else:
+        hint = ("check the array's unit (metres) and the map's positions" if array
+                else "check the file's unit and the map's positions (metres)")
     raise UnitError(
         f"{trial.source}: the markers are {ratio:.3g}× the size of the model's in {map_source}: "
         f"{hint}",

@@ -34,7 +34,7 @@ import copy
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -65,6 +65,9 @@ from .unscented import (
     sigma_point_update,
     solve_lower,
 )
+
+if TYPE_CHECKING:
+    from ..api import Model
 
 # An innovation less likely than this under the filter restarts it from the Gauss–Newton fit.
 RESTART_PROBABILITY = 1e-6
@@ -519,8 +522,9 @@ class OnlineFilter:
     frame.
     """
 
-    def __init__(self, model, rate: float, *, marker_noise: float, process_noise: float,
-                 settings: GNSettings | None = None, robust: RobustSettings | None = None) -> None:
+    def __init__(self, model: Model | Kinematics, rate: float, *, marker_noise: float,
+                 process_noise: float, settings: GNSettings | None = None,
+                 robust: RobustSettings | None = None) -> None:
         self.kin = model.kinematics if hasattr(model, "kinematics") else model
         if not isinstance(self.kin, Kinematics):
             raise InputError(f"model: expected a recon3d.Model (from recon3d.load_model), got "
