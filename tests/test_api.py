@@ -282,3 +282,16 @@ def test_map_errors_name_the_marker():
         with pytest.raises(recon3d.MapError, match=message) as err:
             recon3d.load_model("leg", map={"markers": {"RKNE": entry}})
         assert err.value.names == ("RKNE",)
+
+
+def test_settings_are_checked_when_made():
+    for kwargs, name in (({"max_iterations": -3}, "max_iterations"), ({"max_iterations": 2.5},
+                         "max_iterations"), ({"relative_tolerance": 0.0}, "GNSettings.relative_tolerance"),
+                         ({"damping": -1.0}, "damping"), ({"hard_limits": "yes"}, "hard_limits")):
+        with pytest.raises(recon3d.InputError) as err:
+            recon3d.GNSettings(**kwargs)
+        assert err.value.names == (name,)
+    with pytest.raises(recon3d.InputError, match="outlier_sigma must be a positive number"):
+        recon3d.RobustSettings(outlier_sigma=-1.0)
+    with pytest.raises(recon3d.InputError, match="enabled must be True or False"):
+        recon3d.RobustSettings(enabled="off")

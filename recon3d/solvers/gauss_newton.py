@@ -28,6 +28,7 @@ import numpy as np
 import pinocchio as pin
 from proxsuite import proxqp
 
+from ..exceptions import InputError, number
 from ..kinematics import Evaluation, Kinematics
 from ..limits import JointLimits
 from ..manifold import weighted_jacobian
@@ -76,6 +77,23 @@ class GNSettings:
     qp_eps: float = 1e-10
     qp_max_iter: int = 200
     qp_max_iter_in: int = 100
+
+    def __post_init__(self) -> None:
+        """Every option a number in its range (an ``InputError`` naming it otherwise)."""
+        for name in ("max_iterations", "qp_max_iter", "qp_max_iter_in", "restarts"):
+            value = getattr(self, name)
+            least = 0 if name == "restarts" else 1
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+                raise InputError(f"GNSettings.{name} must be a whole number ≥ {least}, got {value!r}",
+                                 name)
+        for name in ("relative_tolerance", "step_tolerance", "constraint_tolerance", "max_step",
+                     "jump_factor", "jump_floor", "restart_rms", "qp_eps"):
+            number(f"GNSettings.{name}", getattr(self, name), positive=True)
+        if number("GNSettings.damping", self.damping) < 0:
+            raise InputError(f"GNSettings.damping must not be negative, got {self.damping:g}", "damping")
+        if not isinstance(self.hard_limits, bool):
+            raise InputError(f"GNSettings.hard_limits must be True or False, got {self.hard_limits!r}",
+                             "hard_limits")
 
 
 @dataclass

@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from ..exceptions import InputError, number
 from ..kinematics import Kinematics
 from ..manifold import loop_dimension, weighted_jacobian
 from .gauss_newton import CONVERGED, FrameSolution, FrameSolver
@@ -92,6 +93,15 @@ class RobustSettings:
     enabled: bool = True
     outlier_sigma: float = OUTLIER_SIGMA
     marker_noise: float | None = None
+
+    def __post_init__(self) -> None:
+        """``enabled`` a bool, K and σ (when given) positive numbers (an ``InputError`` otherwise)."""
+        if not isinstance(self.enabled, bool):
+            raise InputError(f"RobustSettings.enabled must be True or False, got {self.enabled!r}",
+                             "enabled")
+        number("RobustSettings.outlier_sigma", self.outlier_sigma, positive=True)
+        if self.marker_noise is not None:
+            number("RobustSettings.marker_noise", self.marker_noise, positive=True)
 
 
 @dataclass(frozen=True)
