@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .api import fit, load_model
 from .exceptions import Recon3dError
-from .io import atomic_path, read_trial
+from .io import TRIAL_SUFFIXES, atomic_path, read_trial
 from .report import write_report
 
 INSTALL_HINT = "recon3d batch needs Dask: pip install 'recon3d[batch]'"
@@ -84,6 +84,8 @@ def check_trials(trials: Sequence[str | Path]) -> list[Path]:
         path = Path(trial).resolve()
         if not path.is_file():
             raise Recon3dError(f"trial {trial} not found")
+        if path.suffix.lower() not in TRIAL_SUFFIXES:
+            raise Recon3dError(f"trial {trial}: not a marker file ({', '.join(TRIAL_SUFFIXES)})")
         if path.stem in by_stem:
             raise Recon3dError(f"trials {by_stem[path.stem]} and {trial} would write the same "
                                f"outputs ({path.stem}.recon3d.csv); rename one")

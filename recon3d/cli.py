@@ -4,10 +4,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from types import ModuleType
 
 from . import __version__
 from .exceptions import Recon3dError
@@ -48,6 +50,31 @@ def _warn(text: str) -> None:
     """Warnings and the pre-flight report on stderr (shown even with ``--quiet``)."""
     if text:
         print(text, file=sys.stderr)
+
+
+def _file_stem(option: str, value: str) -> str:
+    """``value`` if it is a plain file stem: no folder, not empty, not hidden (``.``, ``..``)."""
+    if not value or Path(value).name != value or value.startswith("."):
+        raise Recon3dError(f"{option} {value!r} must be a plain file stem (no folder, not hidden)")
+    return value
+
+
+@contextlib.contextmanager
+def _folder(path: Path, option: str) -> Iterator[None]:
+    """Create the output folder ``path`` if needed; the folders created here are removed again
+    when the block fails and leaves them empty (a failed command leaves nothing behind)."""
+    created = [p for p in (path, *path.parents) if not p.exists()]  # (deepest first)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise Recon3dError(f"{option} {path}: cannot create it ({exc.strerror})") from None
+    try:
+        yield
+    except BaseException:
+        for folder in created:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # (only when empty)
+        raise
 
 
 def _model_inputs(args: argparse.Namespace) -> dict[str, Path]:
@@ -94,9 +121,12 @@ def _fit_parser(sub: argparse._SubParsersAction) -> None:
 
 def _fit_outputs(args: argparse.Namespace) -> OutputSet:
     """Every output of ``fit``, checked against its inputs and each other before any work."""
-    out = args.out or Path(args.markers).with_suffix(".recon3d.csv")
+    markers = Path(args.markers)
+    if markers.name in ("", ".", ".."):  # (a folder; no file name to derive --out from)
+        raise Recon3dError(f"--markers {args.markers}: not a file")
+    out = args.out or markers.with_suffix(".recon3d.csv")
     return OutputSet(
-        {"--markers": args.markers, **_model_inputs(args)},
+        {"--markers": markers, **_model_inputs(args)},
         {"--out": out, "--report": args.report, "--mot": args.mot,
          "--markers-out": args.markers_out, "--std-out": args.std_out, "--rrd": args.rrd,
          "--corrected-out": args.corrected_out},
@@ -140,6 +170,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
     if args.rrd and args.view:
         raise Recon3dError("use either --rrd or --view, not both")
+    if args.process_noise is not None and args.method == "gn":
+        raise Recon3dError("--process-noise is the filters' (--method ukf or smooth), not gn's")
+    if args.robust == "off" and (args.outlier_sigma is not None or args.corrected_out):
+        given = "--outlier-sigma" if args.outlier_sigma is not None else "--corrected-out"
+        raise Recon3dError(f"{given} needs the robust fit; it was turned off (--robust off)")
     if args.jobs < 1:
         raise Recon3dError(f"--jobs must be at least 1, got {args.jobs}")
     if args.view:
@@ -199,7 +234,10 @@ def cmd_import_osim(args: argparse.Namespace) -> int:
     """``recon3d import-osim``: write the URDF, the map and the import report, print a summary."""
     from .osim import import_osim
 
-    out_dir, name = Path(args.out_dir), args.name or Path(args.model).stem
+    out_dir = Path(args.out_dir)
+    name = _file_stem("--name", args.name) if args.name is not None else Path(args.model).stem
+    if args.geometry is not None and not Path(args.geometry).is_dir():
+        raise Recon3dError(f"--geometry {args.geometry}: not a folder")
     if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
         OutputSet({"model": args.model, "--ik-setup": args.ik_setup, "--marker-set": args.marker_set},
                   {"--out-dir": None, **{f"--out-dir {name}{suffix}": out_dir / f"{name}{suffix}"
@@ -307,10 +345,19 @@ def cmd_batch(args: argparse.Namespace) -> int:
     _load_model(args)  # a bad model or map is bad input: fail before starting any worker
     trials = batch.check_trials(args.trials)
     out_dir = Path(args.out_dir).resolve()
-    try:
-        out_dir.mkdir(exist_ok=True)
-    except OSError as exc:
-        raise Recon3dError(f"--out-dir {args.out_dir}: cannot create it ({exc.strerror})") from None
+    if out_dir.exists() and not out_dir.is_dir():
+        raise Recon3dError(f"--out-dir {args.out_dir}: not a folder")
+    if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
+        written = {f"--out-dir {path.name}": path for trial in trials
+                   for path in batch.output_paths(trial, out_dir)}
+        written.update({f"--out-dir {name}": out_dir / name for name in ("summary.md", "summary.csv")})
+        OutputSet({**{f"trial {t}": t for t in trials}, **_model_inputs(args)}, written)
+    with _folder(out_dir, "--out-dir"):
+        return _run_batch(args, batch, trials, out_dir)
+
+
+def _run_batch(args: argparse.Namespace, batch: ModuleType, trials: list[Path], out_dir: Path) -> int:
+    """The batch run of ``cmd_batch`` once its inputs and outputs are checked."""
     urdf = str(Path(args.urdf).resolve()) if Path(args.urdf).is_file() else args.urdf
     map_path = str(Path(args.map).resolve()) if args.map else None
     options = batch.BatchOptions(urdf, map_path, args.root, args.method)
@@ -364,7 +411,7 @@ def _static_pose(value: str | None) -> dict[str, float] | None:
         return {}
     import yaml
 
-    from .markers import MapLoader
+    from .markers import MapLoader, yaml_problem
 
     path = Path(value)
     if not path.is_file():
@@ -372,11 +419,13 @@ def _static_pose(value: str | None) -> dict[str, float] | None:
     try:  # the marker maps' loader: duplicate keys are errors, YAML 1.2 numbers (1e-3) are numbers
         doc = yaml.load(path.read_text(encoding="utf-8-sig"), Loader=MapLoader)  # noqa: S506
     except yaml.YAMLError as exc:
-        raise Recon3dError(f"--static-pose {path}: malformed YAML ({exc})") from None
+        raise Recon3dError(f"--static-pose {path}: {yaml_problem(exc)}") from None
     doc = doc.get("coordinates", doc) if isinstance(doc, dict) else doc
     if not isinstance(doc, dict) or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in doc.values()):
-        raise Recon3dError(f"--static-pose {path}: expected a mapping joint name → angle [rad]")
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in doc.values()):
+        raise Recon3dError(f"--static-pose {path}: expected a mapping joint name → angle [rad] "
+                           "(finite numbers)")
     return {str(k): float(v) for k, v in doc.items()}
 
 
@@ -390,8 +439,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     if args.scale not in SCALE_MODES:
         raise Recon3dError(f"unknown --scale {args.scale!r} (use one of {', '.join(SCALE_MODES)})")
-    if not args.name or Path(args.name).name != args.name:
-        raise Recon3dError(f"--name {args.name!r} must be a plain file stem")
+    _file_stem("--name", args.name)
     out_dir = Path(args.out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise Recon3dError(f"--out-dir {out_dir}: not a folder")
@@ -409,21 +457,25 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     model = load_model(args.urdf, map=args.map, root=args.root, positions_required=False)
     skeleton, marker_map = model.skeleton, model.marker_map
-    trials = [read_trial(path) for path in [args.markers, *args.trials]]
+    from .plausibility import implausible_warning, mask_implausible
+
+    trials = [mask_implausible(read_trial(path)) for path in [args.markers, *args.trials]]
+    for trial in trials:
+        _warn(implausible_warning(trial))
     static = 0 if is_static(trials[0]) else None
     if options.static_pose is not None and static is None:
         raise Recon3dError(f"--static-pose: {args.markers} is not a static trial (its markers move)")
     result = calibrate(skeleton, marker_map, trials, static=static, options=options)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise Recon3dError(f"--out-dir {out_dir}: cannot create it ({exc.strerror})") from None
-    written = write_calibration(result, out_dir, args.name, mass=args.mass,
-                                map_source=map_path(args.urdf, args.map),
-                                inputs=inputs, rrd=rrd, static=trials[0])
+    with _folder(out_dir, "--out-dir"):
+        written = write_calibration(result, out_dir, args.name, mass=args.mass,
+                                    map_source=map_path(args.urdf, args.map),
+                                    inputs=inputs, rrd=rrd, static=trials[0])
     _say(args, f"{summary(result)}\nwrote {', '.join(map(str, written))}\n"
                f"next: recon3d fit --urdf {written[0]} --markers TRIAL.c3d")
     return 0
+
+
+_POSITIONAL = {"trials", "model", "result"}  # the sub-commands' positional arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -445,9 +497,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     install_signal_cleanup()
     try:
         args = build_parser().parse_args(argv)
+        for key, value in vars(args).items():
+            if any(isinstance(v, str) and not v.strip() for v in (value if isinstance(value, list)
+                                                                  else [value])):
+                option = key if key in _POSITIONAL else "--" + key.replace("_", "-")
+                raise Recon3dError(f"{option}: empty value")
         return args.func(args)
     except Recon3dError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (OverflowError, FloatingPointError) as exc:  # (LinAlgError is a ValueError: below)
+        print(f"error: the numbers overflowed ({exc}): check the model's and the map's values",
+              file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        import numpy as np
+
+        if not isinstance(exc, np.linalg.LinAlgError):
+            raise
+        print(f"error: the solve's linear algebra failed ({exc}): check the model's and the map's "
+              "values (a position, coupling or coordinate far out of range?)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)

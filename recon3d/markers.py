@@ -161,6 +161,11 @@ def _require_1dof(model: pin.Model, joint: str, where: str) -> None:
         raise UnknownJoint(f"{where}: joint {joint!r} is not a 1-dof joint", joint)
 
 
+# Largest distance [m] of a marker or constraint point from its frame: beyond it a map entry is
+# a mistake (a unit, a typo), and its squares would overflow the solver.
+OFFSET_LIMIT_M = 100.0
+
+
 def _vector3(value: object, where: str, *names: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
@@ -168,6 +173,9 @@ def _vector3(value: object, where: str, *names: str) -> np.ndarray:
         arr = np.empty(0)
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise MapError(f"{where} must be three numbers [x, y, z] in metres, got {value!r}", *names)
+    if np.abs(arr).max() > OFFSET_LIMIT_M:
+        raise MapError(f"{where} {value!r} is more than {OFFSET_LIMIT_M:g} m from its frame "
+                       "(positions are in metres)", *names)
     return arr
 
 
@@ -223,6 +231,9 @@ def _coordinate_task(source: str, name: object, entry: object) -> CoordinateTask
         numbers.append(float(v))
     if numbers[1] < 0:
         raise MapError(f"{where}: negative weight {numbers[1]}", str(name))
+    if abs(numbers[0]) > OFFSET_LIMIT_M:
+        raise MapError(f"{where}: value {numbers[0]:g} is beyond ±{OFFSET_LIMIT_M:g} (rad or m)",
+                       str(name))
     return CoordinateTask(str(name), numbers[0], numbers[1])
 
 
@@ -252,6 +263,13 @@ def _constraint(source: str, k: int, entry: object) -> PointConstraint | Couplin
     )
 
 
+def yaml_problem(exc: Exception) -> str:
+    """A YAML parse error in one line: ``malformed YAML at line N: what``."""
+    mark = getattr(exc, "problem_mark", None)
+    line = f" at line {mark.line + 1}" if mark is not None else ""
+    return f"malformed YAML{line}: {getattr(exc, 'problem', None) or str(exc).splitlines()[0]}"
+
+
 def load_marker_map(path: str | Path, positions_required: bool = True) -> MarkerMap:
     """Read a YAML marker map (see DESIGN.md); every syntax problem is a one-line Recon3dError.
 
@@ -263,11 +281,7 @@ def load_marker_map(path: str | Path, positions_required: bool = True) -> Marker
     try:
         doc = yaml.load(path.read_text(encoding="utf-8-sig"), Loader=MapLoader)  # noqa: S506
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = f" at line {mark.line + 1}" if mark is not None else ""
-        raise MapError(
-            f"{path}: malformed YAML{line}: {getattr(exc, 'problem', exc)}"
-        ) from None
+        raise MapError(f"{path}: {yaml_problem(exc)}") from None
     except UnicodeDecodeError:
         raise MapError(f"{path}: not a text file") from None
     return marker_map_from_dict(doc, path, positions_required)

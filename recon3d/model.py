@@ -219,4 +219,16 @@ def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
         raise ModelError(f"{path}: not a valid URDF model ({detail.splitlines()[0]})")
     if model.nv == 0:
         raise ModelError(f"{path}: the model has no degree of freedom (use --root free?)")
+    _check_axes(model, path)
     return Skeleton(model=model, urdf=path, root=root)
+
+
+def _check_axes(model: pin.Model, path: Path) -> None:
+    """Raise ``ModelError`` for a joint whose coordinate moves nothing (a zero ``<axis>``): the
+    columns of its motion subspace at the neutral pose are zero."""
+    data = model.createData()
+    pin.computeJointJacobians(model, data, pin.neutral(model))
+    still = np.flatnonzero(np.abs(data.J).max(axis=0) == 0)
+    if len(still):
+        joint = model.names[int(np.searchsorted(model.idx_vs, still[0], side="right")) - 1]
+        raise ModelError(f"{path}: joint {joint} moves nothing (a zero axis?)", joint)

@@ -50,12 +50,18 @@ def mask_implausible(trial: Trial) -> Trial:
 
 
 def implausible_warning(trial: Trial) -> str:
-    """A warning line for the samples ``mask_implausible`` removed, or ``""``."""
+    """Warning lines for the samples ``mask_implausible`` removed and for a file with fewer frames
+    than its header announces (truncated?), or ``""``."""
+    lines = []
     count = trial.meta.get("implausible", 0)
-    if not count:
-        return ""
-    return (f"warning: {trial.source}: {count} marker sample(s) non-finite or farther than "
-            f"{LAB_LIMIT_M:g} m from the origin, treated as missing")
+    if count:
+        lines.append(f"warning: {trial.source}: {count} marker sample(s) non-finite or farther "
+                     f"than {LAB_LIMIT_M:g} m from the origin, treated as missing")
+    announced = trial.meta.get("announced_frames", 0)
+    if announced > trial.n_frames:
+        lines.append(f"warning: {trial.source}: the header announces {announced} frames but the "
+                     f"file has {trial.n_frames} (a truncated file?)")
+    return "\n".join(lines)
 
 
 def _segment_pairs(kin: Kinematics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,7 +115,10 @@ def check_units(kin: Kinematics, measured: np.ndarray, trial: Trial, map_source:
     mistake: ×10, ×100, ×1000 or their inverses), naming the unit that would fit; returns the
     measured/model size ratio (NaN when it cannot be measured)."""
     ratio = size_ratio(kin, measured)
-    if not math.isfinite(ratio) or ratio <= 0 or 1 / SIZE_TOLERANCE < ratio < SIZE_TOLERANCE:
+    if ratio == 0:
+        raise UnitError(f"{trial.source}: the markers of one segment coincide (the marker cloud has "
+                        "no size): not marker positions, or every label on one point")
+    if not math.isfinite(ratio) or ratio < 0 or 1 / SIZE_TOLERANCE < ratio < SIZE_TOLERANCE:
         return ratio
     declared = str(trial.meta.get("unit", "m")).strip().lower()
     scale = UNIT_SCALE.get(declared, 1.0)
@@ -136,6 +145,8 @@ def check_weights(names: list[str], weights: np.ndarray, source: str) -> None:
     precision) while still being required to be visible."""
     w = np.asarray(weights, dtype=float)
     positive = np.flatnonzero(w > 0)
+    if not len(positive):
+        raise Recon3dError(f"{source}: every marker has weight 0: nothing to fit")
     if len(positive) < 2:
         return
     hi, lo = positive[np.argmax(w[positive])], positive[np.argmin(w[positive])]

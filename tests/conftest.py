@@ -6,9 +6,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from recon3d.io import write_c3d, write_trc
 from recon3d.kinematics import Kinematics
 from recon3d.markers import load_marker_map
 from recon3d.model import load_skeleton, models_dir
+from recon3d.synthetic import simulate, walking_motion
 
 
 @pytest.fixture(scope="session")
@@ -17,6 +19,19 @@ def leg():
     skeleton = load_skeleton(models_dir() / "leg.urdf")
     marker_map = load_marker_map(models_dir() / "leg.yaml")
     return skeleton, marker_map, Kinematics(skeleton, marker_map)
+
+
+@pytest.fixture(scope="session")
+def walk(leg, tmp_path_factory):
+    """A 1 s leg trial with 2 mm noise as C3D (mm) and TRC (mm) in a folder of its own: (folder,
+    trial, truth)."""
+    skeleton, _, kin = leg
+    folder = tmp_path_factory.mktemp("walk")
+    truth = walking_motion(skeleton, 1.0, 100.0, seed=3)
+    sim = simulate(kin, truth, 100.0, noise_m=0.002, seed=3)
+    write_c3d(folder / "walk.c3d", sim.trial.labels, sim.trial.time, sim.trial.positions)
+    write_trc(folder / "walk.trc", sim.trial.labels, sim.trial.time, sim.trial.positions)
+    return folder, sim.trial, truth
 
 
 def crlb_std(

@@ -27,23 +27,10 @@ from recon3d.solvers.filtering import TrialFilter
 from recon3d.solvers.gauss_newton import CONVERGED, FrameSolver, GNSettings, fit_trajectory
 from recon3d.solvers.motion import JERK_COVARIANCE
 from recon3d.solvers.ukf import Estimate
-from recon3d.synthetic import simulate, walking_motion
 from recon3d.trial import Trial
 
 LEG = str(models_dir() / "leg.urdf")
 LEG_MAP = models_dir() / "leg.yaml"
-
-
-@pytest.fixture(scope="module")
-def walk(leg, tmp_path_factory):
-    """A 1 s leg trial with 2 mm noise as C3D (mm) and TRC (mm), and its truth."""
-    skeleton, _, kin = leg
-    folder = tmp_path_factory.mktemp("walk")
-    truth = walking_motion(skeleton, 1.0, 100.0, seed=3)
-    sim = simulate(kin, truth, 100.0, noise_m=0.002, seed=3)
-    write_c3d(folder / "walk.c3d", sim.trial.labels, sim.trial.time, sim.trial.positions)
-    write_trc(folder / "walk.trc", sim.trial.labels, sim.trial.time, sim.trial.positions)
-    return folder, sim.trial, truth
 
 
 def _copy(src: Path, folder: Path) -> Path:

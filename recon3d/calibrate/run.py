@@ -20,6 +20,7 @@ from ..limits import JointLimits
 from ..markers import MarkerMap, MarkerSpec
 from ..model import Skeleton, frame_id
 from ..pipeline import measured_in_map_order
+from ..plausibility import mask_implausible
 from ..preflight import match_markers, require_markers
 from ..trial import Trial
 from .problem import SCALE_MODES, CalibrationProblem, Priors, State
@@ -306,6 +307,8 @@ def calibrate(
     if not trials:
         raise Recon3dError("calibrate needs a static trial or dynamic trials")
     measured = []
+    # non-finite coordinates and those beyond any laboratory are missing (as for a fit)
+    trials = [t if "implausible" in t.meta else mask_implausible(t) for t in trials]
     for trial in trials:
         if trial.n_frames == 0:
             raise Recon3dError(f"{trial.source}: the trial has no frames")

@@ -14,8 +14,10 @@ from .tables import read_result_csv, write_mot, write_result_csv
 from .trc import read_trc, write_trc
 
 _READERS = {".c3d": read_c3d, ".trc": read_trc}
+TRIAL_SUFFIXES = tuple(_READERS)  # the marker files read_trial reads
 
 __all__ = [
+    "TRIAL_SUFFIXES",
     "atomic_path",
     "read_c3d",
     "read_result_csv",

@@ -24,6 +24,7 @@ os.umask(_UMASK)
 
 #: Temporary files that exist right now (removed by the signal handler).
 _LIVE: set[Path] = set()
+_TARGETS: dict[Path, Path] = {}  # live temporary → the file it will become
 _KINDS = {
     stat.S_ISDIR: "a folder",
     stat.S_ISFIFO: "a FIFO",
@@ -80,13 +81,21 @@ def new_temporary(target: Path, what: str = "") -> Path:
     os.close(fd)
     tmp = Path(name)
     _LIVE.add(tmp)
+    _TARGETS[tmp] = target
     return tmp
+
+
+def published_name(path: Path) -> str:
+    """The file name ``path`` will have: its target's for a live temporary (a writer that records
+    its own file name, as TRC's header does, names the file the user asked for)."""
+    return _TARGETS.get(path, path).name
 
 
 def discard(tmp: Path) -> None:
     """Remove a temporary file (if it still exists) and forget it."""
     tmp.unlink(missing_ok=True)
     _LIVE.discard(tmp)
+    _TARGETS.pop(tmp, None)
 
 
 def publish(tmp: Path, target: Path) -> None:
@@ -94,6 +103,7 @@ def publish(tmp: Path, target: Path) -> None:
     os.chmod(tmp, 0o666 & ~_UMASK)
     os.replace(tmp, target)
     _LIVE.discard(tmp)
+    _TARGETS.pop(tmp, None)
 
 
 @contextmanager

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..exceptions import Recon3dError, TrialError
 from ..trial import Trial
-from .atomic import atomic_path
+from .atomic import atomic_path, published_name
 from .common import clean_labels, require_file, unit_scale
 
 _HEADER_LINES = 5
@@ -42,7 +42,13 @@ def _parse_rows(lines: list[str], n_markers: int, path: Path) -> tuple[np.ndarra
             raise TrialError(
                 f"{path}: line {line_no}: {len(fields) - 2} values for {n_markers} markers", str(path)
             )
-        values = [_number(f, path, line_no) for f in fields[2 : 2 + width]]
+        given = fields[2 : 2 + width]
+        while given and not given[-1].strip():
+            given.pop()  # (trailing empty fields: missing markers)
+        if len(given) % 3:
+            raise TrialError(f"{path}: line {line_no}: {len(given)} values, not three per marker "
+                             "(a field missing or the row cut short)", str(path))
+        values = [_number(f, path, line_no) for f in given]
         values += [np.nan] * (width - len(values))
         times.append(_number(fields[1], path, line_no))
         rows.append(values)
@@ -54,8 +60,9 @@ def _parse_rows(lines: list[str], n_markers: int, path: Path) -> tuple[np.ndarra
 def read_trc(path: str | os.PathLike) -> Trial:
     """Read an OpenSim TRC file; positions in metres in the file's frame, NaN = missing.
 
-    Empty fields, and markers past the end of a short row, are missing. Marker names are the
-    non-empty fields of line 4 after ``Frame#`` and ``Time``.
+    Empty fields, and markers past the end of a short row, are missing; a row whose values are not
+    three per marker is an error (a damaged file). Marker names are the non-empty fields of line 4
+    after ``Frame#`` and ``Time``. ``meta["announced_frames"]`` is the header's ``NumFrames``.
     """
     path = require_file(path)
     try:
@@ -83,6 +90,8 @@ def read_trc(path: str | os.PathLike) -> Trial:
         "prefixes": prefixes,
         "duplicates": duplicates,
     }
+    if header.get("NumFrames", "").isdigit():
+        meta["announced_frames"] = int(header["NumFrames"])  # (more than read: a truncated file?)
     return Trial(tuple(labels), time, xyz * scale, source=str(path), meta=meta)
 
 
@@ -115,7 +124,7 @@ def write_trc(
     n, m = positions.shape[:2]
     values = positions.reshape(n, 3 * m) / scale
     lines = [
-        f"PathFileType\t4\t(X/Y/Z)\t{path.name}",
+        f"PathFileType\t4\t(X/Y/Z)\t{published_name(path)}",
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame"
         "\tOrigNumFrames",
         f"{rate:.10g}\t{rate:.10g}\t{n}\t{m}\t{unit}\t{rate:.10g}\t1\t{n}",

@@ -262,7 +262,14 @@ _SPLINES = {cls.kind: cls for cls in (SimmSpline, NaturalCubicSpline, PiecewiseL
 KINDS = ("constant", "linear", "polynomial", "sine", "multiplier", *_SPLINES)
 
 
-def _numbers(value: object, where: str, least: int = 1) -> list[float]:
+# Largest magnitude of a function's numbers (coefficients, knots, values) [rad, m or 1]: a
+# coupling of joint coordinates beyond it is a broken file, and would overflow in use.
+NUMBER_LIMIT = 1e6
+
+
+def numbers(value: object, where: str, least: int = 1) -> list[float]:
+    """``value`` (a number or a sequence) as floats: at least ``least``, finite, within
+    ``NUMBER_LIMIT``; else a ``Recon3dError`` at ``where``."""
     if isinstance(value, int | float) and not isinstance(value, bool):
         value = [value]
     try:
@@ -271,6 +278,9 @@ def _numbers(value: object, where: str, least: int = 1) -> list[float]:
         raise Recon3dError(f"{where}: expected numbers, got {value!r}") from None
     if len(out) < least or not all(math.isfinite(v) for v in out):
         raise Recon3dError(f"{where}: expected at least {least} finite numbers, got {value!r}")
+    if any(abs(v) > NUMBER_LIMIT for v in out):
+        raise Recon3dError(f"{where}: {max(out, key=abs):g} is beyond ±{NUMBER_LIMIT:g}, not a "
+                           "joint coupling's number")
     return out
 
 
@@ -289,21 +299,21 @@ def from_data(data: object, where: str) -> Function:
         raise Recon3dError(f"{where}: a function is one of {', '.join(KINDS)} (one key), got {data!r}")
     ((kind, arg),) = data.items()
     if kind == "constant":
-        return Constant(_numbers(arg, where)[0])
+        return Constant(numbers(arg, where)[0])
     if kind == "linear":
-        slope, intercept = (_numbers(arg, where, 2) + [0.0])[:2]
+        slope, intercept = (numbers(arg, where, 2) + [0.0])[:2]
         return Linear(slope, intercept)
     if kind == "polynomial":
-        return Polynomial(tuple(_numbers(arg, where)))
+        return Polynomial(tuple(numbers(arg, where)))
     if kind == "sine" and isinstance(arg, dict):
         keys = ("amplitude", "omega", "phase", "offset")
-        return Sine(*(_numbers(arg.get(k, 0.0), f"{where}: {k}")[0] for k in keys))
+        return Sine(*(numbers(arg.get(k, 0.0), f"{where}: {k}")[0] for k in keys))
     if kind == "multiplier" and isinstance(arg, dict) and "function" in arg:
         return Multiplier(
-            _numbers(arg.get("scale", 1.0), f"{where}: scale")[0], from_data(arg["function"], where)
+            numbers(arg.get("scale", 1.0), f"{where}: scale")[0], from_data(arg["function"], where)
         )
     if kind in _SPLINES and isinstance(arg, dict):
         return make_spline(
-            kind, _numbers(arg.get("x"), f"{where}: x", 2), _numbers(arg.get("y"), f"{where}: y", 2), where
+            kind, numbers(arg.get("x"), f"{where}: x", 2), numbers(arg.get("y"), f"{where}: y", 2), where
         )
     raise Recon3dError(f"{where}: unknown or malformed function {kind!r} (use one of {', '.join(KINDS)})")

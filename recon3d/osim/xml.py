@@ -6,6 +6,7 @@ expressed in the parent body, ``child_offset`` its child frame M expressed in th
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -158,6 +159,13 @@ def _floats(text: str | None, n: int | None, where: str) -> np.ndarray:
     return values
 
 
+def _coefficients(text: str | None, n: int | None, where: str) -> np.ndarray:
+    """A function's numbers: ``_floats``, also finite and within ``functions.NUMBER_LIMIT``."""
+    values = _floats(text, n, where)
+    fn.numbers(values.tolist(), where, least=0)
+    return values
+
+
 def _bool(text: str | None) -> bool:
     return (text or "").strip().lower() == "true"
 
@@ -203,24 +211,23 @@ def read_function(el: ET.Element | None, where: str) -> fn.Function:
             f"{where}: unsupported function type {el.tag} (supported: {', '.join(_FUNCTION_TAGS)})"
         )
     if kind == "constant":
-        return fn.Constant(float(_floats(_text(el, "value", "0"), 1, where)[0]))
+        return fn.Constant(float(_coefficients(_text(el, "value", "0"), 1, where)[0]))
     if kind in ("linear", "polynomial"):
-        c = _floats(_text(el, "coefficients"), None, f"{where} coefficients")
+        c = _coefficients(_text(el, "coefficients"), None, f"{where} coefficients")
         if kind == "linear":
             if len(c) != 2:
                 raise OsimError(f"{where}: a LinearFunction has 2 coefficients, got {len(c)}")
             return fn.Linear(float(c[0]), float(c[1]))
         return fn.Polynomial(tuple(float(v) for v in c))
     if kind == "sine":
-        values = [
-            float(_floats(_text(el, k, "0"), 1, where)[0]) for k in ("amplitude", "omega", "phase", "offset")
-        ]
+        values = [float(_coefficients(_text(el, k, "0"), 1, where)[0])
+                  for k in ("amplitude", "omega", "phase", "offset")]
         return fn.Sine(*values)
     if kind == "multiplier":
-        scale = float(_floats(_text(el, "scale", "1"), 1, where)[0])
+        scale = float(_coefficients(_text(el, "scale", "1"), 1, where)[0])
         return fn.Multiplier(scale, read_function(_function_element(el), where))
-    x = _floats(_text(el, "x"), None, f"{where} x")
-    y = _floats(_text(el, "y"), None, f"{where} y")
+    x = _coefficients(_text(el, "x"), None, f"{where} x")
+    y = _coefficients(_text(el, "y"), None, f"{where} y")
     if kind == "natural_cubic_spline" and len(x) < 3:
         kind = "piecewise_linear"
     return fn.make_spline(kind, x.tolist(), y.tolist(), where)
@@ -378,19 +385,20 @@ def _joint_type_check(el: ET.Element, where: str) -> None:
 
 def read_markers(root: ET.Element, source: str) -> list[Marker]:
     """The MarkerSet under ``root`` (4.x ``socket_parent_frame`` or 3.x ``body``)."""
+    from ..markers import OFFSET_LIMIT_M  # (markers imports osim.functions: not at module level)
+
     out = []
     for el in root.iter("Marker"):
         name = el.get("name", "")
         frame = _text(el, "socket_parent_frame") or _text(el, "body") or ""
         body = frame.rstrip("/").split("/")[-1]
-        out.append(
-            Marker(
-                name,
-                body,
-                _floats(_text(el, "location"), 3, f"{source}: marker {name}"),
-                _bool(_text(el, "fixed")),
-            )
-        )
+        if any(m.name == name for m in out):
+            raise OsimError(f"{source}: marker {name} is defined twice")
+        location = _floats(_text(el, "location"), 3, f"{source}: marker {name}")
+        if not (np.isfinite(location).all() and np.abs(location).max() <= OFFSET_LIMIT_M):
+            raise OsimError(f"{source}: marker {name}: location {_text(el, 'location')!r} is not "
+                            f"three finite numbers within {OFFSET_LIMIT_M:g} m of its frame")
+        out.append(Marker(name, body, location, _bool(_text(el, "fixed"))))
     return out
 
 
@@ -481,6 +489,8 @@ def read_ik_setup(path: str | Path) -> IKSetup:
             left_out.append(name)
             continue
         weight = float(_floats(_text(el, "weight", "1"), 1, f"{path}: task {name} weight")[0])
+        if not (math.isfinite(weight) and weight >= 0):
+            raise OsimError(f"{path}: task {name}: weight {weight:g} is not a number ≥ 0")
         if el.tag == "IKMarkerTask":
             weights[name] = weight
             continue
