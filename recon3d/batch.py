@@ -159,7 +159,7 @@ def run_batch(trials: Sequence[str | Path], out_dir: str | Path, options: BatchO
         trials: trial files (.c3d, .trc); paths as the workers see them.
         out_dir: existing output folder, visible to the workers.
         options: model, map, root and method.
-        jobs: worker processes of the LocalCluster (default: one per core, at most one per trial);
+        jobs: worker processes of the LocalCluster (default: one per core; at most one per trial);
             single-threaded each.
         scheduler: address of a running Dask scheduler to use instead of a LocalCluster.
         on_done: called with each outcome as soon as its trial is finished.
@@ -171,7 +171,7 @@ def run_batch(trials: Sequence[str | Path], out_dir: str | Path, options: BatchO
         Recon3dError: Dask is not installed, or the scheduler cannot be reached.
     """
     names = [str(t) for t in trials]
-    jobs = jobs or max(1, min(len(names), os.cpu_count() or 1))
+    jobs = min(jobs or os.cpu_count() or 1, max(len(names), 1))  # (no idle workers)
     done: dict[int, TrialOutcome] = {}
     with _dask_client(jobs, scheduler) as client:
         from distributed import as_completed

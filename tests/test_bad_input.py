@@ -198,3 +198,10 @@ def test_simulated_trc_names_itself(tmp_path: Path) -> None:
     out = tmp_path / "sim.trc"
     assert main(["simulate", "--urdf", LEG, "--out", str(out), "--seconds", "0.2", "--quiet"]) == 0
     assert out.read_text().splitlines()[0].split("\t")[-1] == "sim.trc"
+
+
+def test_a_dangling_link_names_the_folder_it_points_into(walk, tmp_path: Path, capsys) -> None:
+    link = tmp_path / "out.csv"
+    link.symlink_to(tmp_path / "nowhere" / "x.csv")
+    assert main(["fit", "--urdf", LEG, "--markers", str(walk[0] / "walk.c3d"), "--out", str(link)]) == 2
+    _error(capsys, f"folder {tmp_path / 'nowhere'} does not exist")

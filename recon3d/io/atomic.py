@@ -61,7 +61,9 @@ def destination(path: str | os.PathLike, what: str = "") -> Path:
         raise OutputError(f"{label}: is {kind}, not a regular file; refusing to replace it", what, given)
     target = given.resolve()
     if not target.parent.is_dir():
-        raise OutputError(f"{label}: folder {given.parent} does not exist", what, given)
+        # (a symbolic link names the folder it points into)
+        folder = given.parent if target.parent == given.parent.resolve() else target.parent
+        raise OutputError(f"{label}: folder {folder} does not exist", what, given)
     return target
 
 
