@@ -10,6 +10,7 @@ import numpy as np
 
 from .io.atomic import atomic_path
 from .pipeline import FitResult
+from .status import FrameStatus
 
 
 def _mm(values: np.ndarray) -> float | None:
@@ -91,6 +92,7 @@ def build_report(result: FitResult) -> dict:
         "frames": n,
         "failed_frames": len(failures),
         "failures": failures,
+        "predicted_frames": [int(k) for k, s in enumerate(result.status) if s == FrameStatus.PREDICTED],
         "marker_rms_mm": _mm(res),
         "markers": {
             name: {
@@ -176,6 +178,7 @@ def summary(result: FitResult) -> str:
         ("method", result.method),
         ("frames", f"{result.trial.n_frames}"),
         ("failed frames", f"{len(result.failed)}"),
+        *_predicted_rows(result),
         ("marker RMS", "n/a" if rms is None else f"{rms:.2f} mm"),
         ("worst markers", ", ".join(f"{nm} {v:.1f} mm" for v, nm in worst) or "n/a"),
         ("solve", f"{result.solve_seconds:.2f} s ({fps:,.0f} frames/s)"),
@@ -188,6 +191,15 @@ def summary(result: FitResult) -> str:
     rows[3:3] = _robust_rows(result)
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _predicted_rows(result: FitResult) -> list[tuple[str, str]]:
+    """A summary line for the filters' frames without any marker (``FrameStatus.PREDICTED``)."""
+    predicted = [k for k, s in enumerate(result.status) if s == FrameStatus.PREDICTED]
+    if not predicted:
+        return []
+    return [("predicted frames", f"{len(predicted)} without any marker (the motion model's estimate, "
+                                 f"frames {predicted[0]}-{predicted[-1]}; see the std columns)")]
 
 
 def _robust_rows(result: FitResult) -> list[tuple[str, str]]:

@@ -114,6 +114,8 @@ def test_restart_after_a_long_gap(leg_model, offline):
     assert list(offline_fit.status) == status
     assert offline_fit.result.filter.restarts == (202,)
     assert offline_fit.report["failed_frames"] == 50
+    assert offline_fit.report["predicted_frames"] == list(range(100, 150))
+    assert "predicted frames  50 without any marker" in offline_fit.summary()
     q = np.array([b.q for b in beliefs[202:]])
     err = np.array([pin.difference(leg_model.skeleton.model, a, b)
                     for a, b in zip(truth[202:], q, strict=True)])
