@@ -15,6 +15,7 @@ import pinocchio as pin
 
 from .exceptions import InputError, MapError, ModelError, Recon3dError, TrialError, number
 from .kinematics import Kinematics
+from .manifold import closable
 from .markers import MarkerMap, load_marker_map, marker_map_from_dict
 from .model import ROOT_JOINT, Skeleton, default_map_path, load_skeleton, resolve_urdf
 from .pipeline import METHODS, FitResult, run_fit
@@ -108,7 +109,12 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
         raise MapError("a marker map is a YAML path, a dict or a MarkerMap, got "
                        f"{type(map).__name__}")
     marker_map.validate(skeleton.model)
-    return Model(skeleton, marker_map, Kinematics(skeleton, marker_map))
+    kinematics = Kinematics(skeleton, marker_map)
+    if not closable(kinematics):
+        raise MapError(f"{marker_map.source}: its loop closures and couplings cannot all hold in any "
+                       "configuration tried (Newton steps on them from the neutral pose and 8 others): "
+                       "check their points and functions")
+    return Model(skeleton, marker_map, kinematics)
 
 
 def as_trial(data: Trial | np.ndarray, rate: float | None = None,

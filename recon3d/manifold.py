@@ -110,6 +110,27 @@ def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:
     return kin.nv - constraint_rank(kin.evaluate(q).phi_jacobian)
 
 
+# |Φ| [m or rad] below which the loop closures count as closable (``closable``): Newton steps from
+# an arbitrary start reach it when the closures can hold at all, far from any inconsistency.
+CLOSABLE_PHI = 1e-6
+
+
+def closable(kin: Kinematics, tries: int = 8, seed: int = 0) -> bool:
+    """Whether the loop closures and couplings can hold together: ``LoopManifold.project`` reaches
+    |Φ| ≤ ``CLOSABLE_PHI`` from the neutral configuration or from one of ``tries`` random
+    perturbations of it (0.5 rad or m per coordinate). True without constraints."""
+    if kin.n_phi == 0:
+        return True
+    rng = np.random.default_rng(seed)
+    neutral = pin.neutral(kin.model)
+    for k in range(tries + 1):
+        q = neutral if k == 0 else pin.integrate(kin.model, neutral, rng.normal(0.0, 0.5, kin.nv))
+        _, ev = LoopManifold(kin, loop_dimension(kin, q), CLOSABLE_PHI).project(q)
+        if np.max(np.abs(ev.phi)) <= CLOSABLE_PHI:
+            return True
+    return False
+
+
 class LoopManifold:
     """Configurations that close the model's loops (every configuration without loops).
 

@@ -205,3 +205,13 @@ def test_a_dangling_link_names_the_folder_it_points_into(walk, tmp_path: Path, c
     link.symlink_to(tmp_path / "nowhere" / "x.csv")
     assert main(["fit", "--urdf", LEG, "--markers", str(walk[0] / "walk.c3d"), "--out", str(link)]) == 2
     _error(capsys, f"folder {tmp_path / 'nowhere'} does not exist")
+
+
+def test_loop_closures_that_cannot_hold_are_a_map_error(walk, tmp_path: Path, capsys) -> None:
+    """Two points of one frame 1 m apart told to coincide: refused when the model is loaded, not
+    after every frame failed (it took 0.4 s per frame)."""
+    path = _map_with(tmp_path, "constraints:\n  - {type: point, frame_a: pelvis, point_a: [0, 0, 0],"
+                               " frame_b: pelvis, point_b: [1, 0, 0]}\n")
+    assert main(["fit", "--urdf", LEG, "--map", str(path), "--markers", str(walk[0] / "walk.c3d"),
+                 "--out", str(tmp_path / "r.csv")]) == 2
+    _error(capsys, "cannot all hold")
