@@ -332,7 +332,7 @@ def fit(
             raise InputError(f"{name}: expected a {kind.__name__}, got {type(value).__name__}", name)
     if isinstance(jobs, bool) or not isinstance(jobs, int | np.integer) or jobs < 1:
         raise InputError(f"jobs must be a whole number of worker processes ≥ 1, got {jobs!r}", "jobs")
-    from .plausibility import check_noise_options
+    from .uncertainty import check_noise_options
 
     check_noise_options(marker_noise, process_noise, ("marker_noise", "process_noise"))
     trial = as_trial(data, rate, labels, model.marker_names)

@@ -166,7 +166,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     from .api import fit
     from .io import read_trial
     from .pipeline import prepare_trial
-    from .plausibility import check_noise_options, implausible_warning
+    from .plausibility import implausible_warning
+    from .uncertainty import check_noise_options
 
     if args.rrd and args.view:
         raise Recon3dError("use either --rrd or --view, not both")

@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .exceptions import InputError, Recon3dError, UnitError, number
+from .exceptions import Recon3dError, UnitError
 from .io.common import UNIT_SCALE
 from .kinematics import Kinematics
 from .trial import Trial
@@ -22,9 +22,6 @@ from .trial import Trial
 LAB_LIMIT_M = 1000.0
 #: The measured marker cloud may be this much larger or smaller than the model's (subject size).
 SIZE_TOLERANCE = 2.5
-#: Plausible marker noise σ [m] (10 µm … 10 cm) and white-jerk density s [(rad or m)²/s⁵].
-MARKER_NOISE_RANGE = (1e-5, 0.1)
-PROCESS_NOISE_RANGE = (1e-6, 1e12)
 #: Simulation bounds: at most a day of motion, at most this sampling rate [Hz].
 MAX_SIMULATED_SECONDS = 86400.0
 MAX_RATE_HZ = 100_000.0
@@ -156,32 +153,6 @@ def check_weights(names: list[str], weights: np.ndarray, source: str) -> None:
             f"{w[lo]:g}); beyond {MAX_WEIGHT_RATIO:.0e} the lighter markers count for nothing "
             "(use weight 0 to leave a marker out)"
         )
-
-
-def _in_range(value: float, bounds: tuple[float, float]) -> bool:
-    return math.isfinite(value) and bounds[0] <= value <= bounds[1]
-
-
-def check_noise_options(marker_noise: float | None, process_noise: float | None,
-                        names: tuple[str, str] = ("--marker-noise", "--process-noise")) -> None:
-    """σ [m] in ``MARKER_NOISE_RANGE`` and s in ``PROCESS_NOISE_RANGE`` (None: not given), under
-    the ``names`` of the caller (the options, or the Python keywords); otherwise an ``InputError``
-    that names it and states the unit."""
-    if marker_noise is not None:
-        marker_noise = number(names[0], marker_noise)
-        if not _in_range(marker_noise, MARKER_NOISE_RANGE):
-            lo, hi = MARKER_NOISE_RANGE
-            mm = ""
-            if 1e-2 <= marker_noise <= 100:
-                mm = f" (for {marker_noise:g} mm write {marker_noise / 1000:g})"
-            raise InputError(f"{names[0]} {marker_noise:g}: σ is in metres and must lie in "
-                             f"{lo:g} … {hi:g} m{mm}", names[0])
-    if process_noise is not None:
-        process_noise = number(names[1], process_noise)
-        if not _in_range(process_noise, PROCESS_NOISE_RANGE):
-            lo, hi = PROCESS_NOISE_RANGE
-            raise InputError(f"{names[1]} {process_noise:g}: the white-jerk density is in "
-                             f"(rad or m)²/s⁵ and must lie in {lo:g} … {hi:g}", names[1])
 
 
 def _memory_bytes() -> float:

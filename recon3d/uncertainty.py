@@ -6,15 +6,48 @@ information of one frame is JᵀWJ / σ² with J the visible markers' Jacobian (
 the tangent increment of ``pin.integrate`` and W = diag(w_j). With loop closures Φ(q) = 0 the
 configuration moves only along N, an orthonormal basis of the null space of Φ_q, and the covariance
 is σ² N (Nᵀ JᵀWJ N)⁻¹ Nᵀ. This is also the Cramér–Rao bound of any unbiased per-frame estimator.
+The plausible ranges of the two noise levels a user gives (``check_noise_options``) live here too.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from .exceptions import Recon3dError
+from .exceptions import InputError, Recon3dError, number
 from .kinematics import Kinematics
 from .manifold import loop_dimension, tangent_covariance, weighted_jacobian
+
+#: Plausible marker noise σ [m] (10 µm … 10 cm) and white-jerk density s [(rad or m)²/s⁵].
+MARKER_NOISE_RANGE = (1e-5, 0.1)
+PROCESS_NOISE_RANGE = (1e-6, 1e12)
+
+
+def _in_range(value: float, bounds: tuple[float, float]) -> bool:
+    return math.isfinite(value) and bounds[0] <= value <= bounds[1]
+
+
+def check_noise_options(marker_noise: float | None, process_noise: float | None,
+                        names: tuple[str, str] = ("--marker-noise", "--process-noise")) -> None:
+    """σ [m] in ``MARKER_NOISE_RANGE`` and s in ``PROCESS_NOISE_RANGE`` (None: not given), under
+    the ``names`` of the caller (the options, or the Python keywords); otherwise an ``InputError``
+    that names it and states the unit."""
+    if marker_noise is not None:
+        marker_noise = number(names[0], marker_noise)
+        if not _in_range(marker_noise, MARKER_NOISE_RANGE):
+            lo, hi = MARKER_NOISE_RANGE
+            mm = ""
+            if 1e-2 <= marker_noise <= 100:
+                mm = f" (for {marker_noise:g} mm write {marker_noise / 1000:g})"
+            raise InputError(f"{names[0]} {marker_noise:g}: σ is in metres and must lie in "
+                             f"{lo:g} … {hi:g} m{mm}", names[0])
+    if process_noise is not None:
+        process_noise = number(names[1], process_noise)
+        if not _in_range(process_noise, PROCESS_NOISE_RANGE):
+            lo, hi = PROCESS_NOISE_RANGE
+            raise InputError(f"{names[1]} {process_noise:g}: the white-jerk density is in "
+                             f"(rad or m)²/s⁵ and must lie in {lo:g} … {hi:g}", names[1])
 
 
 def frame_covariance(kin: Kinematics, q: np.ndarray, visible: np.ndarray, weights: np.ndarray,

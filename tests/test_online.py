@@ -130,6 +130,8 @@ def test_bad_input(leg_model):
     with pytest.raises(recon3d.InputError, match="marker_noise") as err:
         recon3d.OnlineFilter(leg_model, RATE, marker_noise=-1.0, process_noise=1e3)
     assert err.value.names == ("marker_noise",)
+    with pytest.raises(recon3d.InputError, match="marker_noise 5: σ is in metres"):
+        recon3d.OnlineFilter(leg_model, RATE, marker_noise=5.0, process_noise=1e3)  # as fit does
     with pytest.raises(recon3d.InputError, match="process_noise must be a number"):
         recon3d.OnlineFilter(leg_model, RATE, marker_noise=0.002, process_noise="1e3")
     with pytest.raises(recon3d.InputError, match="expected a recon3d.Model"):

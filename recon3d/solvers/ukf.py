@@ -43,7 +43,7 @@ from ..exceptions import InputError, TrialError, number
 from ..kinematics import Kinematics, span
 from ..manifold import LoopManifold, loop_dimension, tangent_covariance
 from ..status import FrameStatus
-from ..uncertainty import frame_covariance
+from ..uncertainty import check_noise_options, frame_covariance
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
 from .motion import (
@@ -532,6 +532,7 @@ class OnlineFilter:
         self.rate = number("rate", rate, positive=True)
         self.marker_noise = number("marker_noise", marker_noise, positive=True)
         self.process_noise = number("process_noise", process_noise, positive=True)
+        check_noise_options(self.marker_noise, self.process_noise, ("marker_noise", "process_noise"))
         self.weights = self.kin.marker_map.weights
         robust = robust or RobustSettings()
         self.tracker = FrameTracker(self.kin, self.weights, settings, robust)
