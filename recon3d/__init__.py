@@ -23,6 +23,7 @@ _EXPORTS = {
     "read_trial": "io",
     "Trial": "trial",
     "MarkerMap": "markers",
+    "MarkerMatch": "preflight",
     "FrameStatus": "status",
     "GNSettings": "solvers.gauss_newton",
     "RobustSettings": "solvers.robust",
@@ -48,6 +49,7 @@ __all__ = [
     "InputError",
     "MapError",
     "MarkerMap",
+    "MarkerMatch",
     "Model",
     "ModelError",
     "NoSolution",
@@ -82,6 +84,7 @@ if TYPE_CHECKING:
     )
     from .io import read_trial
     from .markers import MarkerMap
+    from .preflight import MarkerMatch
     from .solvers.gauss_newton import GNSettings
     from .solvers.robust import RobustSettings
     from .solvers.ukf import Belief, OnlineFilter
