@@ -111,7 +111,8 @@ def _fit_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--std-out", help="CSV of tangent-space standard deviations")
     p.add_argument("--rrd", help="save a rerun recording")
     p.add_argument("--view", action="store_true", help="spawn the rerun viewer")
-    p.add_argument("--marker-noise", type=float, help="marker noise σ [m] for ukf/smooth")
+    p.add_argument("--marker-noise", type=float,
+                   help="marker noise σ [m]: the filters' and the outlier gate's (estimated if not given)")
     p.add_argument("--process-noise", type=float, help="process noise for ukf/smooth")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     _add_robust_args(p)
@@ -297,7 +298,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """``recon3d simulate``: walking-like motion of every joint → markers + noise → C3D/TRC."""
     from .io import write_c3d, write_result_csv, write_trc
     from .plausibility import check_simulation_options
-    from .synthetic import simulate, walking_motion
+    from .synthetic import close_loops, simulate, walking_motion
 
     outputs = OutputSet(_model_inputs(args), {"--out": args.out, "--truth": args.truth},
                         suffixes={"--out": (".c3d", ".trc")})
@@ -305,7 +306,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     skeleton, marker_map, kin = model.skeleton, model.marker_map, model.kinematics
     check_simulation_options(args.seconds, args.rate, args.noise_mm, args.placement_error_mm,
                              args.seed, skeleton.model.nq, len(marker_map.names))
-    Q = walking_motion(skeleton, args.seconds, args.rate, seed=args.seed)
+    # (with loop closures or couplings, each frame moved onto them: the truth satisfies Φ = 0)
+    Q = close_loops(kin, walking_motion(skeleton, args.seconds, args.rate, seed=args.seed))
     sim = simulate(kin, Q, args.rate, noise_m=args.noise_mm / 1000, gaps=args.gaps,
                    dropout=0.01 if args.gaps else 0.0,
                    placement_error_m=args.placement_error_mm / 1000, seed=args.seed)

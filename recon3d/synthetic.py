@@ -87,6 +87,29 @@ _GAIT = (
 )
 
 
+def close_loops(kin: Kinematics, Q: np.ndarray) -> np.ndarray:
+    """The configurations ``Q`` (n, nq) moved onto the model's loop closures and couplings Φ = 0
+    (Newton steps with the minimum-norm update from each, ``LoopManifold.project``); ``Q`` itself
+    without constraints.
+
+    Raises:
+        Recon3dError: a frame where the constraints do not close.
+    """
+    if kin.n_phi == 0:
+        return Q
+    from .manifold import LoopManifold, loop_dimension
+
+    space = LoopManifold(kin, loop_dimension(kin, Q[0]), 1e-10)
+    out = np.empty_like(Q)
+    for k, q in enumerate(Q):
+        out[k], ev = space.project(q)
+        if not np.max(np.abs(ev.phi)) <= 1e-9:
+            raise Recon3dError(f"the motion cannot be closed onto the model's loops at frame {k} "
+                               f"(|Φ| {np.max(np.abs(ev.phi)):.2g}); build one in Python that "
+                               "moves along them (as synthetic.crank_slider_motion does)")
+    return out
+
+
 def _gait_swing(name: str, lo: float, hi: float, rng: np.random.Generator) -> tuple[float, float, float]:
     """Mean [rad], amplitude [rad] and phase [rad] of one joint's swing, kept inside [lo, hi]."""
     low = name.lower()

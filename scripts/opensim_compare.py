@@ -2,8 +2,9 @@
 
 For gait2354 and gait2392 (the scaled models with their IK setups) and the opensim-core IK test
 (a model-generated trial): import the .osim with ``import_osim``, fit the trial's IK time range with
-Gauss–Newton, and compare every coordinate with OpenSim's result (RMS in degrees, translations in
-mm) and the per-frame marker RMS with OpenSim 4.6's. Optionally times OpenSim's IK on the same
+Gauss–Newton (plain least squares, as OpenSim: ``--robust off``), and compare every coordinate
+with OpenSim's result (RMS in degrees, translations in mm) and the per-frame marker RMS with
+OpenSim 4.6's. Optionally times OpenSim's IK on the same
 trial in another environment that has the ``opensim`` package (``--opensim-python``).
 
     python scripts/opensim_compare.py [--data ../shared/data/opensim_gait] [--json OUT.json]
@@ -115,7 +116,9 @@ def compare(name: str, data: Path, out: Path, opensim_python: str | None) -> dic
     keep = (trial.time >= lo - 1e-6) & (trial.time <= hi + 1e-6)
     trial = replace(trial, positions=trial.positions[keep], time=trial.time[keep])
     t0 = time.perf_counter()
-    fit = recon3d.fit(model, trial).result
+    # OpenSim solves plain weighted least squares: the same problem, so recon3d's robust gate is off
+    # (with it, recon3d leaves out the samples that fit worst and the coordinates differ)
+    fit = recon3d.fit(model, trial, robust=recon3d.RobustSettings(enabled=False)).result
     wall = time.perf_counter() - t0
     coordinates = {
         c: {"rms": float(np.sqrt(np.mean(d**2))), "max": float(np.abs(d).max()), "unit": unit}
@@ -204,7 +207,7 @@ def markdown(results: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--data", default=str(Path(__file__).resolve().parents[3] / "shared/data/opensim_gait")
+        "--data", default=str(Path(__file__).resolve().parents[2] / "shared/data/opensim_gait")
     )
     parser.add_argument("--json", help="write the numbers here")
     parser.add_argument("--opensim-python", help="a Python with the opensim package, to time its IK")

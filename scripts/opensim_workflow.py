@@ -283,7 +283,7 @@ def figure(results: dict, path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--data", default=str(Path(__file__).resolve().parents[3] / "shared/data/opensim_gait"))
+        "--data", default=str(Path(__file__).resolve().parents[2] / "shared/data/opensim_gait"))
     parser.add_argument("--json", help="write the numbers here")
     parser.add_argument("--figure", help="write the joint-angle figure here (PNG)")
     parser.add_argument("--calibrate-options", default="", help="more options of recon3d calibrate")

@@ -404,3 +404,23 @@ def test_cli_fit_ukf_on_a_c3d_trial(tmp_path: Path, trial_c3d: tuple[Path, Synth
     bound = np.sqrt(np.mean(constrained_crlb(kin, sim.truth, SIGMA), axis=0))
     ratio = rms(coordinate_errors(kin, Q, sim.truth)) / bound
     assert np.all(ratio <= 0.75), ratio
+
+
+def test_simulate_on_the_command_line_closes_the_loop(tmp_path: Path) -> None:
+    """``recon3d simulate`` moves its walking motion onto the loop (before, its truth left the loop
+    open by up to 0.41 m and a fit of it failed 51 frames): the truth has Φ ≈ 0 in every frame, and
+    Gauss–Newton recovers it at the noise level."""
+    urdf = str(models_dir() / "crank_slider.urdf")
+    trial, truth = tmp_path / "t.c3d", tmp_path / "truth.csv"
+    assert main(["simulate", "--urdf", urdf, "--root", "fixed", "--out", str(trial),
+                 "--truth", str(truth), "--seconds", "1", "--noise-mm", "1", "--quiet"]) == 0
+    skeleton = load_skeleton(models_dir() / "crank_slider.urdf", root="fixed")
+    kin = Kinematics(skeleton, load_marker_map(models_dir() / "crank_slider.yaml"))
+    _, _, Q = read_result_csv(truth)
+    assert max(np.abs(kin.constraint_residual(q)).max() for q in Q) < 1e-9
+    out = tmp_path / "fit.csv"
+    assert main(["fit", "--urdf", urdf, "--root", "fixed", "--markers", str(trial), "--out", str(out),
+                 "--quiet"]) == 0
+    _, _, fitted = read_result_csv(out)
+    errors = np.array([pin.difference(skeleton.model, a, b) for a, b in zip(Q, fitted, strict=True)])
+    assert np.isfinite(fitted).all() and np.sqrt(np.mean(errors**2)) < 0.01
