@@ -81,10 +81,11 @@ def run(cmd: list[str]) -> None:
 
 def fit_case(urdf: Path, map_path: Path, trial: Trial, info: dict, reference: Path) -> dict:
     """Fit ``trial`` with a model; per-frame marker RMS [mm] and every coordinate against the
-    reference .mot (over the frames it covers)."""
+    reference .mot (over the frames it covers). Plain least squares (``--robust off``), as OpenSim's
+    IK: every marker counts in every frame, so the marker RMS compares with OpenSim's."""
     model = recon3d.load_model(urdf, map=map_path)
     skeleton, marker_map = model.skeleton, model.marker_map
-    fit = recon3d.fit(model, trial).result
+    fit = recon3d.fit(model, trial, robust=recon3d.RobustSettings(enabled=False)).result
     rms = marker_rms_per_frame(fit.residuals, marker_map.weights)
     series = coordinate_series(info, skeleton.q_names, fit.q, trial.time, reference)
     return {"time": trial.time, "rms": rms, "failed": int(len(fit.failed)), "series": series,
