@@ -164,6 +164,8 @@ def _require_1dof(model: pin.Model, joint: str, where: str) -> None:
 # Largest distance [m] of a marker or constraint point from its frame: beyond it a map entry is
 # a mistake (a unit, a typo), and its squares would overflow the solver.
 OFFSET_LIMIT_M = 100.0
+# Largest coordinate-task value [rad or m]: beyond it a task is a mistake that would overflow too.
+COORDINATE_LIMIT = 100.0
 
 
 def _vector3(value: object, where: str, *names: str) -> np.ndarray:
@@ -231,8 +233,8 @@ def _coordinate_task(source: str, name: object, entry: object) -> CoordinateTask
         numbers.append(float(v))
     if numbers[1] < 0:
         raise MapError(f"{where}: negative weight {numbers[1]}", str(name))
-    if abs(numbers[0]) > OFFSET_LIMIT_M:
-        raise MapError(f"{where}: value {numbers[0]:g} is beyond ±{OFFSET_LIMIT_M:g} (rad or m)",
+    if abs(numbers[0]) > COORDINATE_LIMIT:
+        raise MapError(f"{where}: value {numbers[0]:g} is beyond ±{COORDINATE_LIMIT:g} (rad or m)",
                        str(name))
     return CoordinateTask(str(name), numbers[0], numbers[1])
 

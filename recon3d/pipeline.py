@@ -74,6 +74,11 @@ class FitResult:
         return self.kin.skeleton
 
     @property
+    def predicted(self) -> list[int]:
+        """Indices of the filters' frames without any marker (``FrameStatus.PREDICTED``)."""
+        return [k for k, s in enumerate(self.status) if s == FrameStatus.PREDICTED]
+
+    @property
     def failed(self) -> np.ndarray:
         """Indices of the frames without a solution (neither converged nor predicted)."""
         return np.array([k for k, s in enumerate(self.status)

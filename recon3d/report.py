@@ -10,7 +10,6 @@ import numpy as np
 
 from .io.atomic import atomic_path
 from .pipeline import FitResult
-from .status import FrameStatus
 
 
 def _mm(values: np.ndarray) -> float | None:
@@ -92,7 +91,7 @@ def build_report(result: FitResult) -> dict:
         "frames": n,
         "failed_frames": len(failures),
         "failures": failures,
-        "predicted_frames": [int(k) for k, s in enumerate(result.status) if s == FrameStatus.PREDICTED],
+        "predicted_frames": result.predicted,
         "marker_rms_mm": _mm(res),
         "markers": {
             name: {
@@ -195,7 +194,7 @@ def summary(result: FitResult) -> str:
 
 def _predicted_rows(result: FitResult) -> list[tuple[str, str]]:
     """A summary line for the filters' frames without any marker (``FrameStatus.PREDICTED``)."""
-    predicted = [k for k, s in enumerate(result.status) if s == FrameStatus.PREDICTED]
+    predicted = result.predicted
     if not predicted:
         return []
     return [("predicted frames", f"{len(predicted)} without any marker (the motion model's estimate, "

@@ -22,9 +22,8 @@ from ..exceptions import OutputError
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
-#: Temporary files that exist right now (removed by the signal handler).
-_LIVE: set[Path] = set()
-_TARGETS: dict[Path, Path] = {}  # live temporary → the file it will become
+#: Temporary files that exist right now (removed by the signal handler) → the file each will become.
+_LIVE: dict[Path, Path] = {}
 _KINDS = {
     stat.S_ISDIR: "a folder",
     stat.S_ISFIFO: "a FIFO",
@@ -82,30 +81,27 @@ def new_temporary(target: Path, what: str = "") -> Path:
         ) from err
     os.close(fd)
     tmp = Path(name)
-    _LIVE.add(tmp)
-    _TARGETS[tmp] = target
+    _LIVE[tmp] = target
     return tmp
 
 
 def published_name(path: Path) -> str:
     """The file name ``path`` will have: its target's for a live temporary (a writer that records
     its own file name, as TRC's header does, names the file the user asked for)."""
-    return _TARGETS.get(path, path).name
+    return _LIVE.get(path, path).name
 
 
 def discard(tmp: Path) -> None:
     """Remove a temporary file (if it still exists) and forget it."""
     tmp.unlink(missing_ok=True)
-    _LIVE.discard(tmp)
-    _TARGETS.pop(tmp, None)
+    _LIVE.pop(tmp, None)
 
 
 def publish(tmp: Path, target: Path) -> None:
     """Give ``tmp`` the usual file permissions and rename it onto ``target``."""
     os.chmod(tmp, 0o666 & ~_UMASK)
     os.replace(tmp, target)
-    _LIVE.discard(tmp)
-    _TARGETS.pop(tmp, None)
+    _LIVE.pop(tmp, None)
 
 
 @contextmanager
