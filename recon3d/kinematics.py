@@ -41,11 +41,31 @@ def span(index: np.ndarray, offset: int = 0) -> slice | np.ndarray:
     return index + offset
 
 
+def curved_joints(model: pin.Model) -> list[int]:
+    """Indices of the joints that ``pin.integrate`` moves nonlinearly (free flyers, spherical and
+    unbounded joints, …)."""
+    return [j for j, joint in enumerate(model.joints) if j and joint.shortname() not in VECTOR_JOINTS]
+
+
 def curved_coordinates(model: pin.Model) -> np.ndarray:
-    """Tangent indices of the joints that ``pin.integrate`` moves nonlinearly (free flyers, spherical
-    and unbounded joints, …): the only coordinates whose prediction needs sigma points."""
-    return np.array([i for joint in list(model.joints)[1:] if joint.shortname() not in VECTOR_JOINTS
-                     for i in range(joint.idx_v, joint.idx_v + joint.nv)], dtype=int)
+    """Tangent indices of the ``curved_joints``: the only coordinates whose prediction needs sigma
+    points."""
+    return np.array([i for j in curved_joints(model)
+                     for i in range(model.joints[j].idx_v, model.joints[j].idx_v + model.joints[j].nv)],
+                    dtype=int)
+
+
+def joint_copies(model: pin.Model, joints: list[int], copies: int) -> pin.Model:
+    """A model of ``copies`` copies of the ``joints`` of ``model``, side by side on the universe: its
+    configuration is the copies' q of those joints end to end (and its tangent their v), so one
+    ``pin.integrate`` / ``pin.difference`` on it applies the joint-wise Lie-group operation to all of
+    them at once, with the same arithmetic as on ``model``. For that alone (it has no bodies; its
+    ``pin.Data`` is never made)."""
+    out = pin.Model()
+    for k in range(copies):
+        for j in joints:
+            out.addJoint(0, model.joints[j], pin.SE3.Identity(), f"{k}:{model.names[j]}")
+    return out
 
 
 class Evaluation(NamedTuple):
@@ -115,22 +135,12 @@ class Kinematics:
         self._no_phi, self._no_phi_jacobian = np.zeros(0), np.zeros((0, self.model.nv))
         self.marker_joints = np.array(joints[: self.n_markers], dtype=int)
         self.marker_local = self._local[: self.n_markers]
-        # The markers as a product with the placements seen as (3, 4 · joints): column 4·slot + a
-        # of joint slot ``slot`` holds (s, 1)[a] of marker k (``_placement_columns``).
-        n_slots = len(self._joints)
-        self._marker_columns = np.zeros((self.n_markers, 4 * n_slots))
-        for k, (slot, s) in enumerate(zip(self._slot[: self.n_markers], self.marker_local,
-                                          strict=True)):
-            self._marker_columns[k, slot + n_slots * np.arange(4)] = (*s, 1.0)
-        self._placement_columns = (None if self._placement_rows is None else np.lib.stride_tricks.
-                                   as_strided(self._placement_rows[self._joint_index],
-                                              (3, 4, n_slots), (8, 24, 96), writeable=False))
+        # The markers' rows of it, transposed and contiguous (the right operand of a product
+        # with many configurations' placements, ``marker_positions_many``).
+        self._marker_local_columns = np.ascontiguousarray(self._homogeneous_local[: self.n_markers].T)
         # tangent indices of the curved joints; tangent and configuration indices of the others
         self.curved_v = curved_coordinates(self.model)
-        vector = [j for j in list(self.model.joints)[1:] if j.shortname() in VECTOR_JOINTS]
-        self._curved_v = span(self.curved_v)
-        self._vector_v = span(np.setdiff1d(np.arange(self.model.nv), self.curved_v))
-        self._vector_q = span([j.idx_q + i for j in vector for i in range(j.nq)])
+        self._copies: dict[int, pin.Model] = {}  # joint_copies of the whole model, by count
         self._init_couplings_and_tasks(marker_map)
 
     def _init_couplings_and_tasks(self, marker_map: MarkerMap) -> None:
@@ -185,16 +195,16 @@ class Kinematics:
         view of a (k, 3, m) array): one forward-kinematics call per configuration, the point
         transforms batched."""
         m, model, data, fk = self.n_markers, self.model, self.data, pin.forwardKinematics
-        if self._placement_columns is not None:
-            columns = self._placement_columns
-            # every configuration's placements, as (3, 4 · joints): coordinate c, column a, joint
-            T = np.empty((len(Q),) + columns.shape)
+        if self._placement_rows is not None:
+            placements = self._placement_rows[self._joint_index]
+            T = np.empty((len(Q),) + placements.shape)  # every configuration's placements
             for k, q in enumerate(Q):
                 fk(model, data, q)
-                T[k] = columns
-            # one matrix product for all configurations, (k · 3, m) seen as (k, m, 3)
-            points = T.reshape(3 * len(Q), -1) @ self._marker_columns.T
-            return points.reshape(len(Q), 3, m).transpose(0, 2, 1)
+                T[k] = placements
+            # rows (configuration, coordinate c), columns (joint slot, rotation column or
+            # translation a): one matrix product for all configurations, (k · 3, m) seen as (k, m, 3)
+            X = T.reshape(len(Q), -1, 3).transpose(0, 2, 1).reshape(3 * len(Q), -1)
+            return (X @ self._marker_local_columns).reshape(len(Q), 3, m).transpose(0, 2, 1)
         T = np.empty((len(Q), len(self._joints), 4, 4))
         for k, q in enumerate(Q):
             pin.forwardKinematics(self.model, self.data, q)
@@ -254,22 +264,22 @@ class Kinematics:
             phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
 
-    def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray,
-                                curved_rows: list[int] | None = None) -> np.ndarray:
+    def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
-        ``deltas`` (p, nv), shape (1 + p, m, 3): one forward-kinematics call per configuration
-        (``marker_positions_many``); ``pin.integrate`` only for the δ that move a joint other than
-        the ``VECTOR_JOINTS`` (q + δ for the others): the rows ``curved_rows`` (any superset of
-        them; None: found from ``deltas``)."""
-        Q = np.empty((len(deltas) + 1, len(q)))
-        Q[:] = q
-        Q[1:, self._vector_q] += deltas[:, self._vector_v]
-        integrate, model = pin.integrate, self.model
-        if curved_rows is None:
-            curved_rows = np.flatnonzero(deltas[:, self._curved_v].any(axis=1)).tolist()
-        for i in curved_rows:
-            Q[i + 1] = integrate(model, q, deltas[i])
-        return self.marker_positions_many(Q)
+        ``deltas`` (p, nv), shape (1 + p, m, 3): one ``pin.integrate`` for all of them (on
+        ``joint_copies`` of the model), one forward-kinematics call per configuration
+        (``marker_positions_many``)."""
+        p = len(deltas) + 1
+        copies = self._copies.get(p)
+        if copies is None:
+            copies = self._copies[p] = joint_copies(self.model, list(range(1, self.model.njoints)), p)
+        start = np.empty((p, self.model.nq))
+        start[:] = q
+        steps = np.empty((p, self.model.nv))
+        steps[0] = 0.0
+        steps[1:] = deltas
+        return self.marker_positions_many(
+            pin.integrate(copies, start.ravel(), steps.ravel()).reshape(p, -1))
 
 
 def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:

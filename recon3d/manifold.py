@@ -176,13 +176,12 @@ class LoopManifold:
         """other ⊖ q: the tangent vector (nv,) at ``q`` with q ⊕ (other ⊖ q) = other (``pin.difference``)."""
         return pin.difference(self.model, q, other)
 
-    def markers_around(self, q: np.ndarray, deltas: np.ndarray,
-                       curved_rows: list[int] | None = None) -> np.ndarray:
+    def markers_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
         """Model marker positions [m] at q and at q ⊕ δ for every row δ of ``deltas``: one
         kinematics evaluation per configuration (the projection's last one with loops),
-        shape (1 + p, m, 3); ``curved_rows``: see ``Kinematics.marker_positions_around``."""
+        shape (1 + p, m, 3)."""
         if not self.loops:
-            return self.kin.marker_positions_around(q, deltas, curved_rows)
+            return self.kin.marker_positions_around(q, deltas)
         evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas]
         return np.array([ev.markers for ev in evaluations])
 

@@ -8,7 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from recon3d.kinematics import Kinematics
+from recon3d.kinematics import Kinematics, curved_coordinates, curved_joints, joint_copies
 from recon3d.markers import MarkerMap, MarkerSpec, PointConstraint
 from recon3d.model import Skeleton
 
@@ -98,3 +98,41 @@ def test_marker_at_frame_origin_follows_frame_placement(leg) -> None:
         [data.oMf[model.getFrameId(m.frame)].act(m.position) for m in marker_map.markers]
     )
     np.testing.assert_allclose(kin.marker_positions(q), expected, atol=1e-14)
+
+
+def test_joint_copies_do_the_lie_group_arithmetic_of_each_point(mixed: Kinematics) -> None:
+    """One pin.integrate / pin.difference on copies of the free flyer, spherical, unbounded and
+    prismatic joints equals the same operation point by point on the model."""
+    model = mixed.model
+    rng = np.random.default_rng(5)
+    Q = np.array([pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+                  for _ in range(4)])
+    V = rng.normal(0.0, 0.7, (4, model.nv))
+    copies = joint_copies(model, list(range(1, model.njoints)), 4)
+    moved = pin.integrate(copies, Q.ravel(), V.ravel()).reshape(4, -1)
+    np.testing.assert_allclose(moved, [pin.integrate(model, q, v) for q, v in zip(Q, V, strict=True)],
+                               atol=1e-15)
+    back = pin.difference(copies, Q.ravel(), moved.ravel()).reshape(4, -1)
+    np.testing.assert_allclose(back, V, atol=1e-12)
+    # a subset of joints: the curved ones, their coordinates end to end
+    curved = curved_joints(model)
+    assert [model.joints[j].shortname() for j in curved] == [
+        "JointModelFreeFlyer", "JointModelSpherical", "JointModelRUBZ"]
+    q_index = np.concatenate([np.arange(model.joints[j].idx_q, model.joints[j].idx_q
+                                        + model.joints[j].nq) for j in curved])
+    v_index = curved_coordinates(model)
+    sub = joint_copies(model, curved, 4)
+    np.testing.assert_allclose(
+        pin.integrate(sub, Q[:, q_index].ravel(), V[:, v_index].ravel()).reshape(4, -1),
+        moved[:, q_index], atol=1e-15)
+
+
+def test_markers_around_a_configuration(mixed: Kinematics) -> None:
+    """Markers at q ⊕ δ for many δ at once equal the markers at each configuration."""
+    model = mixed.model
+    rng = np.random.default_rng(6)
+    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+    deltas = rng.normal(0.0, 0.5, (7, model.nv))
+    expected = [mixed.marker_positions(q)] + [mixed.marker_positions(pin.integrate(model, q, d))
+                                              for d in deltas]
+    np.testing.assert_allclose(mixed.marker_positions_around(q, deltas), expected, atol=1e-14)

@@ -8,6 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from recon3d.kinematics import joint_copies
 from recon3d.solvers import motion
 from recon3d.solvers.motion import JERK_COVARIANCE, parabola, process_covariance, transition_rows
 from recon3d.solvers.unscented import (
@@ -91,18 +92,20 @@ def test_manifold_mean_on_a_vector_space_and_on_a_rotation():
     model = pin.Model()
     model.addJoint(0, pin.JointModelTranslation(), pin.SE3.Identity(), "t")
     rng = np.random.default_rng(4)
-    points = list(rng.standard_normal((5, 3)))
+    points = rng.standard_normal((5, 3))
     weights = np.array([0.4, 0.3, 0.1, 0.1, 0.1])
-    mean, dev = manifold_mean(model, points, weights)
-    np.testing.assert_allclose(mean, weights @ np.array(points), atol=1e-12)
+    mean, dev = manifold_mean(joint_copies(model, [1], 5), model, points, weights)
+    np.testing.assert_allclose(mean, weights @ points, atol=1e-12)
     np.testing.assert_allclose(weights @ dev, 0.0, atol=1e-12)
     sphere = pin.Model()
     sphere.addJoint(0, pin.JointModelSpherical(), pin.SE3.Identity(), "s")
     centre = pin.integrate(sphere, pin.neutral(sphere), np.array([0.4, -0.2, 0.9]))
     offsets = [np.array([0.3, 0, 0]), np.array([-0.3, 0, 0])]
-    rotations = [pin.integrate(sphere, centre, o) for o in offsets]
-    mean, _ = manifold_mean(sphere, rotations, np.array([0.5, 0.5]))
+    rotations = np.array([pin.integrate(sphere, centre, o) for o in offsets])
+    mean, dev = manifold_mean(joint_copies(sphere, [1], 2), sphere, rotations, np.array([0.5, 0.5]))
     np.testing.assert_allclose(pin.difference(sphere, centre, mean), 0.0, atol=1e-9)
+    # the batched deviations are the points' own pin.difference from the mean
+    np.testing.assert_allclose(dev, [pin.difference(sphere, mean, r) for r in rotations], atol=1e-12)
 
 
 def test_chi2_quantiles():

@@ -40,13 +40,14 @@ import numpy as np
 import pinocchio as pin
 
 from ..exceptions import InputError, TrialError, number
-from ..kinematics import Kinematics, span
+from ..kinematics import Kinematics, curved_joints, joint_copies, span
 from ..manifold import LoopManifold, loop_dimension, tangent_covariance
 from ..status import FrameStatus
 from ..uncertainty import check_noise_options, frame_covariance
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
 from .motion import (
+    DENSE_TRANSITION,
     parabola,
     plus_minus,
     process_covariance,
@@ -144,15 +145,24 @@ class ManifoldUKF:
         self._curved_rows[np.arange(c), curved] = 1.0
         self._curved_rows[c + np.arange(c), dimension + curved] = 1.0
         self._curved_rows[c + np.arange(c), 2 * dimension + curved] = 0.5
-        # SPREAD × the curved columns of the local basis, for the q step and the drift's step
-        # (``_spread_along``), when the basis is constant (no loops); which points move q
-        self._along = None if self.space.loops else self._spread_along(self.space.identity)
-        self._moves_q = [bool(i % (2 * c) < c) for i in range(4 * c)]
+        self._curved_columns = np.ascontiguousarray(self._curved_rows.T)  # Tᵀ
+        # Fᵀ (3d, 3d) without rotation for products from the right, on small models (``motion``)
+        self._transition_columns = (np.ascontiguousarray(transition_rows(np.eye(3 * dimension)).T)
+                                    if dimension <= DENSE_TRANSITION and not self.space.loops
+                                    else None)
+        self._moves_q = [bool(i % (2 * c) < c) for i in range(4 * c)]  # (with loops) which points move q
+        self._update_weights = np.r_[1.0 - 2.0 * dimension * POINT_WEIGHT,
+                                     np.full(2 * dimension, POINT_WEIGHT)]
         self._mean_weights = np.r_[1.0 - 2.0 * c / 3.0, np.full(4 * c, POINT_WEIGHT)]
-        # The update's points that move a curved joint: row i of SPREAD Lᵀ (L lower triangular)
-        # moves coordinates i … d − 1, so the points of rows up to the last curved coordinate.
-        last = int(curved[-1]) if c else -1
-        self._curved_points = [i for i in range(2 * dimension) if i % dimension <= last]
+        # The points' Lie-group arithmetic, batched: without loops on the curved joints alone (the
+        # others move linearly, alike at every point), with loops on the whole configuration.
+        model = self.model
+        joints = list(range(1, model.njoints)) if self.space.loops else curved_joints(model)
+        self._point_model = model if self.space.loops else joint_copies(model, joints, 1)
+        self._point_copies = joint_copies(model, joints, 4 * c + 1) if c else None
+        self._point_steps = np.vstack([np.zeros(2 * c), plus_minus(SPREAD * np.eye(2 * c))])
+        self._curved_q = span([model.joints[j].idx_q + i for j in joints
+                               for i in range(model.joints[j].nq)])
 
     def _spread_along(self, basis: np.ndarray) -> np.ndarray:
         """[[A, 0], [0, A]] (2c, 2 nv), A = SPREAD × the curved columns of ``basis``, transposed: the
@@ -215,22 +225,34 @@ class ManifoldUKF:
         c = len(self.curved)
         if c:
             TP = self._curved_rows @ P  # T P (2c, 3d)
-            chol = cholesky(TP @ self._curved_rows.T)
+            chol = cholesky(TP @ self._curved_columns)
             G = solve_lower(chol, TP)  # L⁻¹ T P: the state per unit of whitened y, transposed
-            # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points),
-            # as [the step of q | the drift's step] in tangent coordinates (only the first c
-            # columns of L move q)
-            along = self._along if self._along is not None else self._spread_along(est.basis)
-            steps = plus_minus(chol.T @ along)  # (4c, 2 nv)
-            nv = self._nv
-            moves, drifts = steps[:, :nv], steps[:, nv:]
-            drifts += drift
-            # One projection per point (after both steps) keeps it on the loops.
-            move, integrate, model, q = space.move, pin.integrate, self.model, est.q
-            points = [move(q, drift)] + [
-                move(integrate(model, q, step), shifted) if moving else move(q, shifted)
-                for moving, step, shifted in zip(self._moves_q, moves, drifts, strict=True)]
-            mean, dev = manifold_mean(model, points, self._mean_weights)
+            if space.loops:
+                # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points),
+                # as [the step of q | the drift's step] in tangent coordinates (only the first c
+                # columns of L move q); one projection per point (after both steps)
+                steps = plus_minus(chol.T @ self._spread_along(est.basis))  # (4c, 2 nv)
+                nv, move, q = self._nv, space.move, est.q
+                drifts = steps[:, nv:] + drift
+                points = np.array([move(q, drift)] + [
+                    move(pin.integrate(self.model, q, step), shifted) if moving else move(q, shifted)
+                    for moving, step, shifted in zip(self._moves_q, steps[:, :nv], drifts,
+                                                     strict=True)])
+            else:
+                # the same steps on the curved joints alone (the basis is the identity): the q
+                # step and the drift's step of point i are SPREAD Lᵀ[i] split in halves
+                steps = self._point_steps @ chol.T  # (4c + 1, 2c): 0, then SPREAD Lᵀ, −SPREAD Lᵀ
+                copies = self._point_copies
+                start = np.empty((4 * c + 1, copies.nq // (4 * c + 1)))
+                start[:] = est.q[self._curved_q]
+                moved = pin.integrate(copies, start.ravel(), steps[:, :c].ravel())
+                points = pin.integrate(copies, moved, (steps[:, c:] + drift[curved]).ravel()
+                                       ).reshape(start.shape)
+            mean, dev = manifold_mean(self._point_copies, self._point_model, points,
+                                      self._mean_weights)
+            if not space.loops:
+                mean_c, mean = mean, space.move(est.q, drift)
+                mean[self._curved_q] = mean_c
         else:
             mean = space.move(est.q, drift)
         mean, ev = space.project(mean)
@@ -242,16 +264,18 @@ class ManifoldUKF:
             rotation = basis.T @ est.basis  # the old local rate coordinates in the new basis
             rates = rates @ basis @ basis.T
         FP = transition_rows(P, rotation)
-        cov = transition_rows(FP.T, rotation)
+        dense = self._transition_columns
+        cov = FP @ dense if dense is not None else transition_rows(FP.T, rotation)
         cross = FP.T  # Cov(x_k, x_k+1) = P Fᵀ
         if c:
-            local = dev @ basis[:, curved] if space.loops else dev[:, curved]
+            local = dev @ basis[:, curved] if space.loops else dev
             # Deviations about the central point keep the covariance positive (its weight is < 0).
             Dq = local[1:] - local[0]  # (4c, c)
             # Cov(η⁺_c, x_k) = Σ w Dq_i X_iᵀ with X = SPREAD [Gᵀ, −Gᵀ]: a difference of halves
             Dw = (POINT_WEIGHT * SPREAD) * (Dq[: 2 * c] - Dq[2 * c :])
             with_previous = Dw.T @ G  # (c, 3d)
-            block = transition_rows(with_previous.T, rotation).T
+            block = (with_previous @ dense if dense is not None
+                     else transition_rows(with_previous.T, rotation).T)  # (F Cov(x_k, η⁺_c))ᵀ
             block[:, curved] = POINT_WEIGHT * Dq.T @ Dq
             cov[curved] = block
             cov[:, curved] = block.T
@@ -285,7 +309,7 @@ class ManifoldUKF:
         chol = cholesky(P[:d, :d])
         dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
         # measurement rows coordinate-major: x of every visible marker, then y, then z
-        Z = space.markers_around(pred.q, plus_minus(dq), self._curved_points).transpose(0, 2, 1)
+        Z = space.markers_around(pred.q, plus_minus(dq)).transpose(0, 2, 1)
         if visible.all():  # the common case: no copies
             Z, measured, precision = Z.reshape(2 * d + 1, -1), z.T.ravel(), self._precision_rows
         else:
@@ -303,7 +327,7 @@ class ManifoldUKF:
             second *= second
             if (second @ precision).max() > 4.0 * CURVATURE_LIMIT:
                 return (*self.gn_update(pred, gn), [])
-        innovation = measured - (Z[0] + POINT_WEIGHT * dZ.sum(axis=0))
+        innovation = measured - self._update_weights @ Z  # (the points' weighted mean)
         gated: list[tuple[int, float, float]] = []
         if self.gate_threshold is not None:
             keep, gated = self._gate(dZ, innovation, precision, visible)

@@ -83,24 +83,34 @@ def kalman(
 
 
 @functools.cache
+def _identity(n: int, scale: float = 1.0) -> np.ndarray:
+    """``scale`` I (n, n), read only."""
+    out = scale * np.eye(n)
+    out.flags.writeable = False
+    return out
+
+
+@functools.cache
 def _point_differences(k: int) -> np.ndarray:
     """√w SPREAD [I; −I] (2k, k): the sigma points' steps per unit of the whitened coordinates."""
     return math.sqrt(POINT_WEIGHT) * SPREAD * np.vstack([np.eye(k), -np.eye(k)])
 
 
 class RowNoise(NamedTuple):
-    """Independent noise of measurement rows: ``precision`` 1/σ² (rows,), ``root`` 1/σ (rows,)
-    and ``log_precision`` Σ log(1/σ²) (``of`` makes one; a filter keeps the one of a complete
-    frame)."""
+    """Independent noise of measurement rows: ``precision`` 1/σ² (rows,), ``root`` 1/σ (rows,),
+    ``point_root`` √w/σ (rows,: w = POINT_WEIGHT) and ``log_precision`` Σ log(1/σ²) (``of`` makes
+    one; a filter keeps the one of a complete frame)."""
 
     precision: np.ndarray
     root: np.ndarray
+    point_root: np.ndarray
     log_precision: float
 
     @classmethod
     def of(cls, precision: np.ndarray) -> RowNoise:
         """The noise of rows with inverse variances ``precision``."""
-        return cls(precision, np.sqrt(precision), float(np.log(precision).sum()))
+        root = np.sqrt(precision)
+        return cls(precision, root, math.sqrt(POINT_WEIGHT) * root, float(np.log(precision).sum()))
 
 
 def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray,
@@ -127,22 +137,18 @@ def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray
     size 2k, whatever the number of rows.
     """
     k = len(chol)
-    root = noise.root
     E = np.empty((2 * k + 1, len(innovation)))
-    np.multiply(deviations, root, out=E[:-1])
-    np.multiply(innovation, root, out=E[-1])
-    B = E @ E.T  # [[ΔZ̃ ΔZ̃ᵀ, ΔZ̃ ν̃], [·, ν̃ᵀ ν̃]], ΔZ̃ = ΔZ R^-½, ν̃ = R^-½ ν
-    C = POINT_WEIGHT * B[:-1, :-1]
-    C.ravel()[:: 2 * k + 1] += 1.0  # I + Y Yᵀ
-    chol_c = cholesky(C, clean=False)
+    np.multiply(deviations, noise.point_root, out=E[:-1])
+    np.multiply(innovation, noise.root, out=E[-1])
+    B = E @ E.T  # [[Y Yᵀ, Y ν̃], [·, ν̃ᵀ ν̃]], ν̃ = R^-½ ν
+    chol_c = cholesky(B[:-1, :-1] + _identity(2 * k), clean=False)  # of C = I + Y Yᵀ
     rhs = np.empty((2 * k, k + 1))
     rhs[:, :k] = _point_differences(k)
-    rhs[:, k] = math.sqrt(POINT_WEIGHT) * B[:-1, -1]  # Y ν̃
+    rhs[:, k] = B[:-1, -1]  # Y ν̃
     W = solve_lower(chol_c, rhs)
     M = W.T @ W  # [[D C⁻¹ Dᵀ, D C⁻¹ Y ν̃], [·, ν̃ᵀ Yᵀ C⁻¹ Y ν̃]], D = _point_differences(k)ᵀ
     # the measurement's information in the whitened coordinates: D Dᵀ − D C⁻¹ Dᵀ, D Dᵀ = 2w SPREAD² I
-    information = -M[:k, :k]
-    information.ravel()[:: k + 1] += 2.0 * POINT_WEIGHT * SPREAD**2
+    information = _identity(k, 2.0 * POINT_WEIGHT * SPREAD**2) - M[:k, :k]
     left = solve_lower(chol, cov[:k]).T  # cov[:, :k] L⁻ᵀ
     log_det = 2.0 * float(np.log(chol_c.diagonal()).sum()) - noise.log_precision
     return (left @ M[:k, k], cov - (left @ information) @ left.T, float(B[-1, -1] - M[k, k]),
@@ -150,15 +156,21 @@ def sigma_point_update(cov: np.ndarray, chol: np.ndarray, deviations: np.ndarray
 
 
 def manifold_mean(
-    model: pin.Model, points: list[np.ndarray], weights: np.ndarray
+    copies: pin.Model, single: pin.Model, points: np.ndarray, weights: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted mean of configurations, iterated from the first point: q̄ ← q̄ ⊕ Σ w_i (q_i ⊖ q̄).
-    Returns it and the points' tangent deviations from it (p, nv)."""
+    """Weighted mean of configurations ``points`` (p, nq) of the model ``single``, iterated from the
+    first point: q̄ ← q̄ ⊕ Σ w_i (q_i ⊖ q̄), one ``pin.difference`` for all points on ``copies``, p
+    copies of ``single`` (``kinematics.joint_copies``). Returns it and the points' tangent
+    deviations from it (p, nv)."""
+    p = len(points)
+    flat = points.ravel()
     mean = points[0]
+    tiled = np.empty_like(points)
     for _ in range(MEAN_ITERATIONS):
-        dev = np.array([pin.difference(model, mean, p) for p in points])
+        tiled[:] = mean
+        dev = pin.difference(copies, tiled.ravel(), flat).reshape(p, -1)
         step = weights @ dev
-        mean = pin.integrate(model, mean, step)
+        mean = pin.integrate(single, mean, step)
         dev -= step
         if abs(step).max() <= MEAN_TOLERANCE * abs(dev).max():
             break
