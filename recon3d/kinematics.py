@@ -264,20 +264,16 @@ class Kinematics:
             phi, phi_jac = np.concatenate([phi, c_phi]), np.vstack([phi_jac, c_jac])
         return Evaluation(r[:m], jac[:m], phi, phi_jac)
 
-    def marker_positions_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-        """Model marker positions [m] at ``q`` and at ``pin.integrate(q, δ)`` for every row δ of
-        ``deltas`` (p, nv), shape (1 + p, m, 3): one ``pin.integrate`` for all of them (on
-        ``joint_copies`` of the model), one forward-kinematics call per configuration
-        (``marker_positions_many``)."""
-        p = len(deltas) + 1
+    def marker_positions_at(self, q: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] at ``pin.integrate(q, δ)`` for every row δ of ``steps``
+        (p, nv), shape (p, m, 3): one ``pin.integrate`` for all of them (on ``joint_copies`` of the
+        model), one forward-kinematics call per configuration (``marker_positions_many``)."""
+        p = len(steps)
         copies = self._copies.get(p)
         if copies is None:
             copies = self._copies[p] = joint_copies(self.model, list(range(1, self.model.njoints)), p)
         start = np.empty((p, self.model.nq))
         start[:] = q
-        steps = np.empty((p, self.model.nv))
-        steps[0] = 0.0
-        steps[1:] = deltas
         return self.marker_positions_many(
             pin.integrate(copies, start.ravel(), steps.ravel()).reshape(p, -1))
 

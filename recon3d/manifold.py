@@ -176,14 +176,12 @@ class LoopManifold:
         """other ⊖ q: the tangent vector (nv,) at ``q`` with q ⊕ (other ⊖ q) = other (``pin.difference``)."""
         return pin.difference(self.model, q, other)
 
-    def markers_around(self, q: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-        """Model marker positions [m] at q and at q ⊕ δ for every row δ of ``deltas``: one
-        kinematics evaluation per configuration (the projection's last one with loops),
-        shape (1 + p, m, 3)."""
+    def markers_at(self, q: np.ndarray, steps: np.ndarray) -> np.ndarray:
+        """Model marker positions [m] at q ⊕ δ for every row δ of ``steps`` (p, nv): one kinematics
+        evaluation per configuration (the projection's last one with loops), shape (p, m, 3)."""
         if not self.loops:
-            return self.kin.marker_positions_around(q, deltas)
-        evaluations = [self.project(q)[1]] + [self.retract(q, delta)[1] for delta in deltas]
-        return np.array([ev.markers for ev in evaluations])
+            return self.kin.marker_positions_at(q, steps)
+        return np.array([self.retract(q, delta)[1].markers for delta in steps])
 
     def basis(self, ev: Evaluation | None, reference: np.ndarray | None = None) -> np.ndarray:
         """Local basis (nv, d) at the configuration of ``ev``, rotated to be closest to

@@ -127,12 +127,11 @@ def test_joint_copies_do_the_lie_group_arithmetic_of_each_point(mixed: Kinematic
         moved[:, q_index], atol=1e-15)
 
 
-def test_markers_around_a_configuration(mixed: Kinematics) -> None:
+def test_markers_at_many_steps(mixed: Kinematics) -> None:
     """Markers at q ⊕ δ for many δ at once equal the markers at each configuration."""
     model = mixed.model
     rng = np.random.default_rng(6)
     q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
-    deltas = rng.normal(0.0, 0.5, (7, model.nv))
-    expected = [mixed.marker_positions(q)] + [mixed.marker_positions(pin.integrate(model, q, d))
-                                              for d in deltas]
-    np.testing.assert_allclose(mixed.marker_positions_around(q, deltas), expected, atol=1e-14)
+    steps = np.vstack([np.zeros(model.nv), rng.normal(0.0, 0.5, (7, model.nv))])
+    expected = [mixed.marker_positions(pin.integrate(model, q, d)) for d in steps]
+    np.testing.assert_allclose(mixed.marker_positions_at(q, steps), expected, atol=1e-14)

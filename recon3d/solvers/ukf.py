@@ -19,7 +19,7 @@ flyer, spherical joints, every coordinate with loops): the linear rows get exact
 points are drawn only for the 2c curved coordinates the next configuration depends on (4c + 1
 points), mapped with ``pin.integrate`` and averaged with the iterated mean. The markers depend on q
 only, so the update draws 2d + 1 configurations from the q block alone, one forward kinematics
-each (``Kinematics.marker_positions_around``); their statistical linearisation gives the
+each (``Kinematics.marker_positions_at``); their statistical linearisation gives the
 state–measurement cross-covariance.
 
 No settling period: the filter starts from the parabola through the last three Gauss–Newton frames,
@@ -79,6 +79,9 @@ CURVATURE_LIMIT = 1.0
 RESTART_GAP_SECONDS = 0.5
 # Steps of up to this many frames count as uniform when starting (a parabola on equal spacing).
 UNIFORM_STEP = 1e-6
+# One frame of the rates (ν, α) (2, nv): the step of q, and the next rates.
+_DRIFT = np.array([1.0, 0.5])
+_RATES = np.array([[1.0, 1.0], [0.0, 1.0]])
 
 
 @dataclass
@@ -133,6 +136,10 @@ class ManifoldUKF:
         # per measurement row, coordinate-major (x of every marker, then y, then z)
         self._precision_rows = 1.0 / np.tile(self._variance, 3)
         self._complete_noise = RowNoise.of(self._precision_rows)  # a frame with every marker
+        # its rows' precisions summed per marker by a product: |ν_i|² / σ_i² = (ν ∘ ν) @ this
+        m = kin.n_markers
+        self._marker_sums = np.zeros((3 * m, m))
+        self._marker_sums[np.arange(3 * m), np.tile(np.arange(m), 3)] = self._precision_rows
         self.gate_threshold = None if outlier_sigma is None else outlier_sigma**2
         self.max_gated = max(2, kin.n_markers // 4)
         # Local q coordinates the motion moves nonlinearly (all of them on loops) and the weights of
@@ -151,6 +158,7 @@ class ManifoldUKF:
                                     if dimension <= DENSE_TRANSITION and not self.space.loops
                                     else None)
         self._moves_q = [bool(i % (2 * c) < c) for i in range(4 * c)]  # (with loops) which points move q
+        self._update_steps = np.vstack([np.zeros(dimension), plus_minus(SPREAD * np.eye(dimension))])
         self._update_weights = np.r_[1.0 - 2.0 * dimension * POINT_WEIGHT,
                                      np.full(2 * dimension, POINT_WEIGHT)]
         self._mean_weights = np.r_[1.0 - 2.0 * c / 3.0, np.full(4 * c, POINT_WEIGHT)]
@@ -220,8 +228,7 @@ class ManifoldUKF:
         manifold; every linear row of x⁺ = F x gets its exact moments, its covariance with the curved
         rows through the points."""
         space, P, curved = self.space, est.cov, self._curved_index
-        nu, alpha = est.rates
-        drift = nu + 0.5 * alpha
+        drift = _DRIFT @ est.rates  # ν + ½α: the step of q
         c = len(self.curved)
         if c:
             TP = self._curved_rows @ P  # T P (2c, 3d)
@@ -257,8 +264,7 @@ class ManifoldUKF:
             mean = space.move(est.q, drift)
         mean, ev = space.project(mean)
         basis = space.basis(ev, est.basis)
-        rates = est.rates.copy()
-        rates[0] += alpha
+        rates = _RATES @ est.rates  # (ν + α, α)
         rotation = None
         if space.loops:
             rotation = basis.T @ est.basis  # the old local rate coordinates in the new basis
@@ -307,9 +313,10 @@ class ManifoldUKF:
         measurement instead (``gn_update``)."""
         d, space, P = self.d, self.space, pred.cov
         chol = cholesky(P[:d, :d])
-        dq = SPREAD * (chol.T if not space.loops else chol.T @ pred.basis.T)  # one row per point
+        # the points' tangent steps, one row each: 0, then ±SPREAD Lᵀ
+        steps = self._update_steps @ (chol.T if not space.loops else chol.T @ pred.basis.T)
         # measurement rows coordinate-major: x of every visible marker, then y, then z
-        Z = space.markers_around(pred.q, plus_minus(dq)).transpose(0, 2, 1)
+        Z = space.markers_at(pred.q, steps).transpose(0, 2, 1)
         if visible.all():  # the common case: no copies
             Z, measured, precision = Z.reshape(2 * d + 1, -1), z.T.ravel(), self._precision_rows
         else:
@@ -317,8 +324,7 @@ class ManifoldUKF:
             precision = self._precision_rows.reshape(3, -1)[:, visible].ravel()
         if self.kin.n_tasks:  # coordinate tasks: q of 1-dof joints measured with variance σ²/w
             q_index, values, weights = self.kin.task_targets
-            steps = np.vstack([np.zeros(len(values)), dq[:, self.kin.task_v], -dq[:, self.kin.task_v]])
-            Z = np.hstack([Z, pred.q[q_index] + steps])
+            Z = np.hstack([Z, pred.q[q_index] + steps[:, self.kin.task_v]])
             precision = np.r_[precision, weights / self.sigma**2]
             measured = np.r_[measured, values]
         dZ = Z[1:] - Z[0]
@@ -349,12 +355,15 @@ class ManifoldUKF:
         or more than ``max_gated`` markers above it, when the frame as a whole is implausible and
         the restart test decides) and the markers kept out."""
         m = int(np.count_nonzero(visible))  # the marker rows come first; task rows are never gated
-        nu = innovation[: 3 * m].reshape(3, m)
         # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
-        bound = nu * nu
-        bound *= precision[: 3 * m].reshape(3, m)
-        if bound.sum(axis=0).max() <= self.gate_threshold:
+        if precision is self._precision_rows:  # a complete frame: its rows' sums kept
+            per_marker = self._marker_sums
+        else:
+            per_marker = np.zeros((len(precision), m))
+            per_marker[np.arange(3 * m), np.tile(np.arange(m), 3)] = precision[: 3 * m]
+        if (innovation * innovation @ per_marker).max() <= self.gate_threshold:
             return None, []
+        nu = innovation[: 3 * m].reshape(3, m)
         variance = self._variance[visible]
         markers = np.flatnonzero(visible)
         D = deviations[:, : 3 * m].reshape(-1, 3, m)
