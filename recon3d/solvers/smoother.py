@@ -54,7 +54,7 @@ import pinocchio as pin
 from ..kinematics import span
 from ..manifold import tangent_std
 from .motion import DENSE_TRANSITION
-from .unscented import cho_inverse, cho_solve, cholesky, solve_lower
+from .unscented import cho_inverse, cho_solve, cholesky
 
 
 class Retraction(Protocol):
@@ -250,7 +250,7 @@ class CovarianceChain:
         if loops:
             track.basis_next[p] = link.prediction.basis
         if self.c:
-            track.curved_gain[p] = self.curved_gain(*link.curved)
+            track.curved_gain[p] = link.curved
         track.curved_cov[p] = _entries(prior, self._curved_q)
 
     @staticmethod
@@ -266,13 +266,6 @@ class CovarianceChain:
         """T X: the rows (η_c, r η_ν,c + ½r² η_α,c) of X (3d, …)."""
         drift = X[self._nu] * steps + X[self._alpha] * (0.5 * steps * steps)
         return np.concatenate([X[self._q], drift])
-
-    @staticmethod
-    def curved_gain(chol: np.ndarray, weighted: np.ndarray) -> np.ndarray:
-        """A (c, 2c) with cross[:, curved] = P Tᵀ Aᵀ, from the prediction's factors
-        (``ukf.CurvedFactors``): Aᵀ = (T P Tᵀ)⁻¹ T cross[:, curved] = L⁻ᵀ ``weighted``, since
-        T P Tᵀ = L Lᵀ and T cross[:, curved] = L ``weighted``."""
-        return solve_lower(chol, weighted, transpose=True).T
 
     def _unpack(self, track: ForwardTrack, r: int) -> np.ndarray:
         return track.posterior_q[r].take(self._from_upper)

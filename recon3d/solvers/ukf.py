@@ -201,23 +201,24 @@ class ManifoldUKF:
         return Estimate(q0, rates, basis, cov)
 
     def predict(self, est: Estimate, process: np.ndarray, steps: float = 1.0
-                ) -> tuple[Estimate, np.ndarray, CurvedFactors | None]:
+                ) -> tuple[Estimate, np.ndarray, np.ndarray | None]:
         """Unscented prediction ``steps`` frames ahead; returns it, the cross-covariance (3d, 3d)
-        of this frame's and the next frame's local coordinates, and the factors of the curved
-        rows' linearisation (None without curved coordinates). ``process``: one frame's Cov(w)."""
+        of this frame's and the next frame's local coordinates, and the curved rows' statistical
+        linearisation η⁺_c ≈ A y + const, A (c, 2c) for y = (η_c, r η_ν,c + ½r² η_α,c) (None
+        without curved coordinates). ``process``: one frame's Cov(w)."""
         if abs(steps - 1.0) < UNIFORM_STEP:
             return self._predict_frame(est, process)
         r, scale = rate_scale(steps, self.d)
         outer = np.outer(scale, scale)
-        pred, cross, factors = self._predict_frame(
+        pred, cross, gain = self._predict_frame(
             Estimate(est.q, est.rates * r, est.basis, est.cov * outer), process * steps**5
         )
-        # (the factors hold for any step: T_r = T S and the curved columns are unscaled)
+        # (A holds for any step: T_r = T S and the curved columns are unscaled)
         return (Estimate(pred.q, pred.rates / r, pred.basis, pred.cov / outer), cross / outer,
-                factors)
+                gain)
 
     def _predict_frame(self, est: Estimate, process: np.ndarray
-                       ) -> tuple[Estimate, np.ndarray, CurvedFactors | None]:
+                       ) -> tuple[Estimate, np.ndarray, np.ndarray | None]:
         """One frame of prediction.
 
         The motion is linear in the local coordinates x = (η, η_ν, η_α) except where ``pin.integrate``
@@ -232,8 +233,7 @@ class ManifoldUKF:
         c = len(self.curved)
         if c:
             TP = self._curved_rows @ P  # T P (2c, 3d)
-            chol = cholesky(TP @ self._curved_columns)
-            G = solve_lower(chol, TP)  # L⁻¹ T P: the state per unit of whitened y, transposed
+            chol = cholesky(TP @ self._curved_columns)  # L, T P Tᵀ = L Lᵀ
             if space.loops:
                 # the outer points' steps, one row each: T X = SPREAD [L, −L] (first the + points),
                 # as [the step of q | the drift's step] in tangent coordinates (only the first c
@@ -277,9 +277,11 @@ class ManifoldUKF:
             local = dev @ basis[:, curved] if space.loops else dev
             # Deviations about the central point keep the covariance positive (its weight is < 0).
             Dq = local[1:] - local[0]  # (4c, c)
-            # Cov(η⁺_c, x_k) = Σ w Dq_i X_iᵀ with X = SPREAD [Gᵀ, −Gᵀ]: a difference of halves
+            # Cov(η⁺_c, x_k) = Σ w Dq_i X_iᵀ with X = SPREAD [Gᵀ, −Gᵀ], G = L⁻¹ T P the state per
+            # unit of whitened y: a difference of halves, Dwᵀ G = A T P with A = Dwᵀ L⁻¹
             Dw = (POINT_WEIGHT * SPREAD) * (Dq[: 2 * c] - Dq[2 * c :])
-            with_previous = Dw.T @ G  # (c, 3d)
+            gain = solve_lower(chol, Dw, transpose=True).T  # A (c, 2c)
+            with_previous = gain @ TP  # (c, 3d)
             block = (with_previous @ dense if dense is not None
                      else transition_rows(with_previous.T, rotation).T)  # (F Cov(x_k, η⁺_c))ᵀ
             block[:, curved] = POINT_WEIGHT * Dq.T @ Dq
@@ -287,7 +289,7 @@ class ManifoldUKF:
             cov[:, curved] = block.T
             cross[:, curved] = with_previous.T
         cov += process
-        return Estimate(mean, rates, basis, cov), cross, CurvedFactors(chol, Dw) if c else None
+        return Estimate(mean, rates, basis, cov), cross, gain if c else None
 
     def _corrected(self, pred: Estimate, correction: np.ndarray, cov: np.ndarray) -> Estimate:
         """The prediction moved by a local ``correction`` (3d,), with covariance ``cov``."""
@@ -402,28 +404,15 @@ class ManifoldUKF:
         return self._corrected(pred, correction, cov), nis + residual_chi2, rows, log_likelihood
 
 
-class CurvedFactors(NamedTuple):
-    """The prediction's statistical linearisation of its curved rows, η⁺_c ≈ A y + const, in
-    factors: A = ``weighted``ᵀ L⁻¹ (``CovarianceChain.curved_gain``).
-
-    Attributes:
-        chol: L (2c, 2c), the lower Cholesky factor of Cov(y), y = (η_c, r η_ν,c + ½r² η_α,c).
-        weighted: w SPREAD (Dq₊ − Dq₋) (2c, c), the curved deviations of the + points less those
-            of the − points, weighted.
-    """
-
-    chol: np.ndarray
-    weighted: np.ndarray
-
-
 class Link(NamedTuple):
     """What a prediction step leaves for the smoother: the previous estimate, the prediction, the
-    cross-covariance of their local coordinates and the curved rows' factors (None without)."""
+    cross-covariance of their local coordinates and the curved rows' linearisation A (c, 2c)
+    (``ManifoldUKF.predict``; None without curved coordinates)."""
 
     previous: Estimate
     prediction: Estimate
     cross: np.ndarray
-    curved: CurvedFactors | None = None
+    curved: np.ndarray | None = None
 
 
 class Step(NamedTuple):
