@@ -21,7 +21,7 @@ import pinocchio as pin
 from .markers import MarkerMap
 from .model import Skeleton, frame_id
 
-_TRAJECTORY_BLOCK = 4096  # frames per block of marker_trajectory
+_TRAJECTORY_BLOCK = 1024  # frames per block of marker_trajectory (its transforms: ~3 MB on the full body)
 
 # Joints whose configuration is their tangent coordinate (pin.integrate(q, v) = q + v): the motion
 # moves them linearly, and a step along them alone needs no ``pin.integrate``.

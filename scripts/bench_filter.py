@@ -7,6 +7,8 @@ the leg (60 s) and the full body (20 s), fits it with Gauss–Newton, then measu
 - frames/s of ``run_filter`` for ``ukf`` and ``smooth`` with both noise levels estimated from the
   trial (σ from the residuals, the process noise by the likelihood search: the default path), CPU
   time of the process, median of ``--runs``; the noise estimation's share of the filter's wall time;
+- the whole solve of ``recon3d fit --method ukf|smooth``: Gauss–Newton with the robust gate (CPU
+  time, median of ``--runs``) and then the filter, frames / (their sum);
 - accuracy against the truth and the per-frame Cramér–Rao bound;
 - ``OnlineFilter.step`` latency (median, 95 %), and the part of it spent in the per-frame
   Gauss–Newton (``FrameTracker.step``);
@@ -240,14 +242,21 @@ def bench(name: str, seconds: float, runs: int, python: Path | None) -> dict:
     truth = walking_motion(kin.skeleton, seconds, RATE)
     trial = simulate(kin, truth, RATE, noise_m=NOISE, gaps=True, dropout=0.02, seed=1).trial
     positions = trial.positions
-    gn = fit_trajectory(kin, positions, kin.marker_map.weights)
+    gn_seconds = []
+    for _ in range(runs):
+        cpu = time.process_time()
+        gn = fit_trajectory(kin, positions, kin.marker_map.weights)
+        gn_seconds.append(time.process_time() - cpu)
+    gn_cpu = float(np.median(gn_seconds))
     bound = cramer_rao_std(kin, truth, np.all(np.isfinite(positions), axis=2))
     rates = filter_rates(kin, positions, gn, runs)
-    row = {"model": name, "frames": len(positions), "nv": kin.nv,
-           "gauss_newton_frames_per_second": len(positions) / gn.solve_seconds}
+    n = len(positions)
+    row = {"model": name, "frames": n, "nv": kin.nv, "gauss_newton_frames_per_second": n / gn_cpu}
     results = {method: figures.pop("result") for method, figures in rates.items()}
     for method, figures in rates.items():
         row[method] = {**figures, **accuracy(kin, truth, results[method], bound)}
+        # the whole solve of ``recon3d fit --method ukf|smooth``: Gauss–Newton, then the filter
+        row[method]["whole_solve_frames_per_second"] = n / (gn_cpu + n / figures["frames_per_second"])
     result = results["smooth"]
     row["smoother_kB_per_frame"] = smoother_memory(kin, positions, gn, result)
     row["online"] = online_latency(kin, positions, result)
@@ -267,7 +276,8 @@ def child(args: argparse.Namespace) -> None:
 
 def table(rows: dict[str, list[dict]]) -> str:
     """Markdown table: one line per model and load."""
-    header = ["model", "load", "frames", "ukf frames/s", "smooth frames/s", "noise estimation",
+    header = ["model", "load", "frames", "ukf frames/s", "smooth frames/s",
+              "whole solve ukf / smooth frames/s", "noise estimation",
               "ukf RMS/CRB", "smooth RMS/CRB", "±2σ ukf / smooth", "online step median (GN)",
               "online 95 %", "smoother kB/frame", "process ukf / smooth frames/s",
               "biorbd EKF frames/s", "biorbd RMS/CRB"]
@@ -283,6 +293,7 @@ def table(rows: dict[str, list[dict]]) -> str:
             lines.append("| " + " | ".join([
                 f"{r['model']} (nv {r['nv']})", load, f"{r['frames']:,}",
                 f"{u['frames_per_second']:,.0f}", f"{s['frames_per_second']:,.0f}",
+                f"{u['whole_solve_frames_per_second']:,.0f} / {s['whole_solve_frames_per_second']:,.0f}",
                 f"{100 * u['noise_estimation_share']:.0f} % / {100 * s['noise_estimation_share']:.0f} %",
                 f"{u['rms_over_bound']:.3f}", f"{s['rms_over_bound']:.3f}",
                 f"{100 * u['within_2sigma']:.1f} / {100 * s['within_2sigma']:.1f} %",

@@ -97,6 +97,7 @@ def test_segments_filtered_again_give_the_same_result(small, walk, monkeypatch) 
     kin = walk.kin
     per_frame = ForwardTrack.frame_bytes(kin.nq, kin.nv, kin.nv, 6, False, small)
     monkeypatch.setattr(filtering, "SMOOTHER_BUFFER_BYTES", 70 * per_frame)
+    monkeypatch.setattr(filtering, "SMOOTHER_WHOLE_BYTES", 100 * per_frame)  # the trial is longer
     if not small:
         monkeypatch.setattr(smoother, "DENSE_TRANSITION", 0)
     made = []

@@ -19,7 +19,7 @@ from ..status import FrameStatus
 from ..uncertainty import estimate_marker_noise
 from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, TrajectoryFit
-from .motion import process_covariance
+from .motion import process_covariance, whole_steps
 from .robust import OUTLIER_SIGMA, Outlier
 from .smoother import CovarianceChain, ForwardTrack, extend_backwards
 from .tuning import (
@@ -33,9 +33,11 @@ from .tuning import (
 )
 from .ukf import ForwardFilter, GNFrame, ManifoldUKF
 
-# The smoother keeps its record of the forward pass (``smoother.ForwardTrack``) for at most this
-# many bytes of frames at a time (a part); longer trials filter each earlier part again from a
-# checkpoint of the forward filter.
+# The smoother keeps its record of the forward pass (``smoother.ForwardTrack``) whole when it takes
+# at most SMOOTHER_WHOLE_BYTES; a longer trial's record is kept for SMOOTHER_BUFFER_BYTES of frames
+# at a time (a part), and each earlier part is filtered again from a checkpoint of the forward
+# filter.
+SMOOTHER_WHOLE_BYTES = 512 * 2**20
 SMOOTHER_BUFFER_BYTES = 256 * 2**20
 
 
@@ -115,7 +117,7 @@ class TrialFilter:
         n = len(positions)
         # Each step's length in frames of Δt (1 for uniform sampling, more across a time gap).
         self.steps = (np.ones(n) if sample_times is None
-                      else np.r_[1.0, np.diff(np.asarray(sample_times, dtype=float)) * rate])
+                      else whole_steps(np.r_[1.0, np.diff(np.asarray(sample_times, dtype=float)) * rate]))
         weights = np.asarray(weights, dtype=float)
         self.visible = np.all(np.isfinite(positions), axis=2) & (weights > 0)[None, :]
         solved = np.array([s == CONVERGED for s in gn.status])
@@ -137,15 +139,18 @@ class TrialFilter:
         """Filter, then the backward pass: the forward pass, the smoothed configurations (n, nq) and
         their tangent standard deviations (n, nv).
 
-        The forward pass's record (``smoother.ForwardTrack``) is kept for at most
-        ``SMOOTHER_BUFFER_BYTES`` of frames at a time: the forward filter's state is saved at the
-        start of each such part, and every part but the last is filtered again from its checkpoint
-        when the backward pass reaches it (the same arithmetic, so the same values)."""
+        The forward pass's record (``smoother.ForwardTrack``) is kept whole up to
+        ``SMOOTHER_WHOLE_BYTES``, else for ``SMOOTHER_BUFFER_BYTES`` of frames at a time: the forward
+        filter's state is saved at the start of each such part, and every part but the last is
+        filtered again from its checkpoint when the backward pass reaches it (the same arithmetic,
+        so the same values)."""
         kin, ukf = self.kin, self.ukf
         n, loops = len(self.positions), ukf.space.loops
         chain = CovarianceChain(ukf.d, ukf.curved, process_covariance(jerk_density, ukf.dt, ukf.d))
         shape = (kin.nq, kin.nv, ukf.d, len(ukf.curved), loops, chain.dense)
-        length = int(min(n, max(SMOOTHER_BUFFER_BYTES // ForwardTrack.frame_bytes(*shape), 1)))
+        frame_bytes = ForwardTrack.frame_bytes(*shape)
+        length = (n if n * frame_bytes <= SMOOTHER_WHOLE_BYTES
+                  else int(min(n, max(SMOOTHER_BUFFER_BYTES // frame_bytes, 1))))
         starts = list(range(0, n, length))
         track = ForwardTrack.empty(length + 1, *shape)
         out = self._new_pass()

@@ -15,6 +15,10 @@ import functools
 
 import numpy as np
 
+# Steps within this many frames of a whole number of frames are that number (sample times carry
+# rounding: 0.01 s × 100 Hz is not exactly one frame).
+UNIFORM_STEP = 1e-6
+
 # Covariance of (q, vΔt, aΔt²) after one frame of white jerk with unit spectral density, per Δt⁵.
 JERK_COVARIANCE = np.array([[1 / 20, 1 / 8, 1 / 6], [1 / 8, 1 / 3, 1 / 2], [1 / 6, 1 / 2, 1.0]])
 
@@ -23,6 +27,14 @@ def process_covariance(jerk_density: float, dt: float, dimension: int) -> np.nda
     """Cov(w) of one frame (3d, 3d) for jerk spectral density s = ``jerk_density`` and frame time
     ``dt`` [s]."""
     return jerk_density * dt**5 * np.kron(JERK_COVARIANCE, np.eye(dimension))
+
+
+def whole_steps(steps: np.ndarray) -> np.ndarray:
+    """Step lengths [frames] (n,), each within ``UNIFORM_STEP`` of a whole number of frames (one or
+    more) made that number (so that equal steps are equal floats)."""
+    steps = np.asarray(steps, dtype=float)
+    rounded = np.round(steps)
+    return np.where((rounded >= 1.0) & (np.abs(steps - rounded) < UNIFORM_STEP), rounded, steps)
 
 
 def parabola(steps: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:

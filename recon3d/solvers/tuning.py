@@ -17,7 +17,7 @@ from collections.abc import Callable
 import numpy as np
 import pinocchio as pin
 
-from .motion import JERK_COVARIANCE, parabola
+from .motion import JERK_COVARIANCE, UNIFORM_STEP, parabola
 
 # Third differences over a lag of L frames, Δ³_L q = q_{3L} − 3 q_{2L} + 3 q_L − q_0, of the motion
 # model's q plus white noise of variance r: Var = s (LΔt)⁵ · 11/20 + 20 r. 11/20 = ∫ M₃² (M₃ the
@@ -35,7 +35,6 @@ LOG_JERK_DEFAULT = 3  # the start when the third differences show no motion abov
 TUNING_FRAMES = 300  # frames used to choose s, in TUNING_WINDOWS windows spread over the trial
 TUNING_WINDOWS = 3
 FIRST_ESTIMATE_FRAMES = 3000  # the closed-form start reads at most this many frames, mid-trial
-UNIFORM_STEP = 1e-6  # steps within this of one frame count as uniform
 
 
 def tuning_windows(n: int) -> list[range]:

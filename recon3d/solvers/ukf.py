@@ -48,11 +48,13 @@ from .blas import one_blas_thread
 from .gauss_newton import CONVERGED, FrameTracker, GNSettings
 from .motion import (
     DENSE_TRANSITION,
+    UNIFORM_STEP,
     parabola,
     plus_minus,
     process_covariance,
     rate_scale,
     transition_rows,
+    whole_steps,
 )
 from .robust import OUTLIER_SIGMA, Outlier, RobustSettings
 from .unscented import (
@@ -77,8 +79,6 @@ RESTART_PROBABILITY = 1e-6
 CURVATURE_LIMIT = 1.0
 # Without any measurement for longer than this [s] the filter stops and starts again afresh.
 RESTART_GAP_SECONDS = 0.5
-# Steps of up to this many frames count as uniform when starting (a parabola on equal spacing).
-UNIFORM_STEP = 1e-6
 # One frame of the rates (ν, α) (2, nv): the step of q, and the next rates.
 _DRIFT = np.array([1.0, 0.5])
 _RATES = np.array([[1.0, 1.0], [0.0, 1.0]])
@@ -128,6 +128,7 @@ class ManifoldUKF:
         self.space = LoopManifold(kin, dimension, GNSettings().constraint_tolerance)
         self.d = dimension
         self.dt = 1.0 / rate
+        self.restart_gap = RESTART_GAP_SECONDS * rate  # [frames]
         self.weights = np.asarray(weights, dtype=float)
         self.sigma = marker_noise
         self.gate = chi2_quantile(RESTART_PROBABILITY, np.maximum(3 * np.arange(kin.n_markers + 1), 1))
@@ -464,7 +465,8 @@ class ForwardFilter:
         ukf = self.ukf
         self.recent.append((gn, steps))
         nan = math.nan
-        if self.estimate is not None and (self.gap + steps) * ukf.dt > RESTART_GAP_SECONDS:
+        # (in frames, to the steps' own tolerance: a gap of exactly RESTART_GAP_SECONDS is kept)
+        if self.estimate is not None and self.gap + steps > ukf.restart_gap + UNIFORM_STEP:
             self.estimate, self.dropped = None, True  # too long without a measurement: start afresh
         if self.estimate is None:
             self.estimate = self._start()
@@ -587,7 +589,7 @@ class OnlineFilter:
         if time is not None:
             time = number("time", time)
             if self._time is not None:
-                steps = (time - self._time) * self.rate
+                steps = float(whole_steps((time - self._time) * self.rate))
                 if not steps > 0:
                     raise TrialError(f"times must increase: {time:g} s after {self._time:g} s", "time")
             self._time = time
