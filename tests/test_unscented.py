@@ -148,3 +148,14 @@ def test_motion_blocks(monkeypatch):
     continuous = s * np.trapezoid(G[:, :, None] * G[:, None, :], grid, axis=0)
     scale = np.diag([1, dt, dt * dt])
     np.testing.assert_allclose(scale @ continuous @ scale, process_covariance(s, dt, 1), rtol=1e-6)
+
+
+def test_whole_steps_take_the_rounding_of_sample_times_out():
+    """Steps from 100 Hz times (0.01 s is not a binary fraction) are whole frames, equal floats;
+    a dropped frame is 2; a real fraction, and a step too short to round, stay as they are."""
+    times = np.arange(2000) / 100.0
+    raw = np.diff(times) * 100.0
+    assert len(np.unique(raw)) > 1  # the rounding this removes
+    np.testing.assert_array_equal(motion.whole_steps(raw), np.ones(len(raw)))
+    np.testing.assert_array_equal(motion.whole_steps([2.0 + 3e-7, 1.5, 1e-9, 0.4]),
+                                  [2.0, 1.5, 1e-9, 0.4])
