@@ -23,7 +23,7 @@ from .preflight import MarkerMatch
 from .solvers.gauss_newton import GNSettings
 from .solvers.robust import RobustSettings
 from .status import FrameStatus
-from .trial import Trial
+from .trial import ARRAY_SOURCE, Trial
 
 if TYPE_CHECKING:
     import pandas
@@ -149,7 +149,7 @@ def as_trial(data: Trial | np.ndarray, rate: float | None = None,
     if rate is None:
         raise TrialError("a marker array needs its sampling rate (rate=… Hz)", "rate")
     time = np.arange(len(positions)) / number("rate", rate, positive=True)
-    return Trial(tuple(labels), time, positions, source="marker array")
+    return Trial(tuple(labels), time, positions, source=ARRAY_SOURCE)
 
 
 class Fit:

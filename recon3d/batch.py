@@ -207,9 +207,14 @@ def summary_markdown(outcomes: Sequence[TrialOutcome]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def summary_paths(out_dir: str | Path) -> tuple[Path, Path]:
+    """The batch summary's files in ``out_dir``: ``summary.md`` and ``summary.csv``."""
+    return Path(out_dir) / "summary.md", Path(out_dir) / "summary.csv"
+
+
 def write_summary(out_dir: str | Path, outcomes: Sequence[TrialOutcome]) -> tuple[Path, Path]:
     """Write ``summary.md`` and ``summary.csv`` (same rows) into ``out_dir``, atomically."""
-    md, table = Path(out_dir) / "summary.md", Path(out_dir) / "summary.csv"
+    md, table = summary_paths(out_dir)
     with atomic_path(md) as tmp:
         tmp.write_text(summary_markdown(outcomes), encoding="utf-8")
     text = io.StringIO()

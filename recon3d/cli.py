@@ -353,7 +353,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     if out_dir.is_dir():  # outputs against inputs before any work (the folder may not exist yet)
         written = {f"--out-dir {path.name}": path for trial in trials
                    for path in batch.output_paths(trial, out_dir)}
-        written.update({f"--out-dir {name}": out_dir / name for name in ("summary.md", "summary.csv")})
+        written.update({f"--out-dir {path.name}": path for path in batch.summary_paths(out_dir)})
         OutputSet({**{f"trial {t}": t for t in trials}, **_model_inputs(args)}, written)
     with _folder(out_dir, "--out-dir"):
         return _run_batch(args, batch, trials, out_dir)

@@ -24,7 +24,7 @@ from .model import Skeleton, frame_id
 _TRAJECTORY_BLOCK = 1024  # frames per block of marker_trajectory (its transforms: ~3 MB on the full body)
 
 # Joints whose configuration is their tangent coordinate (pin.integrate(q, v) = q + v): the motion
-# moves them linearly, and a step along them alone needs no ``pin.integrate``.
+# moves them linearly (the filter's prediction needs no sigma points along them).
 VECTOR_JOINTS = frozenset({
     "JointModelRX", "JointModelRY", "JointModelRZ", "JointModelRevoluteUnaligned",
     "JointModelPX", "JointModelPY", "JointModelPZ", "JointModelPrismaticUnaligned",
@@ -140,7 +140,9 @@ class Kinematics:
         self._marker_local_columns = np.ascontiguousarray(self._homogeneous_local[: self.n_markers].T)
         # tangent indices of the curved joints; tangent and configuration indices of the others
         self.curved_v = curved_coordinates(self.model)
-        self._copies: dict[int, pin.Model] = {}  # joint_copies of the whole model, by count
+        self.curved_q = np.array([self.model.joints[j].idx_q + i for j in curved_joints(self.model)
+                                  for i in range(self.model.joints[j].nq)], dtype=int)
+        self._copies: dict[tuple[int, bool], pin.Model] = {}  # ``copies``, made once each
         self._init_couplings_and_tasks(marker_map)
 
     def _init_couplings_and_tasks(self, marker_map: MarkerMap) -> None:
@@ -269,13 +271,19 @@ class Kinematics:
         (p, nv), shape (p, m, 3): one ``pin.integrate`` for all of them (on ``joint_copies`` of the
         model), one forward-kinematics call per configuration (``marker_positions_many``)."""
         p = len(steps)
-        copies = self._copies.get(p)
-        if copies is None:
-            copies = self._copies[p] = joint_copies(self.model, list(range(1, self.model.njoints)), p)
         start = np.empty((p, self.model.nq))
         start[:] = q
         return self.marker_positions_many(
-            pin.integrate(copies, start.ravel(), steps.ravel()).reshape(p, -1))
+            pin.integrate(self.copies(p), start.ravel(), steps.ravel()).reshape(p, -1))
+
+    def copies(self, count: int, curved: bool = False) -> pin.Model:
+        """``joint_copies`` of the model's joints (``curved``: of its ``curved_joints`` alone, whose
+        configuration indices are ``curved_q``), ``count`` times; made once per count."""
+        key = (count, curved)
+        if key not in self._copies:
+            joints = curved_joints(self.model) if curved else list(range(1, self.model.njoints))
+            self._copies[key] = joint_copies(self.model, joints, count)
+        return self._copies[key]
 
 
 def _placement_table(model: pin.Model, data: pin.Data) -> np.ndarray | None:

@@ -16,7 +16,7 @@ import numpy as np
 from .exceptions import Recon3dError, UnitError
 from .io.common import UNIT_SCALE
 from .kinematics import Kinematics
-from .trial import Trial
+from .trial import ARRAY_SOURCE, Trial
 
 #: Coordinates farther than this from the origin [m] are no marker of any laboratory.
 LAB_LIMIT_M = 1000.0
@@ -33,7 +33,10 @@ _SAMPLE_FRAMES = 2000  # frames used to measure distances (evenly spread over th
 
 def mask_implausible(trial: Trial) -> Trial:
     """``trial`` with non-finite coordinates and points beyond ``LAB_LIMIT_M`` [m] as missing;
-    their number is ``meta["implausible"]`` (0 when there are none; then the trial is returned)."""
+    their number is ``meta["implausible"]`` (0 when there are none). A trial this returned (its
+    ``meta["implausible"]`` set) is returned as is."""
+    if "implausible" in trial.meta:
+        return trial
     positions = trial.positions
     with np.errstate(invalid="ignore", over="ignore"):
         far = ~(np.abs(positions) <= LAB_LIMIT_M).all(axis=2)
@@ -122,7 +125,7 @@ def check_units(kin: Kinematics, measured: np.ndarray, trial: Trial, map_source:
     # The unit u with scale_u ≈ scale / ratio would bring the ratio to 1.
     best = min(UNIT_SCALE, key=lambda u: abs(math.log(UNIT_SCALE[u] * ratio / scale)))
     fitted = UNIT_SCALE[best] * ratio / scale
-    array = trial.source == "marker array"  # (``api.as_trial``: numbers given in metres)
+    array = trial.source == ARRAY_SOURCE  # (``api.as_trial``: numbers given in metres)
     if best != declared and 1 / SIZE_TOLERANCE < fitted < SIZE_TOLERANCE:
         hint = (f"its numbers fit '{best}' (scale the array by {UNIT_SCALE[best]:g} to metres)" if array
                 else f"its numbers fit '{best}', not '{declared}' (fix the file's unit)")

@@ -9,6 +9,9 @@ import numpy as np
 
 from .exceptions import TrialError
 
+# The ``source`` of a trial made from an array of numbers (``api.as_trial``), not read from a file.
+ARRAY_SOURCE = "marker array"
+
 
 @dataclass(frozen=True)
 class Trial:

@@ -308,7 +308,7 @@ def calibrate(
         raise Recon3dError("calibrate needs a static trial or dynamic trials")
     measured = []
     # non-finite coordinates and those beyond any laboratory are missing (as for a fit)
-    trials = [t if "implausible" in t.meta else mask_implausible(t) for t in trials]
+    trials = [mask_implausible(t) for t in trials]
     for trial in trials:
         if trial.n_frames == 0:
             raise Recon3dError(f"{trial.source}: the trial has no frames")

@@ -40,7 +40,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..exceptions import InputError, TrialError, number
-from ..kinematics import Kinematics, curved_joints, joint_copies, span
+from ..kinematics import Kinematics, span
 from ..manifold import LoopManifold, loop_dimension, tangent_covariance
 from ..status import FrameStatus
 from ..uncertainty import check_noise_options, frame_covariance
@@ -165,13 +165,11 @@ class ManifoldUKF:
         self._mean_weights = np.r_[1.0 - 2.0 * c / 3.0, np.full(4 * c, POINT_WEIGHT)]
         # The points' Lie-group arithmetic, batched: without loops on the curved joints alone (the
         # others move linearly, alike at every point), with loops on the whole configuration.
-        model = self.model
-        joints = list(range(1, model.njoints)) if self.space.loops else curved_joints(model)
-        self._point_model = model if self.space.loops else joint_copies(model, joints, 1)
-        self._point_copies = joint_copies(model, joints, 4 * c + 1) if c else None
+        loops = self.space.loops
+        self._point_model = self.model if loops else kin.copies(1, curved=True)
+        self._point_copies = kin.copies(4 * c + 1, curved=not loops) if c else None
         self._point_steps = np.vstack([np.zeros(2 * c), plus_minus(SPREAD * np.eye(2 * c))])
-        self._curved_q = span([model.joints[j].idx_q + i for j in joints
-                               for i in range(model.joints[j].nq)])
+        self._curved_q = span(kin.curved_q)  # (without loops: the points' configuration)
 
     def _spread_along(self, basis: np.ndarray) -> np.ndarray:
         """[[A, 0], [0, A]] (2c, 2 nv), A = SPREAD × the curved columns of ``basis``, transposed: the
