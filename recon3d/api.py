@@ -15,9 +15,9 @@ import pinocchio as pin
 
 from .exceptions import InputError, MapError, ModelError, Recon3dError, TrialError, number
 from .kinematics import Kinematics
-from .manifold import closable
+from .manifold import CLOSABLE_TRIES, closable
 from .markers import MarkerMap, load_marker_map, marker_map_from_dict
-from .model import ROOT_JOINT, Skeleton, default_map_path, load_skeleton, resolve_urdf
+from .model import ROOT_JOINT, Skeleton, check_model, default_map_path, load_skeleton, resolve_urdf
 from .pipeline import METHODS, FitResult, run_fit
 from .preflight import MarkerMatch
 from .solvers.gauss_newton import GNSettings
@@ -89,8 +89,7 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
         if root is not None:
             raise ModelError(f"root={root!r} is for a URDF: an in-memory model keeps the root it was "
                              "built with", "root")
-        if source.nv == 0:
-            raise ModelError("the in-memory model has no degree of freedom to fit")
+        check_model(source, "the in-memory model")
         first = source.joints[1].shortname() if source.njoints > 1 else ""
         free = first == "JointModelFreeFlyer" and source.names[1] == ROOT_JOINT
         skeleton = Skeleton(model=source, urdf=None, root="free" if free else "fixed")
@@ -112,8 +111,8 @@ def load_model(source: str | os.PathLike | pin.Model, map: MapSource = None,
     kinematics = Kinematics(skeleton, marker_map)
     if not closable(kinematics):
         raise MapError(f"{marker_map.source}: its loop closures and couplings cannot all hold in any "
-                       "configuration tried (Newton steps on them from the neutral pose and 8 others): "
-                       "check their points and functions")
+                       f"configuration tried (Newton steps on them from the neutral pose and "
+                       f"{CLOSABLE_TRIES} others): check their points and functions")
     return Model(skeleton, marker_map, kinematics)
 
 

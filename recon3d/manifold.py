@@ -113,9 +113,10 @@ def loop_dimension(kin: Kinematics, q: np.ndarray) -> int:
 # |Φ| [m or rad] below which the loop closures count as closable (``closable``): Newton steps from
 # an arbitrary start reach it when the closures can hold at all, far from any inconsistency.
 CLOSABLE_PHI = 1e-6
+CLOSABLE_TRIES = 8  # random starts of ``closable`` besides the neutral pose
 
 
-def closable(kin: Kinematics, tries: int = 8, seed: int = 0) -> bool:
+def closable(kin: Kinematics, tries: int = CLOSABLE_TRIES, seed: int = 0) -> bool:
     """Whether the loop closures and couplings can hold together: ``LoopManifold.project`` reaches
     |Φ| ≤ ``CLOSABLE_PHI`` from the neutral configuration or from one of ``tries`` random
     perturbations of it (0.5 rad or m per coordinate). True without constraints."""
@@ -125,8 +126,8 @@ def closable(kin: Kinematics, tries: int = 8, seed: int = 0) -> bool:
     neutral = pin.neutral(kin.model)
     for k in range(tries + 1):
         q = neutral if k == 0 else pin.integrate(kin.model, neutral, rng.normal(0.0, 0.5, kin.nv))
-        _, ev = LoopManifold(kin, loop_dimension(kin, q), CLOSABLE_PHI).project(q)
-        if np.max(np.abs(ev.phi)) <= CLOSABLE_PHI:
+        space = LoopManifold(kin, loop_dimension(kin, q), CLOSABLE_PHI)
+        if space.closes(space.project(q)[1]):
             return True
     return False
 
@@ -167,6 +168,11 @@ class LoopManifold:
             U, s, Vt = np.linalg.svd(ev.phi_jacobian, full_matrices=False)
             q = pin.integrate(self.model, q, -Vt[:rank].T @ ((U[:, :rank].T @ ev.phi) / s[:rank]))
         return q, self.kin.evaluate(q)
+
+    def closes(self, ev: Evaluation | None) -> bool:
+        """Whether the kinematics ``ev`` (of ``project``; None without loops) has |Φ| within the
+        tolerance."""
+        return ev is None or bool(np.max(np.abs(ev.phi)) <= self.tolerance)
 
     def retract(self, q: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, Evaluation | None]:
         """q ⊕ δ on the loops' manifold and the kinematics there (None without loops)."""

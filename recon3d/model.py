@@ -217,18 +217,19 @@ def load_skeleton(urdf: str | Path, root: str = "free") -> Skeleton:
     if model is None:
         detail = next((m.strip() for m in messages if "Error" in m and "line" not in m), failure)
         raise ModelError(f"{path}: not a valid URDF model ({detail.splitlines()[0]})")
-    if model.nv == 0:
-        raise ModelError(f"{path}: the model has no degree of freedom (use --root free?)")
-    _check_axes(model, path)
+    check_model(model, str(path), " (use --root free?)")
     return Skeleton(model=model, urdf=path, root=root)
 
 
-def _check_axes(model: pin.Model, path: Path) -> None:
-    """Raise ``ModelError`` for a joint whose coordinate moves nothing (a zero ``<axis>``): the
-    columns of its motion subspace at the neutral pose are zero."""
+def check_model(model: pin.Model, where: str, hint: str = "") -> None:
+    """Raise ``ModelError`` (its text begins with ``where``) for a model without degrees of freedom
+    (``hint`` appended) or with a joint whose coordinate moves nothing (a zero axis): the columns
+    of its motion subspace at the neutral pose are zero."""
+    if model.nv == 0:
+        raise ModelError(f"{where}: the model has no degree of freedom{hint}")
     data = model.createData()
     pin.computeJointJacobians(model, data, pin.neutral(model))
     still = np.flatnonzero(np.abs(data.J).max(axis=0) == 0)
     if len(still):
         joint = model.names[int(np.searchsorted(model.idx_vs, still[0], side="right")) - 1]
-        raise ModelError(f"{path}: joint {joint} moves nothing (a zero axis?)", joint)
+        raise ModelError(f"{where}: joint {joint} moves nothing (a zero axis?)", joint)

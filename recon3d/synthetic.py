@@ -99,11 +99,11 @@ def close_loops(kin: Kinematics, Q: np.ndarray) -> np.ndarray:
         return Q
     from .manifold import LoopManifold, loop_dimension
 
-    space = LoopManifold(kin, loop_dimension(kin, Q[0]), 1e-10)
+    space = LoopManifold(kin, loop_dimension(kin, Q[0]))
     out = np.empty_like(Q)
     for k, q in enumerate(Q):
         out[k], ev = space.project(q)
-        if not np.max(np.abs(ev.phi)) <= 1e-9:
+        if not space.closes(ev):
             raise Recon3dError(f"the motion cannot be closed onto the model's loops at frame {k} "
                                f"(|Φ| {np.max(np.abs(ev.phi)):.2g}); build one in Python that "
                                "moves along them (as synthetic.crank_slider_motion does)")

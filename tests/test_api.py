@@ -171,6 +171,14 @@ def test_load_model_errors_name_what_they_complain_about(leg_model):
     with pytest.raises(recon3d.ModelError, match="no degree of freedom"):
         recon3d.load_model(pin.Model(), map={"markers": {"P": {"frame": "universe",
                                                                 "position": [0, 0, 0]}}})
+    # a joint that moves nothing, as a URDF's zero <axis> is refused
+    still = pin.Model()
+    hinge = still.addJoint(0, pin.JointModelRevoluteUnaligned(np.zeros(3)), pin.SE3.Identity(), "hinge")
+    still.addJointFrame(hinge)
+    still.addBodyFrame("link", hinge, pin.SE3.Identity(), -1)
+    with pytest.raises(recon3d.ModelError, match="joint hinge moves nothing") as err:
+        recon3d.load_model(still, map={"markers": {"P": {"frame": "link", "position": [0.1, 0, 0]}}})
+    assert err.value.names == ("hinge",)
     with pytest.raises(recon3d.ModelError, match="got int"):
         recon3d.load_model(5)
     with pytest.raises(recon3d.MapError, match="got list"):
