@@ -163,7 +163,7 @@ class LoopManifold:
         rank = self.kin.nv - self.dimension
         for _ in range(NEWTON_ITERATIONS):
             ev = self.kin.evaluate(q)
-            if np.max(np.abs(ev.phi)) <= self.tolerance:
+            if self.closes(ev):
                 return q, ev
             U, s, Vt = np.linalg.svd(ev.phi_jacobian, full_matrices=False)
             q = pin.integrate(self.model, q, -Vt[:rank].T @ ((U[:, :rank].T @ ev.phi) / s[:rank]))
