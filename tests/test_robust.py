@@ -310,6 +310,40 @@ def test_screen_passes_exactly_the_residuals_its_matrices_pass(leg) -> None:
     assert 0.2 < np.mean(passed) < 0.8
 
 
+def test_frame_the_kept_matrices_fail_is_judged_by_its_own(leg) -> None:
+    """A frame the kept matrices fail is judged by its own leave-one-out statistics at its solution
+    (the leg with coordinate tasks and unequal weights): with kept matrices that fail marker 2
+    whatever its residual, the screen passes the frame exactly when marker 2's statistic, computed
+    again from the kinematics at the solution (``marker_statistics``), is at most K² (marker 2 moved
+    by 0–12 σ, the others clean: both outcomes occur, none within 5 % of K²)."""
+    from recon3d.solvers.robust import OUTLIER_SIGMA, RobustGate
+
+    kin, weights = _leg_with_tasks(leg)
+    truth = walking_motion(kin.skeleton, 0.5, RATE, seed=24)
+    clean = simulate(kin, truth, RATE, noise_m=SIGMA, seed=25).trial.positions[15]
+    solver = FrameSolver(kin, weights)
+    used = np.ones(kin.n_markers, bool)
+    direction = np.array([0.6, -0.48, 0.64])
+    outcomes = []
+    for size in np.linspace(0.0, 12.0, 25):
+        gate = RobustGate(solver, RobustSettings(marker_noise=SIGMA))
+        kept = np.zeros((kin.n_markers, 3, 3))
+        kept[2] = 1e6 * np.eye(3)
+        gate._keep_screen(used, kept, 0)
+        z = clean.copy()
+        z[2] += size * SIGMA * direction
+        solver.reset()
+        sol = solver.solve(truth[15], z, used)
+        assert sol.status == CONVERGED
+        t = marker_statistics(kin, sol.q, z, used, ~used, solver.sqrt_w,
+                              solver.weight_scale)[0][2] / SIGMA**2
+        if abs(t / OUTLIER_SIGMA**2 - 1.0) < 0.05:
+            continue
+        assert gate._passes_screen(sol, z, used) == (t <= OUTLIER_SIGMA**2), (size, t)
+        outcomes.append(t <= OUTLIER_SIGMA**2)
+    assert 5 <= sum(outcomes) <= len(outcomes) - 5
+
+
 def _leg_with_tasks(leg) -> tuple[Kinematics, np.ndarray]:
     """The leg with two coordinate tasks (ankle, subtalar) and marker weights averaging 4 (the
     solver's weight_scale is 1/4: markers and tasks must then both be scaled by it)."""

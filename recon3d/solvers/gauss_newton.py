@@ -36,7 +36,7 @@ from ..status import FrameStatus
 from .blas import one_blas_thread
 
 if TYPE_CHECKING:
-    from .robust import RobustSettings
+    from .robust import FrameDecision, RobustSettings
 
 CONVERGED = FrameStatus.CONVERGED  # the status of a solved frame; any other is a failure reason
 _UNSATISFIABLE = "constraints cannot be satisfied"
@@ -103,7 +103,8 @@ class FrameSolution:
     converged frame also keeps the Gauss–Newton model of its last iteration (``linearisation``,
     within that negligible last step of ``q``) and, to first order at ``q``, the residual vectors
     x(q) − z of the markers used and the model markers x(q) of the others [m] (m, 3), so the frame
-    can be judged without another kinematics evaluation."""
+    can be judged without another kinematics evaluation. ``decision``: how the robust gate used
+    the measurements (``robust.FrameDecision``), None when it used every visible sample as is."""
 
     q: np.ndarray
     iterations: int
@@ -112,6 +113,7 @@ class FrameSolution:
     cost: float
     linearisation: Linearisation | None = None
     residual_vectors: np.ndarray | None = None
+    decision: FrameDecision | None = None
 
 
 @dataclass

@@ -276,7 +276,6 @@ class RobustGate:
         self.weights = solver.sqrt_w**2
         self._sum = 0.0  # pooled Σ w|e|² [m²]
         self._dof = 0  # pooled degrees of freedom
-        self._decisions: dict[int, tuple[FrameSolution, FrameDecision | None]] = {}
         self._open: dict[tuple[int, int], Swap] = {}
         self._dimension: int | None = None
         self._screen: dict[bytes, Screen] = {}  # per marker set
@@ -287,7 +286,10 @@ class RobustGate:
         self._nobody = np.zeros(m, dtype=bool)  # no marker tested
         self._previous: np.ndarray | None = None  # the solution of the frame before
         self._identity = np.eye(self.kin.nv)
-        self._pending: list[np.ndarray] = []  # residuals [m] of accepted frames not pooled yet
+        # residuals [m] of the accepted frames not pooled yet (rows, NaN where unused): copied, so the
+        # solutions' own arrays are not held
+        self._pending = np.empty((POOL_EVERY, m))
+        self._pending_count = 0
         self._carried = False  # a swap or a left-out marker carries over to the next frame
         # the matrices of the last solution judged with every marker it used (solution, M)
         self._own: tuple[FrameSolution, np.ndarray] | None = None
@@ -393,7 +395,7 @@ class RobustGate:
             self._visible = visible
             sol = solver.solve(q0, z, visible)
             if sol.status == CONVERGED and self._passes_screen(sol, z, visible):
-                return self._decided(sol, None)  # the cheap path: one solve, no Jacobian
+                return sol  # the cheap path: one solve, no Jacobian
             return self._robust(q0, z, self.labels.copy(), visible.copy(), sol)
         labels = self.labels.copy()
         self._visible = visible[labels]
@@ -485,7 +487,8 @@ class RobustGate:
                 decided[:], points[:] = np.nan, -1
         sol.residuals = np.where(used, sol.residuals, np.nan)
         stat = np.where(np.isnan(decided), stat, decided)
-        return self._decided(sol, FrameDecision(labels, used, stat, res, points))
+        sol.decision = FrameDecision(labels, used, stat, res, points)
+        return sol
 
     def _jumped(self, sol: FrameSolution, dropped: np.ndarray) -> bool:
         """Whether ``sol``, fitted with the ``dropped`` markers left out, moves some coordinate by
@@ -505,10 +508,6 @@ class RobustGate:
         gated_step = np.abs(pin.difference(model, self._previous, gated.q))
         step = np.abs(pin.difference(model, self._previous, plain.q))
         return bool(np.any((gated_step > floor) & (gated_step > 2.0 * step)))
-
-    def _decided(self, sol: FrameSolution, decision: FrameDecision | None) -> FrameSolution:
-        self._decisions[id(sol)] = (sol, decision)
-        return sol
 
     def _try_exchange(
         self, q0: np.ndarray, zl: np.ndarray, used: np.ndarray, i: int, j: int
@@ -565,18 +564,16 @@ class RobustGate:
     def accept(self, k: int, sol: FrameSolution) -> None:
         """Frame k keeps ``sol`` (one of this frame's ``solve`` results): record its left-out markers
         and exchanges, carry them to the next frame, pool its residuals into σ."""
-        kept = self._decisions.get(id(sol))
-        self._decisions.clear()
         self._own = None
         self._frame = k + 1
         self._previous = sol.q if sol.status == CONVERGED else None
-        if kept is None or sol.status != CONVERGED:
+        if sol.status != CONVERGED:
             # A frame without a solution ends every swap and left-out marker carried so far.
             if self._carried:
                 self.left_out[:] = False
                 self._record_swaps(k - 1, self.identity)
             return
-        decision = kept[1]
+        decision = sol.decision
         if decision is not None:
             used, points = decision.used, decision.points
             # A marker measured by an unlabelled point stays left out: its own sample is tested
@@ -591,16 +588,17 @@ class RobustGate:
                                              point=point))
             self._record_swaps(k, decision.labels)
         if self.settings.marker_noise is None:
-            self._pending.append(sol.residuals)  # NaN where unused
-            if self._dof < MIN_DOF or len(self._pending) >= POOL_EVERY:
+            self._pending[self._pending_count] = sol.residuals
+            self._pending_count += 1
+            if self._dof < MIN_DOF or self._pending_count == POOL_EVERY:
                 self._pool(sol.q)
 
     def _pool(self, q: np.ndarray) -> None:
         """Add the pending frames' residuals to the pooled Σ w|e|² and degrees of freedom."""
         if self._dimension is None:
             self._dimension = loop_dimension(self.kin, q)
-        squares = np.array(self._pending) ** 2
-        self._pending.clear()
+        squares = self._pending[: self._pending_count] ** 2
+        self._pending_count = 0
         used = np.isfinite(squares)
         dof = 3 * used.sum(axis=1) - self._dimension
         counted = dof > 0
