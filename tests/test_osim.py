@@ -462,6 +462,26 @@ def test_vtp_geometry_is_converted_and_missing_files_listed(tmp_path: Path) -> N
             ),
             "unsupported function type StepFunction",
         ),
+        (
+            om.document([om.body("a", mass=float("inf"))],
+                        [om.joint("PinJoint", "p", "ground", "a", ([0] * 3,) * 4, [om.coordinate("r")])],
+                        []),
+            "body a mass: expected finite numbers, got 'inf'",
+        ),
+        (
+            om.document([om.body("a")],
+                        [om.joint("PinJoint", "p", "ground", "a", ([float("nan"), 0, 0],) + ([0] * 3,) * 3,
+                                  [om.coordinate("r")])],
+                        []),
+            "translation: expected finite numbers, got 'nan 0.0 0.0'",
+        ),
+        (
+            om.document([om.body("a")],
+                        [om.joint("PinJoint", "p", "ground", "a", ([0] * 3,) * 4,
+                                  [om.coordinate("r", default=float("nan"))])],
+                        []),
+            "r default: expected finite numbers, got 'nan'",
+        ),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_no_file(tmp_path: Path, capsys, text, message) -> None:

@@ -6,7 +6,6 @@ expressed in the parent body, ``child_offset`` its child frame M expressed in th
 
 from __future__ import annotations
 
-import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -150,12 +149,15 @@ def _text(el: ET.Element | None, tag: str, default: str | None = None) -> str | 
 
 
 def _floats(text: str | None, n: int | None, where: str) -> np.ndarray:
+    """The finite numbers of ``text`` (``n`` of them when given), else an ``OsimError`` at ``where``."""
     try:
         values = np.array([float(v) for v in (text or "").split()])
     except ValueError:
         raise OsimError(f"{where}: expected numbers, got {text!r}") from None
     if n is not None and values.shape != (n,):
         raise OsimError(f"{where}: expected {n} numbers, got {text!r}")
+    if not np.isfinite(values).all():
+        raise OsimError(f"{where}: expected finite numbers, got {text!r}")
     return values
 
 
@@ -394,10 +396,10 @@ def read_markers(root: ET.Element, source: str) -> list[Marker]:
         body = frame.rstrip("/").split("/")[-1]
         if any(m.name == name for m in out):
             raise OsimError(f"{source}: marker {name} is defined twice")
-        location = _floats(_text(el, "location"), 3, f"{source}: marker {name}")
-        if not (np.isfinite(location).all() and np.abs(location).max() <= OFFSET_LIMIT_M):
+        location = _floats(_text(el, "location"), 3, f"{source}: marker {name} location")
+        if not np.abs(location).max() <= OFFSET_LIMIT_M:
             raise OsimError(f"{source}: marker {name}: location {_text(el, 'location')!r} is not "
-                            f"three finite numbers within {OFFSET_LIMIT_M:g} m of its frame")
+                            f"within {OFFSET_LIMIT_M:g} m of its frame")
         out.append(Marker(name, body, location, _bool(_text(el, "fixed"))))
     return out
 
@@ -489,7 +491,7 @@ def read_ik_setup(path: str | Path) -> IKSetup:
             left_out.append(name)
             continue
         weight = float(_floats(_text(el, "weight", "1"), 1, f"{path}: task {name} weight")[0])
-        if not (math.isfinite(weight) and weight >= 0):
+        if not weight >= 0:
             raise OsimError(f"{path}: task {name}: weight {weight:g} is not a number ≥ 0")
         if el.tag == "IKMarkerTask":
             weights[name] = weight
