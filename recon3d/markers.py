@@ -166,6 +166,27 @@ def _require_1dof(model: pin.Model, joint: str, where: str) -> None:
 OFFSET_LIMIT_M = 100.0
 # Largest coordinate-task value [rad or m]: beyond it a task is a mistake that would overflow too.
 COORDINATE_LIMIT = 100.0
+# Largest ratio of two positive marker weights that still means something in double precision.
+MAX_WEIGHT_RATIO = 1e8
+
+
+def check_weights(names: list[str], weights: np.ndarray, source: str) -> None:
+    """Raise ``MapError`` when every marker weight is 0 (nothing to fit) or the positive ones span
+    more than ``MAX_WEIGHT_RATIO``: the lighter markers would count for nothing (their information
+    lost below the solver's precision) while still being required to be visible."""
+    w = np.asarray(weights, dtype=float)
+    positive = np.flatnonzero(w > 0)
+    if not len(positive):
+        raise MapError(f"{source}: every marker has weight 0: nothing to fit")
+    if len(positive) < 2:
+        return
+    hi, lo = positive[np.argmax(w[positive])], positive[np.argmin(w[positive])]
+    if w[hi] > MAX_WEIGHT_RATIO * w[lo]:
+        raise MapError(
+            f"{source}: marker weights span {w[hi] / w[lo]:.1e} ({names[hi]} {w[hi]:g}, {names[lo]} "
+            f"{w[lo]:g}); beyond {MAX_WEIGHT_RATIO:.0e} the lighter markers count for nothing "
+            "(use weight 0 to leave a marker out)", names[hi], names[lo]
+        )
 
 
 def _vector3(value: object, where: str, *names: str) -> np.ndarray:
@@ -315,10 +336,12 @@ def marker_map_from_dict(doc: object, source: str | Path = "marker map",
     tasks = doc.get("coordinates") or {}
     if not isinstance(tasks, dict):
         raise MapError(f"{path}: 'coordinates' must be a mapping of joint → {{value, weight}}")
-    return MarkerMap(
+    marker_map = MarkerMap(
         markers,
         tuple(c for c in parsed if isinstance(c, PointConstraint)),
         str(path),
         couplings=tuple(c for c in parsed if isinstance(c, CouplingConstraint)),
         coordinates=tuple(_coordinate_task(str(path), n, e) for n, e in tasks.items()),
     )
+    check_weights(list(marker_map.names), marker_map.weights, marker_map.source)
+    return marker_map

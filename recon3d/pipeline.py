@@ -10,9 +10,9 @@ import numpy as np
 
 from .exceptions import InputError, NoSolution, Recon3dError, TrialError
 from .kinematics import Kinematics
-from .markers import MarkerMap
+from .markers import MarkerMap, check_weights
 from .model import Skeleton
-from .plausibility import check_units, check_weights, mask_implausible
+from .plausibility import check_units, mask_implausible
 from .preflight import MarkerMatch, match_markers, require_markers
 from .solvers.gauss_newton import CONVERGED, GNSettings, TrajectoryFit, fit_trajectory
 from .solvers.robust import Outlier, RobustSettings, Swap, clean_positions

@@ -25,8 +25,6 @@ SIZE_TOLERANCE = 2.5
 #: Simulation bounds: at most a day of motion, at most this sampling rate [Hz].
 MAX_SIMULATED_SECONDS = 86400.0
 MAX_RATE_HZ = 100_000.0
-#: Largest ratio of two positive marker weights that still means something in double precision.
-MAX_WEIGHT_RATIO = 1e8
 _MIN_PAIR_M = 0.01  # marker pairs closer than this on their segment do not measure the scale
 _SAMPLE_FRAMES = 2000  # frames used to measure distances (evenly spread over the trial)
 
@@ -137,25 +135,6 @@ def check_units(kin: Kinematics, measured: np.ndarray, trial: Trial, map_source:
         f"{hint}",
         best,
     )
-
-
-def check_weights(names: list[str], weights: np.ndarray, source: str) -> None:
-    """Raise ``Recon3dError`` when positive marker weights span more than ``MAX_WEIGHT_RATIO``: the
-    lighter markers would count for nothing (their information lost below the solver's
-    precision) while still being required to be visible."""
-    w = np.asarray(weights, dtype=float)
-    positive = np.flatnonzero(w > 0)
-    if not len(positive):
-        raise Recon3dError(f"{source}: every marker has weight 0: nothing to fit")
-    if len(positive) < 2:
-        return
-    hi, lo = positive[np.argmax(w[positive])], positive[np.argmin(w[positive])]
-    if w[hi] > MAX_WEIGHT_RATIO * w[lo]:
-        raise Recon3dError(
-            f"{source}: marker weights span {w[hi] / w[lo]:.1e} ({names[hi]} {w[hi]:g}, {names[lo]} "
-            f"{w[lo]:g}); beyond {MAX_WEIGHT_RATIO:.0e} the lighter markers count for nothing "
-            "(use weight 0 to leave a marker out)"
-        )
 
 
 def _memory_bytes() -> float:

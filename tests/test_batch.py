@@ -135,6 +135,26 @@ def test_bad_input_exits_2_before_any_work(trials, tmp_path: Path, monkeypatch, 
     assert not out.exists()
 
 
+def test_a_map_with_every_weight_zero_stops_before_any_worker(trials, tmp_path: Path,
+                                                             capsys) -> None:
+    """The map's weights are checked when it is loaded: a map whose markers all weigh 0 is one
+    ``error:`` line naming the map, exit 2, before any worker starts, and no output folder."""
+    from recon3d.model import models_dir
+
+    folder, _ = trials
+    text = (models_dir() / "human.yaml").read_text()
+    zero = tmp_path / "zero.yaml"
+    assert "weight:" not in text
+    zero.write_text(text.replace("position:", "weight: 0, position:"))
+    out = tmp_path / "out"
+    assert main(["batch", str(folder / "walk_a.c3d"), "--urdf", "human", "--map", str(zero),
+                 "--out-dir", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err, err
+    assert "zero.yaml" in err and "every marker has weight 0" in err, err
+    assert not out.exists()
+
+
 def test_without_dask_the_command_says_how_to_get_it(trials, tmp_path: Path, monkeypatch,
                                                     capsys) -> None:
     """With ``distributed`` not importable: exit 2 and the pip command of the ``batch`` extra."""

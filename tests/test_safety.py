@@ -17,7 +17,7 @@ import pytest
 from conftest import tangent_errors
 
 from recon3d.cli import main
-from recon3d.exceptions import OutputError, Recon3dError, UnitError
+from recon3d.exceptions import MapError, OutputError, Recon3dError, UnitError
 from recon3d.io import read_c3d, read_trc, write_c3d, write_result_csv, write_trc
 from recon3d.io.outputs import OutputSet
 from recon3d.markers import load_marker_map
@@ -308,13 +308,13 @@ def test_duplicate_map_key_is_an_error_and_yaml_12_floats_are_numbers(tmp_path: 
     with pytest.raises(Recon3dError, match="duplicate key 'RASI'"):
         load_marker_map(dup)
     big = tmp_path / "big.yaml"
-    big.write_text(_map_text(weight="1e12"))
-    assert load_marker_map(big).markers[0].weight == 1e12
+    big.write_text(_map_text(weight="1e7"))
+    assert load_marker_map(big).markers[0].weight == 1e7
 
 
 def test_weights_spanning_more_than_1e8_are_refused(leg, walk, tmp_path: Path) -> None:
     """One marker at 1e12 against 1: the others would count for nothing; a clear error naming both
-    markers (1e3 is fine)."""
+    markers when the map is loaded (1e3 is fine)."""
     skeleton, _, _ = leg
     _, trial, _ = walk
     for weight, fails in (("1e12", True), ("1e3", False)):
@@ -322,8 +322,9 @@ def test_weights_spanning_more_than_1e8_are_refused(leg, walk, tmp_path: Path) -
         path.write_text(_map_text(weight=weight))
         if fails:
             span = "marker weights span 1.0e[+]12 [(]RASI 1e[+]12, LASI 1[)]"
-            with pytest.raises(Recon3dError, match=span):
-                run_fit(skeleton, load_marker_map(path), trial)
+            with pytest.raises(MapError, match=span) as error:
+                load_marker_map(path)
+            assert error.value.names == ("RASI", "LASI")
         else:
             assert not len(run_fit(skeleton, load_marker_map(path), trial).failed)
 
