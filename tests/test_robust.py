@@ -344,6 +344,50 @@ def test_frame_the_kept_matrices_fail_is_judged_by_its_own(leg) -> None:
     assert 5 <= sum(outcomes) <= len(outcomes) - 5
 
 
+def test_exchange_is_solved_only_when_it_lowers_both_residuals(leg, monkeypatch) -> None:
+    """Two markers the fit does not explain: the exchange of their labels is solved, and kept, when
+    it lowers their weighted squared residuals at the fit (the two closest markers on different
+    segments swapped: the trial's labels come back), and not solved at all for two spikes of 5 and
+    8 cm on the two markers farthest apart."""
+    from recon3d.solvers.robust import RobustGate
+
+    skeleton, marker_map, kin = leg
+    truth = walking_motion(skeleton, 0.5, RATE, seed=26)
+    clean = simulate(kin, truth, RATE, noise_m=SIGMA, seed=27).trial.positions[20]
+    solver = FrameSolver(kin, marker_map.weights)
+    gate = RobustGate(solver, RobustSettings(marker_noise=SIGMA))
+    used = np.ones(kin.n_markers, bool)
+    solves = []
+    original = FrameSolver.solve
+
+    def counted(self, *args):
+        solves.append(args)
+        return original(self, *args)
+
+    i, j = closest_markers(kin, truth[20], different_segments=True)
+    swapped = clean.copy()
+    swapped[[i, j]] = swapped[[j, i]]
+    fit = solver.solve(truth[20], swapped, used)
+    monkeypatch.setattr(FrameSolver, "solve", counted)
+    exchanged = gate._try_exchange(truth[20], swapped, used, i, j, fit)
+    assert exchanged is not None and len(solves) == 1
+    np.testing.assert_array_equal(exchanged[1], clean)
+
+    x = kin.marker_positions(truth[20])
+    distance = np.linalg.norm(x[:, None] - x[None], axis=2)
+    a, b = np.unravel_index(int(np.argmax(distance)), distance.shape)
+    spiky = clean.copy()
+    spiky[a] += [0.05, 0.0, 0.0]
+    spiky[b] += [0.0, 0.08, 0.0]
+    monkeypatch.setattr(FrameSolver, "solve", original)
+    fit = solver.solve(truth[20], spiky, used)
+    assert fit.status == CONVERGED
+    monkeypatch.setattr(FrameSolver, "solve", counted)
+    solves.clear()
+    assert gate._try_exchange(truth[20], spiky, used, int(a), int(b), fit) is None
+    assert not solves
+
+
 def _leg_with_tasks(leg) -> tuple[Kinematics, np.ndarray]:
     """The leg with two coordinate tasks (ankle, subtalar) and marker weights averaging 4 (the
     solver's weight_scale is 1/4: markers and tasks must then both be scaled by it)."""

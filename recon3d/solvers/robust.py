@@ -13,7 +13,8 @@ deviation: χ²(3) for a Gaussian sample. A marker left out is tested the same w
 predicted residual). The worst marker above K² (K = ``outlier_sigma``) is left out and the frame
 solved again from the same start (from the fit itself when t < ``MARGINAL`` · K², a sample that
 barely moved it), while the frame stays observable; when the two worst both exceed K², their labels
-are exchanged first and the exchange kept if both then fit. A frame that does not converge leaves
+are exchanged first (when that lowers their weighted squared residuals at the fit) and the exchange
+kept if both then fit. A frame that does not converge leaves
 out the marker farthest from the model at its start. Exchanges and left-out markers (but the
 marginal ones) carry over to the next frame, where they are tested again: a left-out marker that
 fits is taken back, and a swap ends when the exchanged pair stops fitting and the trial's labels fit
@@ -457,7 +458,7 @@ class RobustGate:
                 inside[worst] = -np.inf
                 second = int(np.argmax(inside))
                 if inside[second] > K2:
-                    swapped = self._try_exchange(q0, zl, used, worst, second)
+                    swapped = self._try_exchange(q0, zl, used, worst, second, sol)
                     if swapped is not None:
                         sol, zl = swapped
                         labels[[worst, second]] = labels[[second, worst]]
@@ -510,9 +511,18 @@ class RobustGate:
         return bool(np.any((gated_step > floor) & (gated_step > 2.0 * step)))
 
     def _try_exchange(
-        self, q0: np.ndarray, zl: np.ndarray, used: np.ndarray, i: int, j: int
+        self, q0: np.ndarray, zl: np.ndarray, used: np.ndarray, i: int, j: int,
+        fit: FrameSolution,
     ) -> tuple[FrameSolution, np.ndarray] | None:
-        """The solution with the labels of markers i and j exchanged, when both then fit."""
+        """The solution with the labels of markers i and j exchanged, when both then fit. Solved
+        only when the exchange lowers the two markers' weighted squared residuals at the converged
+        ``fit`` (with each other's model marker): two faults far apart (spikes) are not tried."""
+        r, w = fit.residual_vectors, self.weights
+        model_i, model_j = zl[i] + r[i], zl[j] + r[j]  # x = z + (x − z) [m]
+        now = w[i] * r[i].dot(r[i]) + w[j] * r[j].dot(r[j])
+        ei, ej = zl[j] - model_i, zl[i] - model_j
+        if not w[i] * ei.dot(ei) + w[j] * ej.dot(ej) < now:
+            return None
         zs = zl.copy()
         zs[[i, j]] = zs[[j, i]]
         sol = self.solver.solve(q0, zs, used)
