@@ -115,6 +115,10 @@ class MarkerMap:
     couplings: tuple[CouplingConstraint, ...] = ()
     coordinates: tuple[CoordinateTask, ...] = ()
 
+    def __post_init__(self) -> None:
+        """The weights mean something (``check_weights``), for a map from a file or built in Python."""
+        check_weights(self.names, self.weights, self.source)
+
     @property
     def names(self) -> list[str]:
         """Marker names in map order."""
@@ -336,12 +340,10 @@ def marker_map_from_dict(doc: object, source: str | Path = "marker map",
     tasks = doc.get("coordinates") or {}
     if not isinstance(tasks, dict):
         raise MapError(f"{path}: 'coordinates' must be a mapping of joint → {{value, weight}}")
-    marker_map = MarkerMap(
+    return MarkerMap(
         markers,
         tuple(c for c in parsed if isinstance(c, PointConstraint)),
         str(path),
         couplings=tuple(c for c in parsed if isinstance(c, CouplingConstraint)),
         coordinates=tuple(_coordinate_task(str(path), n, e) for n, e in tasks.items()),
     )
-    check_weights(list(marker_map.names), marker_map.weights, marker_map.source)
-    return marker_map

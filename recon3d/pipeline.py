@@ -10,7 +10,7 @@ import numpy as np
 
 from .exceptions import InputError, NoSolution, Recon3dError, TrialError
 from .kinematics import Kinematics
-from .markers import MarkerMap, check_weights
+from .markers import MarkerMap
 from .model import Skeleton
 from .plausibility import check_units, mask_implausible
 from .preflight import MarkerMatch, match_markers, require_markers
@@ -100,15 +100,15 @@ def marker_residuals(kin: Kinematics, q: np.ndarray, measured: np.ndarray) -> np
 
 
 def check_trial(kin: Kinematics, trial: Trial, match: MarkerMatch | None = None) -> MarkerMatch:
-    """The checks before any solve: sensible weight ratios, markers in common with the map, some of
-    them visible, and a marker cloud of the model's size in the trial's unit; returns the match.
+    """The checks before any solve (the map's weights are checked when it is made,
+    ``MarkerMap``): markers in common with the map, some of them visible, and a marker cloud of
+    the model's size in the trial's unit; returns the match.
 
     Raises:
         Recon3dError: no usable marker in common.
         UnitError: the markers do not fit the model's size in the trial's unit.
     """
     marker_map = kin.marker_map
-    check_weights(marker_map.names, marker_map.weights, marker_map.source)
     match = require_markers(match or match_markers(marker_map.names, trial), marker_map.source)
     check_units(kin, measured_in_map_order(trial, match), trial, marker_map.source)
     return match

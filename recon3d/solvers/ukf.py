@@ -357,14 +357,13 @@ class ManifoldUKF:
         the restart test decides) and the markers kept out."""
         m = int(np.count_nonzero(visible))  # the marker rows come first; task rows are never gated
         # S_ii ⪰ σ_i² I, so χ² ≤ |ν_i|² / σ_i²: nothing to gate when that bound is below K²
-        if precision is self._precision_rows:  # a complete frame: its rows' sums kept
-            per_marker = self._marker_sums
-        else:
-            per_marker = np.zeros((len(precision), m))
-            per_marker[np.arange(3 * m), np.tile(np.arange(m), 3)] = precision[: 3 * m]
-        if (innovation * innovation @ per_marker).max() <= self.gate_threshold:
-            return None, []
         nu = innovation[: 3 * m].reshape(3, m)
+        if precision is self._precision_rows:  # a complete frame: one product with its rows' sums
+            bound = innovation * innovation @ self._marker_sums
+        else:
+            bound = (nu * nu * precision[: 3 * m].reshape(3, m)).sum(axis=0)
+        if bound.max() <= self.gate_threshold:
+            return None, []
         variance = self._variance[visible]
         markers = np.flatnonzero(visible)
         D = deviations[:, : 3 * m].reshape(-1, 3, m)
